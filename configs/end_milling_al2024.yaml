@@ -5,8 +5,9 @@
 # closed loop only the process gain g (force per feed, which the depth of cut changes) is adapted,
 # with forgetting 0.9. `arsc-rt learn` fits θ0 from an open-loop excitation instead (README).
 # configs/end_milling_al2024_seeds.yaml is the seeds-faithful variant (ARV(2), all adapted).
-# Pick the seeds' pole cases with --set control.pole_case=N (N = 1..4); every reference key is
-# documented in configs/reference.yaml.
+# Pick the seeds' pole cases with --set control.pole_case=N (N = 1..4); CASE 3 brings a model
+# and fixed gains of its own (see control.pole_cases). Every reference key is documented in
+# configs/reference.yaml.
 job:
   name: end_milling_al2024
   material: Al2024
@@ -53,7 +54,31 @@ control:
     # One pole at 0: with B0 of rank 1 < α and d_total = 2, z = 0 is a fixed mode (ARSC_NOTES §5).
     1: [{r: 0.0}, {r: 0.21, times: 6}]
     2: [{r: 0.0}, {r: 0.3, times: 6}]
-    3: [{r: 0.0}, {r: 0.2, deg: 68.8, times: 3}]
+    # CASE 3 needs its own design. With the seeds' fixed gains (eq. 32) these poles make the
+    # compensator itself unstable (γ01 = Σp − trace Φ − 1 − γ03 ≈ −1.6), and a saturated feed
+    # drive then locks the loop into a 0 V / 10 V oscillation; the n = 1, m = 0 model is also
+    # too far from the sampled bench for these fast, lightly damped poles (the frozen-time
+    # oracle fails with it too). So this case uses
+    #  - the bench's exact control-rate model (n = 1, m = 1: the averaged force and feed of a
+    #    window respond to the drive voltage held over it; arsc_rt.sim.truth.lifted_theta) at
+    #    the 0.2 mm starting depth, adapted along the line on which the depth of cut moves its
+    #    force row (θ(1.0 mm) − θ(0.2 mm)), the feed row held;
+    #  - fixed gains chosen for a stable compensator, little noise gain, tracking of a depth
+    #    ramp and robustness to a ±25 % depth error at these poles (ARSC_NOTES §5 allows any
+    #    fixed entries: they only have to leave the gain equations regular).
+    # It has 9 closed-loop states, 3 of them fixed modes at z = 0.
+    3:
+      poles: [{r: 0.0, times: 3}, {r: 0.2, deg: 68.8, times: 3}]
+      set:
+        model.m: 1
+        model.theta0: [[0.444363, 0.117779, 0.012749, 0.024875], [-0.281506, 0.508784, 0.249409, 0.193412]]
+        model.adapt: [[false, false, false, false], [false, false, false, false]]
+        model.known: null
+        model.directions: [[[-0.106855, 0.421286, 0.049768, 0.094477]], null]
+        control.structure.G0: [[g01, 1.3875], [0.0, -0.89]]
+        control.structure.G1: [[g11, 3.8568], [0.0, g13]]
+        control.structure.G2: [[1.7877], [g22]]
+        control.structure.Ke: [[1.0017, -2.2592]]
     4: [{r: 0.0}, {r: 0.3, deg: 51.8, times: 3}]
   structure:         # 000 eq. 10-11 with the fixed gains of eq. 32
     G0: [[g01, 0.5], [0.0, 0.1]]

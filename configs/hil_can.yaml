@@ -57,7 +57,19 @@ control:
     # One pole at 0: with B0 of rank 1 < α and d_total = 2, z = 0 is a fixed mode (ARSC_NOTES §5).
     1: [{r: 0.0}, {r: 0.21, times: 6}]
     2: [{r: 0.0}, {r: 0.3, times: 6}]
-    3: [{r: 0.0}, {r: 0.2, deg: 68.8, times: 3}]
+    # CASE 3 carries its own design, the same as in configs/end_milling_al2024.yaml (see there).
+    3:
+      poles: [{r: 0.0, times: 3}, {r: 0.2, deg: 68.8, times: 3}]
+      set:
+        model.m: 1
+        model.theta0: [[0.444363, 0.117779, 0.012749, 0.024875], [-0.281506, 0.508784, 0.249409, 0.193412]]
+        model.adapt: [[false, false, false, false], [false, false, false, false]]
+        model.known: null
+        model.directions: [[[-0.106855, 0.421286, 0.049768, 0.094477]], null]
+        control.structure.G0: [[g01, 1.3875], [0.0, -0.89]]
+        control.structure.G1: [[g11, 3.8568], [0.0, g13]]
+        control.structure.G2: [[1.7877], [g22]]
+        control.structure.Ke: [[1.0017, -2.2592]]
     4: [{r: 0.0}, {r: 0.3, deg: 51.8, times: 3}]
   structure:         # 000 eq. 10-11 with the fixed gains of eq. 32
     G0: [[g01, 0.5], [0.0, 0.1]]

@@ -42,6 +42,9 @@ setpoint:
   polynomial: []             # kind: modes only: coefficients [c1, ..., cp] of the monic internal-model
                              # polynomial mu^p + c1 mu^(p-1) + ... + cp; required (non-empty) for modes.
                              # default: []
+  entry_ramp_s: 0.0          # Soft entry, s, >= 0: on entering closed-loop control (the start of the cut,
+                             # and re-entry after an air cut) the reference ramps from the measured output
+                             # to the set point over this time instead of stepping. 0 = a step. default: 0.0
 
 # ----------------------------------------------------------------------- measurement
 # The measured outputs y_m, in order; their count is alpha (here 2).
@@ -99,6 +102,10 @@ model:
                              # false = held at its theta0 value. null = adapt everything. default: null
     - [false, true, false]
     - [false, false, false]
+  directions: null           # Per output, null or a list of direction rows (each of theta0's row length):
+                             # that output adapts only along them, theta_i = theta0_i + sum_k w_k d_k (e.g.
+                             # the line along which the depth of cut moves the model); it replaces the
+                             # output's `adapt` row. null = use `adapt` for every output. default: null
   known: null                # Parameters known a priori, the shape of theta0 (true = known): kept at
                              # theta0 by the learning stage too, e.g. theta01 = 0 when the force does not
                              # respond to the drive voltage within one period. null = none. default: null
@@ -130,7 +137,11 @@ control:
                              # Every case must give exactly M = alpha*N + p*r + s poles, where
                              # N = max(n, d + computational_delay + m), p = internal-model order,
                              # r = number of regulated outputs, s = rows of G0 (here 2*2 + 1*1 + 2 = 7).
-                             # default: {}
+                             # A case may instead be a mapping with the other settings its design
+                             # needs (dotted keys, as with --set), applied when the case is selected
+                             # and under any --set; its poles then count against that design's M:
+                             #   5: {poles: [{r: 0}, {r: 0.25, times: 6}], set: {control.structure.G0: [[g01, 0.4], [0, 0.1]]}}
+                             # (configs/end_milling_al2024.yaml uses one for CASE 3). default: {}
     1:
       - {r: 0}
       - {r: 0.21, times: 6}

@@ -30,6 +30,14 @@ model:
   regulated: [0]
   theta0:                    # [-φ1, -φ2, θ0]
     - [1.89, -0.88, 0.35]
+  # In closed loop a single sinusoid excites only two directions of the three parameters, so
+  # adapting all three lets the estimate drift along the third (CASE 3 then goes unstable).
+  # The arm's extension moves the model along one line: from θr = 0 (cos 2θr = 1, arm fully
+  # extended) to θr = ±π/4 (cos 2θr = 0), Δ[-φ1, -φ2, θ0] = [0.1542, 0.0458, 0.2392] (001 eq. 44
+  # with this actuator scale). The estimate adapts along that line, plus −φ2 on its own, because
+  # the seeds' θ0 does not lie on it.
+  directions:
+    - [[0.154184, 0.045816, 0.23916], [0.0, 1.0, 0.0]]
 
 estimator: {dead_zone: 0.0, reset_period: 5, k0: 1.0, forgetting: 1.0}
 

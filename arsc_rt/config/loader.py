@@ -276,9 +276,13 @@ def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str,
     ``sim.…`` is short for ``backend.sim.…``; ``backend.port``/``backend.baudrate`` for the
     serial section's, ``backend.channel``/``backend.interface`` for the CAN section's.
     """
+    return _apply(data, ((*parse_override(item), "--set ") for item in overrides))
+
+
+def _apply(data: dict[str, Any], settings: Iterable[tuple[list[str], Any, str]]) -> dict[str, Any]:
+    """A copy of ``data`` with each ``(path, value, label)`` set; ``label`` prefixes errors."""
     out = copy.deepcopy(data)
-    for item in overrides:
-        path, value = parse_override(item)
+    for path, value, label in settings:
         path = _expand_alias(path)
         node: Any = out
         part: Any
@@ -295,7 +299,7 @@ def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str,
                         node = node[index]
                 except (ValueError, IndexError):
                     raise ConfigError(
-                        f"--set {dotted}: got index {part!r} into the list {parent}; "
+                        f"{label}{dotted}: got index {part!r} into the list {parent}; "
                         f"expected an index below {len(node)}"
                     ) from None
             elif isinstance(node, dict):
@@ -309,9 +313,47 @@ def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str,
                     node = node[part]
             else:
                 raise ConfigError(
-                    f"--set {dotted}: got {parent} = {_short(node)}; expected a section or a list at {parent}"
+                    f"{label}{dotted}: got {parent} = {_short(node)}; expected a section or a list at {parent}"
                 )
     return out
+
+
+def _case_settings(data: Mapping[str, Any]) -> tuple[Any, dict[str, Any]] | None:
+    """The selected pole case and its ``set`` mapping, if the case carries one."""
+    control = data.get("control")
+    if not isinstance(control, dict) or control.get("poles") is not None:
+        return None
+    case, cases = control.get("pole_case"), control.get("pole_cases")
+    entry = cases.get(case) if isinstance(cases, dict) else None
+    if not isinstance(entry, dict) or entry.get("set") is None:
+        return None
+    settings = entry["set"]
+    if not isinstance(settings, dict):
+        raise ConfigError(
+            f"control.pole_cases[{case}].set: got {_short(settings)}; expected a mapping of dotted.key: value"
+        )
+    return case, settings
+
+
+def apply_case_settings(data: dict[str, Any], overrides: Iterable[str] = ()) -> dict[str, Any]:
+    """``data`` with the command-line overrides, and the selected pole case's own settings under them.
+
+    A pole case may carry ``set: {dotted.key: value}``: what its design needs beyond the
+    poles (another model structure, other fixed gains). They apply when the case is selected
+    (in the file or by ``--set control.pole_case=N``); a ``--set`` of the same key still wins.
+    """
+    overrides = list(overrides)
+    first = apply_overrides(data, overrides)
+    selected = _case_settings(first)
+    if selected is None:
+        return first
+    case, settings = selected
+    label = f"control.pole_cases[{case}].set."
+    for key in settings:
+        if not isinstance(key, str) or not key or any(not part for part in key.split(".")):
+            raise ConfigError(f"{label}: got the key {_short(key)}; expected dotted.key: value")
+    merged = _apply(first, ((key.split("."), value, label) for key, value in settings.items()))
+    return apply_overrides(merged, overrides)
 
 
 def read_yaml(path: str | Path) -> dict[str, Any]:
@@ -372,6 +414,10 @@ def validate(data: Mapping[str, Any]) -> JobConfig:
 
 
 def load_job(path: str | Path, overrides: Iterable[str] = ()) -> tuple[JobConfig, dict[str, Any]]:
-    """Read, override and validate a job file. Returns the config and the raw mapping used."""
-    data = apply_overrides(read_yaml(path), overrides)
+    """Read, override and validate a job file. Returns the config and the raw mapping used.
+
+    The selected pole case's own settings (``control.pole_cases[N].set``) are applied under
+    the command-line overrides.
+    """
+    data = apply_case_settings(read_yaml(path), overrides)
     return validate(data), data

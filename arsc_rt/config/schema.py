@@ -44,6 +44,9 @@ class SetpointSection(Strict):
     #: For ``kind: modes``: monic polynomial μ^p + c1 μ^(p-1) + … + cp of the internal model,
     #: given as [c1, …, cp]; the reference is then ``value`` (a constant component).
     polynomial: list[float] = Field(default_factory=list)
+    #: On entry into closed-loop control (start, and re-entry after an air cut) the reference
+    #: ramps from the measured output to the set point over this time; 0 = a step.
+    entry_ramp_s: NonNegFloat = 0.0
 
     @model_validator(mode="after")
     def _check(self) -> "SetpointSection":
@@ -110,6 +113,10 @@ class ModelSection(Strict):
     theta0: list[list[float]]
     #: Per-parameter adaptation mask (same shape as theta0): true = adapted, false = fixed.
     adapt: list[list[bool]] | None = None
+    #: Per output, optional directions (each a row of theta0's length) along which that
+    #: output's parameters adapt: θ_i = θ0_i + Σ w_k d_k, e.g. the line along which the depth
+    #: of cut moves the model. Where given it replaces the output's ``adapt`` row.
+    directions: list[list[list[float]] | None] | None = None
     #: Parameters known a priori (same shape): kept at theta0 by the learning stage too
     #: (e.g. θ01 = 0: the force does not respond to the drive voltage within one period).
     known: list[list[bool]] | None = None
@@ -149,6 +156,17 @@ class PoleSpec(Strict):
         return [p, p.conjugate()] * self.times
 
 
+class PoleCase(Strict):
+    """A pole case that needs more than its poles: ``set`` holds the other settings of its design.
+
+    ``set`` maps dotted keys to values, exactly like ``--set``; the loader applies them when
+    the case is selected, under any command-line ``--set``.
+    """
+
+    poles: list[PoleSpec] = Field(min_length=1)
+    set: dict[str, Any] = Field(default_factory=dict)
+
+
 class GainsSection(Strict):
     """Gain structure: each entry a fixed number or the name of a free gain."""
 
@@ -171,7 +189,8 @@ class ControlSection(Strict):
     period_s: PositiveFloat = 0.15
     poles: list[PoleSpec] | None = None
     pole_case: Annotated[int, Field(ge=1)] | None = None
-    pole_cases: dict[int, list[PoleSpec]] = Field(default_factory=dict)
+    #: Each case is a list of poles, or a PoleCase (poles plus the settings its design needs).
+    pole_cases: dict[int, list[PoleSpec] | PoleCase] = Field(default_factory=dict)
     structure: GainsSection
     initial_gains: dict[str, float] = Field(default_factory=dict)
     acceptance: AcceptanceSection = Field(default_factory=AcceptanceSection)
@@ -189,8 +208,12 @@ class ControlSection(Strict):
             raise ValueError(f"pole_case {self.pole_case} is not in pole_cases {known}")
         return self
 
+    def case_specs(self, case: int) -> list[PoleSpec]:
+        entry = self.pole_cases[case]
+        return entry.poles if isinstance(entry, PoleCase) else entry
+
     def pole_list(self) -> list[complex]:
-        specs = self.poles if self.poles is not None else self.pole_cases[self.pole_case or 0]
+        specs = self.poles if self.poles is not None else self.case_specs(self.pole_case or 0)
         out: list[complex] = []
         for spec in specs:
             out.extend(spec.expand())

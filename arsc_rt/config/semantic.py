@@ -6,7 +6,9 @@ strictly inside the unit circle, and the backend must provide the measured chann
 
 from __future__ import annotations
 
-from arsc_rt.config.schema import JobConfig
+import math
+
+from arsc_rt.config.schema import JobConfig, PoleCase
 from arsc_rt.errors import ConfigError
 
 #: Channels each backend provides (for the network backends: as configured).
@@ -80,6 +82,26 @@ def check_semantics(cfg: JobConfig) -> None:
                 f"expected the shape of model.theta0, {alpha}×{n_params}"
             )
 
+    if model.directions is not None:
+        if len(model.directions) != alpha:
+            raise ConfigError(
+                f"model.directions: got {len(model.directions)} entries; expected one per measured output (α={alpha}),"
+                " each null or a list of direction rows"
+            )
+        for i, dirs in enumerate(model.directions):
+            for k, d in enumerate(dirs or []):
+                if len(d) != n_params:
+                    raise ConfigError(
+                        f"model.directions[{i}][{k}]: got {_short(d)} ({len(d)} values); expected a row of"
+                        f" model.theta0's length, {n_params}"
+                    )
+                if not any(v != 0 for v in d) or not all(math.isfinite(v) for v in d):
+                    raise ConfigError(
+                        f"model.directions[{i}][{k}]: got {_short(d)}; expected a finite, non-zero direction"
+                    )
+            if dirs is not None and not dirs:
+                raise ConfigError(f"model.directions[{i}]: got []; expected null or at least one direction row")
+
     if model.known is not None:
         if len(model.known) != alpha or any(len(r) != n_params for r in model.known):
             raise ConfigError(
@@ -144,9 +166,18 @@ def check_semantics(cfg: JobConfig) -> None:
     for z in poles:
         if abs(z) >= 1.0:
             raise ConfigError(f"{where}: got pole {z:.4g} with |z| = {abs(z):.4g}; expected |z| < 1 (inside the unit circle)")
-    for case, specs in cfg.control.pole_cases.items():
+    cases = cfg.control.pole_cases
+    selected = cases.get(cfg.control.pole_case) if cfg.control.poles is None else None
+    own_settings = isinstance(selected, PoleCase) and bool(selected.set)
+    for case, entry in cases.items():
+        specs = cfg.control.case_specs(case)
         count = sum(len(sp.expand()) for sp in specs)
-        if count != big_m:
+        # A case with settings of its own may have another structure: it is checked against
+        # that structure when it is selected (arsc-rt check --set control.pole_case=N); while
+        # it is selected, the other cases belong to the file's structure, not to this one.
+        has_own = isinstance(entry, PoleCase) and bool(entry.set)
+        checkable = case == cfg.control.pole_case or (not has_own and not own_settings)
+        if count != big_m and checkable:
             raise ConfigError(f"control.pole_cases[{case}]: got {count} poles; expected {big_m} ({formula})")
         for sp in specs:
             if sp.r >= 1.0:

@@ -125,7 +125,7 @@ class AdaptiveServo:
         Initial gains.  If omitted they are solved for ``theta0`` now and must
         pass the policy (else :class:`GainRejectedError`).
     policy : AcceptancePolicy, optional
-    dead_zone, k0, reset_period, forgetting, adapt_mask, trace_max
+    dead_zone, k0, reset_period, forgetting, adapt_mask, trace_max, adapt_directions
         Passed to :class:`~arsc_rt.control.rls.RLSEstimator`.
     anti_windup : bool, default True
     max_iter : int, default 8
@@ -152,6 +152,7 @@ class AdaptiveServo:
         forgetting: float | Sequence[float] = 1.0,
         adapt_mask: Any = None,
         trace_max: float = 1e6,
+        adapt_directions: Sequence[Any] | None = None,
         anti_windup: bool = True,
         max_iter: int = 8,
         tol: float = 1e-10,
@@ -168,6 +169,7 @@ class AdaptiveServo:
             forgetting=forgetting,
             adapt_mask=adapt_mask,
             trace_max=trace_max,
+            adapt_directions=adapt_directions,
         )
         self.regressor = Regressor(structure)
         self._max_iter, self._tol = int(max_iter), float(tol)

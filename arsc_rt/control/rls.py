@@ -86,6 +86,13 @@ class RLSEstimator:
         λ in ``(0, 1]``, scalar or one per output.
     adapt_mask : array_like of bool, shape (α, n_params), optional
         False marks a parameter fixed at its ``theta0`` value (e.g. θ01 = 0).
+    adapt_directions : sequence of (None or array_like of shape (r_i, n_params)), optional
+        One entry per output.  Where given, output ``i`` adapts only along these
+        directions: ``θ_i = θ0_i + Σ_k w_k d_k``, e.g. the line along which the depth of cut
+        moves the model.  It is RLS with the initial (and reset) covariance
+        ``P_i = Σ_k d̂_k d̂_kᵀ / k0`` (d̂ = d/|d|): the gain ``P_i φ`` then stays in the span
+        of the directions, so the estimate never leaves ``θ0_i + span(d)``.  A mask is
+        the special case of unit directions.  It replaces ``adapt_mask[i]``.
     trace_max : float, default 1e6
         Upper bound of ``trace(P_i)``; a larger covariance is rescaled to it.
     """
@@ -101,6 +108,7 @@ class RLSEstimator:
         forgetting: float | Sequence[float] = 1.0,
         adapt_mask: Any = None,
         trace_max: float = 1e6,
+        adapt_directions: Sequence[Any] | None = None,
     ) -> None:
         self.structure = structure
         th = structure.check_theta(theta0, "theta0")
@@ -127,7 +135,26 @@ class RLSEstimator:
             mask = np.asarray(adapt_mask, dtype=bool)
             if mask.shape != (a, p):
                 raise DimensionError(f"adapt_mask has shape {mask.shape}; expected (α, n_params)=({a}, {p})")
-        self._mask = mask.copy()
+        mask = mask.copy()
+        self._P0 = np.zeros((a, p, p))
+        for i in range(a):
+            self._P0[i][np.diag(mask[i])] = 1.0 / float(k0)
+        if adapt_directions is not None:
+            if len(adapt_directions) != a:
+                raise DimensionError(f"adapt_directions has {len(adapt_directions)} entries; expected α={a}")
+            for i, dirs in enumerate(adapt_directions):
+                if dirs is None:
+                    continue
+                D = np.atleast_2d(np.asarray(dirs, dtype=float))
+                if D.shape[1] != p or D.shape[0] < 1:
+                    raise DimensionError(f"adapt_directions[{i}] has shape {D.shape}; expected (r, n_params={p})")
+                norms = np.linalg.norm(D, axis=1)
+                if not (np.all(np.isfinite(D)) and np.all(norms > 0)):
+                    raise InvalidParameterError(f"adapt_directions[{i}] must be finite, non-zero vectors")
+                D = D / norms[:, None]
+                self._P0[i] = D.T @ D / float(k0)
+                mask[i] = np.abs(D).max(axis=0) > 0
+        self._mask = mask
         self._mask.setflags(write=False)
         self._dead_zone_sq = float(dead_zone) ** 2
         self._k0 = float(k0)
@@ -137,9 +164,6 @@ class RLSEstimator:
         self._forgetting = bool(np.any(lam != 1.0))
         self._all_outputs = np.ones(a, dtype=bool)
         self._all_outputs.setflags(write=False)
-        self._P0 = np.zeros((a, p, p))
-        for i in range(a):
-            self._P0[i][np.diag(mask[i])] = 1.0 / self._k0
         self._n_outputs, self._n_params = a, p
         self._lam_col = lam[:, None, None].copy()
         self._adapted = [[j for j in range(p) if mask[i, j]] for i in range(a)]
@@ -148,7 +172,7 @@ class RLSEstimator:
         # depend on y): then one P is kept, Zs = [P; Θ] of shape (p+α, p), and a sample
         # costs a handful of 2-D numpy calls.  Otherwise (or once a dead zone lets some
         # outputs update and not others) the stack Z of shape (α, p+1, p) is used.
-        self._shareable = bool((mask == mask[0]).all() and (lam == lam[0]).all())
+        self._shareable = bool(all(np.array_equal(self._P0[i], self._P0[0]) for i in range(a)) and (lam == lam[0]).all())
         self._lam0 = float(lam[0])
         self._Z: np.ndarray | None = None
         self._Zs: np.ndarray | None = None

@@ -133,10 +133,12 @@ def build_law(cfg: JobConfig, kind: str, *, true_theta: Callable[[], np.ndarray]
             reset_period=est.reset_period,
             forgetting=est.forgetting,
             adapt_mask=None if cfg.model.adapt is None else np.array(cfg.model.adapt, dtype=bool),
+            adapt_directions=cfg.model.directions,
         )
         if kind == "fixed_servo":
             # The same robust servo with the gains designed once at θ0: no adaptation.
             kwargs["adapt_mask"] = np.zeros_like(kwargs["theta0"], dtype=bool)
+            kwargs["adapt_directions"] = None
         return ArscLaw(
             kwargs,
             fallback=fallback_pi(cfg),
@@ -163,7 +165,7 @@ def build_law(cfg: JobConfig, kind: str, *, true_theta: Callable[[], np.ndarray]
             raise ValueError("the oracle needs the simulated plant's true model")
         m = cfg.model
         structure = ModelStructure(
-            n_outputs=len(cfg.measurement.outputs), n_inputs=m.inputs, n=1, m=0, d=m.d,
+            n_outputs=len(cfg.measurement.outputs), n_inputs=m.inputs, n=1, m=1 if m.m == 1 else 0, d=m.d,
             comp_delay=m.computational_delay, regulated=tuple(m.regulated),
         )
         return OracleLaw(structure, internal_model(cfg), gain_structure(cfg), cfg.control.pole_list(),

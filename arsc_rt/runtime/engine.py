@@ -153,6 +153,7 @@ class Job:
             gain_every=cfg.control.gain_update_every, idle_feed_mm_min=cfg.safety.idle_feed_mm_min,
             manual_steps=cfg.control.manual_steps, manual_v=cfg.actuator.manual_v,
             on_fault=self._fault, on_row=self._on_row, safe_v=self.backend.safe_command()[0],
+            entry_ramp_s=cfg.setpoint.entry_ramp_s,
         )
         self.finished_reason: str | None = None
         self.wall_s = 0.0
@@ -160,16 +161,24 @@ class Job:
 
     # -- construction helpers ------------------------------------------------------
     def _true_theta(self) -> np.ndarray:
-        from arsc_rt.sim.truth import cutting_theta
+        """The plant's frozen-time model at the present depth, in the configured structure.
+
+        n = 1, m = 1: the exact control-rate model of the bench and its measurement chain
+        (:func:`arsc_rt.sim.truth.lifted_theta`); n = 1, m = 0: the seeds' discrete plant.
+        """
+        from arsc_rt.sim.truth import cutting_theta, lifted_theta
 
         sim = self.cfg.backend.sim
         assert sim is not None
         outs = self.cfg.measurement.outputs
-        return cutting_theta(
-            sim.model_dump(), period_s=self.cfg.control.period_s,
-            depth_mm=float(self.backend.plant.depth_mm), force_scale_n=outs[0].scale,
-            feed_scale_mm_min=outs[1].scale, u_scale_v=self.cfg.actuator.scale_v,
-        )
+        depth = float(self.backend.plant.depth_mm)
+        scales = dict(force_scale_n=outs[0].scale, feed_scale_mm_min=outs[1].scale, u_scale_v=self.cfg.actuator.scale_v)
+        if self.cfg.model.m == 1:
+            return lifted_theta(
+                sim.model_dump(), self.cfg.job.model_dump(), sample_period_s=self.period_s,
+                samples_per_control=self.spc, depth_mm=depth, window=self.cfg.measurement.window, **scales,
+            )
+        return cutting_theta(sim.model_dump(), period_s=self.cfg.control.period_s, depth_mm=depth, **scales)
 
     def _make_law(self, kind: str, baseline: dict[str, float]) -> Law:
         true_theta = self._true_theta if kind == "oracle" else None

@@ -65,8 +65,11 @@ class EstimatorTask:
         on_fault: Callable[[str, dict[str, object]], None],
         on_row: Callable[[StepRow], None],
         safe_v: float,
+        entry_ramp_s: float = 0.0,
     ) -> None:
         self.law = law
+        self.entry_ramp_s = float(entry_ramp_s)
+        self._ramp: tuple[float, float] | None = None  # (t at entry, regulated output at entry)
         self.guard = guard
         self.slot = slot
         self.gain_task = gain_task
@@ -152,7 +155,7 @@ class EstimatorTask:
             self.pending_setpoint = None
         self._offer(j)
         y_phys = b.outputs
-        r_phys = self.reference(t)
+        r_phys = self._ramped(t, self.reference(t))
         y = np.asarray(y_phys, dtype=float) / self.y_scales
         r = np.array([r_phys / self.y_scales[self.reg]])
         u_applied = np.array([applied_v / self.u_scale_v])
@@ -184,6 +187,12 @@ class EstimatorTask:
                 self.law.resume(y, np.array([u_prev_v / self.u_scale_v]))
                 if self.closed_loop_start_s is None:
                     self.closed_loop_start_s = t
+                if self.entry_ramp_s > 0.0:
+                    # Soft entry: the reference starts at the output measured now and reaches the
+                    # set point in entry_ramp_s, so that the loop is not hit by a full set-point step.
+                    self._ramp = (t, float(y_phys[self.reg]))
+                    r_phys = self._ramped(t, self.reference(t))
+                    r = np.array([r_phys / self.y_scales[self.reg]])
             u_nd = self.law.step(y, r, u_applied)
             fallback = isinstance(self.law, ArscLaw) and self.law.using_fallback
             self._set_mode(Mode.FALLBACK if fallback else Mode.AUTO, t)
@@ -203,6 +212,16 @@ class EstimatorTask:
             and j % self.gain_every == 0
         ):
             self.gain_task.submit(GainJob(j, self.law.request()))
+
+    def _ramped(self, t: float, r_phys: float) -> float:
+        if self._ramp is None:
+            return r_phys
+        t0, y0 = self._ramp
+        w = (t - t0) / self.entry_ramp_s
+        if w >= 1.0:
+            self._ramp = None
+            return r_phys
+        return y0 + w * (r_phys - y0)
 
     def _row(self, b: Boundary, t: float, r_phys: float, u_v: float) -> None:
         outs = list(b.outputs) if b.outputs else [math.nan] * len(self.y_scales)

@@ -199,3 +199,49 @@ def test_set_through_the_command_line(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert "ok (x, backend sim)" in proc.stdout
+
+
+def _job_with_case_settings(tmp_path: Path, settings: object) -> Path:
+    data = yaml.safe_load(REFERENCE.read_text(encoding="utf-8"))
+    data["control"]["pole_cases"][5] = {
+        "poles": [{"r": 0.0}, {"r": 0.25, "times": 6}],
+        "set": settings,
+    }
+    path = tmp_path / "job.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    return path
+
+
+def test_a_pole_case_carries_the_settings_of_its_design(tmp_path: Path) -> None:
+    path = _job_with_case_settings(
+        tmp_path, {"control.structure.G0": [["g01", 0.4], [0.0, 0.1]], "estimator.forgetting": [0.95, 1.0]}
+    )
+    base, _ = load_job(path)
+    assert base.control.structure.G0[0] == ["g01", 0.5]  # case 1 selected: the file's own design
+    cfg, raw = load_job(path, ["control.pole_case=5"])
+    assert cfg.control.structure.G0[0] == ["g01", 0.4]
+    assert cfg.estimator.forgetting == [0.95, 1.0]
+    assert len(cfg.control.pole_list()) == 7
+    assert raw["control"]["structure"]["G0"][0][1] == 0.4  # the record holds what was run
+    # A --set of the same key wins over the case's setting.
+    cfg, _ = load_job(path, ["control.pole_case=5", "estimator.forgetting=[0.9, 1.0]"])
+    assert cfg.estimator.forgetting == [0.9, 1.0]
+
+
+def test_a_bad_pole_case_setting_is_named(tmp_path: Path) -> None:
+    path = _job_with_case_settings(tmp_path, {"model.theta0.9.0": 1.0})
+    with pytest.raises(ConfigError, match=r"control\.pole_cases\[5\]\.set\.model\.theta0\.9\.0: got index '9'"):
+        load_job(path, ["control.pole_case=5"])
+    path = _job_with_case_settings(tmp_path, {"model.n": "two"})
+    with pytest.raises(ConfigError, match=r"model\.n: got 'two'"):
+        load_job(path, ["control.pole_case=5"])
+    path = _job_with_case_settings(tmp_path, ["model.n", 1])
+    with pytest.raises(ConfigError, match=r"control\.pole_cases\[5\]\.set: got .*expected a mapping"):
+        load_job(path, ["control.pole_case=5"])
+
+
+@pytest.mark.parametrize("case", [1, 2, 3, 4])
+def test_every_pole_case_of_the_cutting_preset_checks(case: int) -> None:
+    cfg, _ = load_job(REPO / "configs" / "end_milling_al2024.yaml", [f"control.pole_case={case}"])
+    assert cfg.control.pole_case == case
+    assert cfg.model.m == (1 if case == 3 else 0)

@@ -142,3 +142,58 @@ def test_state_round_trip_and_validation() -> None:
         RLSEstimator(structure, theta, adapt_mask=np.ones((2, 4), dtype=bool))
     with pytest.raises(DimensionError, match="forgetting has 3 entries"):
         RLSEstimator(structure, theta, forgetting=[1.0, 1.0, 1.0])
+
+
+def _line_plant():
+    """n = 1, m = 1 cutting-like plant whose rows lie on θ0 + w·d (w = 0.7 and −0.4)."""
+    structure = ModelStructure(n_outputs=2, n_inputs=1, n=1, m=1)
+    theta0 = np.array([[0.44, 0.12, 0.013, 0.025], [-0.28, 0.51, 0.25, 0.19]])
+    d = np.array([[-0.11, 0.42, 0.05, 0.095], [0.025, -0.15, -0.009, -0.023]])
+    w = np.array([0.7, -0.4])
+    return structure, theta0, d, theta0 + w[:, None] * d, w
+
+
+def test_directions_keep_the_estimate_on_the_line_and_find_its_position() -> None:
+    structure, theta0, d, theta, w = _line_plant()
+    phis, ys = _record(structure, theta, 300, noise=0.002)
+    est = RLSEstimator(structure, theta0, adapt_directions=[d[:1], d[1:]], k0=0.1)
+    for phi, y in zip(phis, ys, strict=True):
+        est.update(phi, y)
+    moved = est.theta - theta0
+    for i in range(2):
+        w_hat = moved[i] @ d[i] / (d[i] @ d[i])
+        # Nothing off the line: the step is exactly along d (up to rounding).
+        np.testing.assert_allclose(moved[i], w_hat * d[i], atol=1e-12)
+        assert abs(w_hat - w[i]) < 0.02, (i, w_hat, w[i])
+    # The covariance is rank one along the direction (the mask reports its support).
+    assert np.linalg.matrix_rank(est.P_full[0], tol=1e-12) == 1
+    assert est.adapt_mask.all()
+
+
+def test_unit_directions_are_the_mask() -> None:
+    structure, theta = _cut()
+    phis, ys = _record(structure, theta, 200, noise=0.01)
+    mask = np.ones_like(theta, dtype=bool)
+    mask[0, 4] = False
+    mask[1, 0] = False
+    eye = np.eye(theta.shape[1])
+    dirs = [eye[mask[i]] for i in range(2)]
+    a = RLSEstimator(structure, np.zeros_like(theta), adapt_mask=mask, k0=0.01, forgetting=[0.95, 1.0])
+    b = RLSEstimator(structure, np.zeros_like(theta), adapt_directions=dirs, k0=0.01, forgetting=[0.95, 1.0])
+    for phi, y in zip(phis, ys, strict=True):
+        a.update(phi, y)
+        b.update(phi, y)
+    np.testing.assert_allclose(b.theta, a.theta, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(b.adapt_mask, a.adapt_mask)
+
+
+def test_directions_are_validated() -> None:
+    from arsc_rt.control import InvalidParameterError
+
+    structure, theta0, d, _, _ = _line_plant()
+    with pytest.raises(DimensionError, match="adapt_directions has 1 entries"):
+        RLSEstimator(structure, theta0, adapt_directions=[d[:1]])
+    with pytest.raises(DimensionError, match=r"adapt_directions\[1\] has shape \(1, 3\)"):
+        RLSEstimator(structure, theta0, adapt_directions=[d[:1], [[1.0, 2.0, 3.0]]])
+    with pytest.raises(InvalidParameterError, match="non-zero"):
+        RLSEstimator(structure, theta0, adapt_directions=[None, [[0.0, 0.0, 0.0, 0.0]]])

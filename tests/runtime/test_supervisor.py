@@ -93,3 +93,18 @@ def test_sched_fifo_refused_falls_back_with_one_warning(monkeypatch):
 def test_set_aliases_reach_the_backend_sections():
     cfg, _ = load(CUTTING, "sim.noise_pct=3", "sim.seed=9")
     assert cfg.backend.sim.noise_pct == 3 and cfg.backend.sim.seed == 9
+
+
+def test_entry_ramp_leads_the_reference_from_the_entry_force_to_the_set_point():
+    job, s = run("setpoint.entry_ramp_s=1.5", "run.duration_s=8")
+    auto = [r for r in job.rows if r.mode == "AUTO"]
+    first = auto[0]
+    # The first closed-loop step tracks what was measured at the entry, not the full set point.
+    assert first.reference == first.output < 0.5 * 150.0
+    ramp = [r.reference for r in auto if r.t_s < first.t_s + 1.5 - 1e-9]
+    assert len(ramp) == 10
+    assert all(b > a for a, b in zip(ramp, ramp[1:]))
+    assert all(r.reference == 150.0 for r in auto if r.t_s >= first.t_s + 1.5 - 1e-9)
+    plain, _ = run("run.duration_s=8")
+    assert next(r for r in plain.rows if r.mode == "AUTO").reference == 150.0
+    assert s["final_state"] == "FINALIZED"

@@ -15,7 +15,7 @@ def simulate(path, *overrides, law="arsc", out=None):
     return Job(cfg, raw, out, law=law).run_virtual()
 
 
-@pytest.mark.parametrize("case", [1, 2, 4])
+@pytest.mark.parametrize("case", [1, 2, 3, 4])
 def test_seed_cutting_scenario_meets_the_seed_claim(case):
     s = simulate(CUTTING, f"control.pole_case={case}")
     assert s["final_state"] == "FINALIZED" and s["finished_reason"] == "path_finished"
@@ -25,21 +25,37 @@ def test_seed_cutting_scenario_meets_the_seed_claim(case):
     assert s["error_rms_pct"] <= 3.0, s["error_rms_pct"]
     # No gain blow-up: every accepted gain set is bounded by the policy; none rejected here.
     assert s["max_abs_gain"] < 100.0
+    assert s["gain_updates_rejected"] == 0
     assert s["gain_updates_accepted"] > 300
 
 
-def test_case3_runs_to_the_end_safely_but_misses_the_bound():
-    """CASE 3 (0 and 0.2∠±68.8° ×3) is not robust on this bench: reported, not hidden.
+@pytest.mark.parametrize("seed", [2, 3, 4])
+def test_case3_meets_the_claim_with_other_noise_seeds(seed):
+    """CASE 3 (0 and 0.2∠±68.8° ×3) is the fragile one: it is also checked on other noise."""
+    s = simulate(CUTTING, "control.pole_case=3", f"sim.seed={seed}")
+    assert s["final_state"] == "FINALIZED"
+    assert s["error_max_pct"] <= 10.0, s["error_max_pct"]
+    assert s["error_rms_pct"] <= 3.0, s["error_rms_pct"]
 
-    Its design is unstable on the sampled plant (the same happens with the frozen-time
-    oracle), so the loop ends in an actuator-limited oscillation. It must still finish the
-    path with finite signals and without a runaway feed beyond the drive's range.
+
+def test_case3_with_the_seeds_fixed_gains_is_unstable_but_safe():
+    """CASE 3 with the file's own design (eq. 32 fixed gains, n = 1, m = 0): reported, not hidden.
+
+    Its compensator is itself unstable (γ01 ≈ −1.6), so the saturated drive locks into an
+    oscillation; the run must still finish the path with finite signals and u within 0..10 V.
+    This is why the preset's CASE 3 carries a design of its own.
     """
-    s = simulate(CUTTING, "control.pole_case=3")
+    from arsc_rt.config import validate
+
+    _, raw = load(CUTTING)
+    raw["control"]["pole_cases"][3] = [{"r": 0.0}, {"r": 0.2, "deg": 68.8, "times": 3}]
+    raw["control"]["pole_case"] = 3
+    s = Job(validate(raw), raw, None).run_virtual()
     assert s["all_finite"]
-    assert s["final_state"] in ("FINALIZED", "FAULT")
     assert 0.0 <= s["u_min_v"] and s["u_max_v"] <= 10.0
-    assert s["error_max_pct"] > 10.0  # the honest figure; see the closing note
+    assert s["error_max_pct"] > 10.0
+    gains = Job(validate(raw), raw, None).law.gains()
+    assert gains[0] < -1.0  # γ01: the compensator's own pole outside the unit circle
 
 
 def test_machining_time_is_35_pct_shorter_than_the_conservative_feed():
@@ -86,6 +102,23 @@ def test_robot_cases_stay_bounded(case):
 def test_robot_case1_tracks_the_sinusoid():
     s = simulate(ROBOT, "control.pole_case=1")
     assert s["error_rms_pct"] <= 5.0, s["error_rms_pct"]
+
+
+def test_robot_case3_tracks_with_adaptation():
+    """001's robustness showcase: CASE 3 with the estimator on (issue: rms ≤ 5 % after 12 s)."""
+    cfg, raw = load(ROBOT, "control.pole_case=3")
+    job = Job(cfg, raw, None)
+    s = job.run_virtual()
+    assert s["final_state"] == "FINALIZED" and s["all_finite"]
+    assert s["error_rms_pct"] <= 5.0, s["error_rms_pct"]
+    assert s["error_max_pct"] <= 10.0, s["error_max_pct"]
+    # It really adapts: the estimate leaves θ0 and follows the arm (input gain 0.245…0.484).
+    moved = max(abs(a - b) for a, b in zip(job.law.theta(), cfg.model.theta0[0]))
+    assert moved > 0.01, moved
+    assert s["gain_updates_accepted"] > 600
+    # A longer run does not drift away either.
+    longer = simulate(ROBOT, "control.pole_case=3", "run.duration_s=120")
+    assert longer["error_rms_pct"] <= 5.0, longer["error_rms_pct"]
 
 
 def test_seeds_faithful_mode_finishes_safely():
