@@ -65,7 +65,9 @@ control:
     #    force row (θ(1.0 mm) − θ(0.2 mm)), the feed row held;
     #  - fixed gains chosen for a stable compensator, little noise gain, tracking of a depth
     #    ramp and robustness to a ±25 % depth error at these poles (ARSC_NOTES §5 allows any
-    #    fixed entries: they only have to leave the gain equations regular).
+    #    fixed entries: they only have to leave the gain equations regular);
+    #  - a soft entry: its high gains at the shallow 0.2 mm start would otherwise chatter the
+    #    drive between 0 and 10 V for a few seconds and overshoot to ~195 N.
     # It has 9 closed-loop states, 3 of them fixed modes at z = 0.
     3:
       poles: [{r: 0.0, times: 3}, {r: 0.2, deg: 68.8, times: 3}]
@@ -79,6 +81,7 @@ control:
         control.structure.G1: [[g11, 3.8568], [0.0, g13]]
         control.structure.G2: [[1.7877], [g22]]
         control.structure.Ke: [[1.0017, -2.2592]]
+        setpoint.entry_ramp_s: 3.0
     4: [{r: 0.0}, {r: 0.3, deg: 51.8, times: 3}]
   structure:         # 000 eq. 10-11 with the fixed gains of eq. 32
     G0: [[g01, 0.5], [0.0, 0.1]]

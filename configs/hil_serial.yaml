@@ -70,6 +70,7 @@ control:
         control.structure.G1: [[g11, 3.8568], [0.0, g13]]
         control.structure.G2: [[1.7877], [g22]]
         control.structure.Ke: [[1.0017, -2.2592]]
+        setpoint.entry_ramp_s: 3.0
     4: [{r: 0.0}, {r: 0.3, deg: 51.8, times: 3}]
   structure:         # 000 eq. 10-11 with the fixed gains of eq. 32
     G0: [[g01, 0.5], [0.0, 0.1]]
