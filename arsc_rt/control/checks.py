@@ -183,7 +183,18 @@ def assumption_report(
     obsv = np.vstack([Cm @ np.linalg.matrix_power(Phi, k) for k in range(nx)])
     rc, ro = _rank(ctrb), _rank(obsv)
     if rc < nx:
-        problems.append(f"(Φ, Γ) is not controllable: rank {rc} < {nx}")
+        # PBH test: the eigenvalues λ with rank [λI − Φ, Γ] < nx are the modes no gain can move.
+        stuck = sorted(
+            {complex(round(z.real, 9), round(z.imag, 9)) for z in eig
+             if _rank(np.hstack([z * np.eye(nx) - Phi, Gamma.astype(complex)])) < nx},
+            key=abs,
+        )
+        where = ", ".join(f"{z.real:.4g}" if z.imag == 0 else f"{z:.4g}" for z in stuck)
+        verdict = "stabilizable" if all(abs(z) < 1 for z in stuck) else "NOT stabilizable"
+        problems.append(
+            f"(Φ, Γ) is not controllable: rank {rc} < {nx}; uncontrollable mode(s) at z = {where} "
+            f"({verdict}: each stays a closed-loop pole)"
+        )
     if ro < nx:
         problems.append(f"(C_m, Φ) is not observable: rank {ro} < {nx}")
     _, B = split_theta(structure, theta)

@@ -41,6 +41,19 @@ def test_problems_are_reported() -> None:
     assert not report.jury_stable and report.jury_agrees
     text = " ".join(report.problems)
     assert "not stable" in text and "not controllable" in text and "B0" in text
+    # With θ0 = 0 both plant modes (|z| = √1.2 > 1 for one of them) are out of reach.
+    assert "NOT stabilizable" in text
+
+
+def test_uncontrollable_modes_are_located() -> None:
+    from .test_seed_vectors import cutting_theta
+
+    # The structured cutting model (n = 1, θ01 = 0, d_total = 2): B0 of rank 1 < α leaves one
+    # mode at z = 0 that no gain moves (ARSC_NOTES §5), which is harmless.
+    structure = ModelStructure(n_outputs=2, n_inputs=1, n=1)
+    theta = cutting_theta()[:, [0, 1, 4]]
+    text = " ".join(assumption_report(structure, theta, InternalModel.constant()).problems)
+    assert "uncontrollable mode(s) at z = 0 (stabilizable" in text, text
 
 
 def test_transmission_zero_at_a_reference_mode_is_flagged() -> None:
