@@ -57,3 +57,42 @@ def test_lifted_model_refuses_a_window_with_memory():
     cfg, sim, job = _bench(0.5)
     with pytest.raises(ValueError, match="not memoryless"):
         lifted_model(sim, job, sample_period_s=0.0025, samples_per_control=60, depth_mm=0.5, window="revolution")
+
+
+def test_the_case3_preset_holds_the_lifted_model_and_its_depth_line():
+    """The numbers in control.pole_cases[3].set are the bench's, not tuned by hand."""
+    cfg, _ = load(CUTTING, "control.pole_case=3")
+    sim, job = cfg.backend.sim.model_dump(), cfg.job.model_dump()
+
+    def theta(depth: float) -> np.ndarray:
+        return lifted_theta(sim, job, sample_period_s=1.0 / cfg.timing.sample_rate_hz,
+                            samples_per_control=cfg.samples_per_control(), depth_mm=depth,
+                            force_scale_n=cfg.measurement.outputs[0].scale,
+                            feed_scale_mm_min=cfg.measurement.outputs[1].scale, u_scale_v=cfg.actuator.scale_v)
+
+    start = min(p[1] for p in sim["depth_profile"])
+    deepest = max(p[1] for p in sim["depth_profile"])
+    np.testing.assert_allclose(cfg.model.theta0, theta(start), atol=1e-6)
+    assert cfg.model.directions is not None and cfg.model.directions[1] is None
+    np.testing.assert_allclose(cfg.model.directions[0][0], (theta(deepest) - theta(start))[0], atol=1e-6)
+
+
+def test_the_robot_preset_direction_is_the_arm_extension_line():
+    import math
+
+    from arsc_rt.sim.robot import RobotArm
+    from tests.conftest import ROBOT
+
+    cfg, _ = load(ROBOT)
+    sim = cfg.backend.sim.model_dump()
+    arm = RobotArm(sim, sample_period_s=1 / 400, plant_period_s=cfg.control.period_s,
+                   amplitude_rad=cfg.setpoint.amplitude, frequency_hz=cfg.setpoint.frequency_hz)
+
+    def theta(t: float) -> np.ndarray:
+        a1, a2, _, b1 = arm.coefficients(t, sim["robot"]["wa"])
+        return np.array([-a1, -a2, b1 * cfg.actuator.scale_v])
+
+    quarter = 1.0 / (4.0 * cfg.setpoint.frequency_hz)  # θr = amplitude = π/4: cos 2θr = 0
+    assert math.isclose(cfg.setpoint.amplitude, math.pi / 4, rel_tol=1e-9)
+    assert cfg.model.directions is not None
+    np.testing.assert_allclose(cfg.model.directions[0][0], theta(quarter) - theta(0.0), atol=1e-6)
