@@ -11,6 +11,7 @@ Returned as θ rows ``[-A1[i,0], -A1[i,1], B0[i]]`` of the n = 1 structure.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -37,14 +38,15 @@ def conservative_feed_mm_min(sim: Mapping[str, Any], force_n: float) -> float:
     return force_n / (float(sim["cutting"]["coefficient"]) * deepest)
 
 
-def _peak_samples(job: Mapping[str, Any], engagement: float, spc: int, sample_period_s: float,
-                  window: str) -> list[int]:
+@functools.lru_cache(maxsize=16)
+def _peak_samples(tooth_hz: float, engagement: float, spc: int, sample_period_s: float,
+                  window: str) -> tuple[int, ...]:
     """Samples (1..spc, within a control window) at which the averaged tooth peaks are read.
 
     Mirrors :class:`arsc_rt.runtime.measure.MeasurementChain`: a tooth is counted in the
     window in which it completes, its peak is the sample where the tooth shape is largest.
+    Cached: the oracle asks for the lifted model at every gain update.
     """
-    tooth_hz = float(job["spindle_rpm"]) / 60.0 * int(job["flutes"])
     per_sample = tooth_hz * sample_period_s
     # Take a window far from the start, so that the pattern is the steady one.
     j = 8
@@ -63,7 +65,7 @@ def _peak_samples(job: Mapping[str, Any], engagement: float, spc: int, sample_pe
     completed = sorted(t for t in peaks if t + 1 in first_sample and start < first_sample[t + 1] <= end)
     if window == "tooth":
         completed = completed[-1:]
-    return [peaks[t][1] - start for t in completed]
+    return tuple(peaks[t][1] - start for t in completed)
 
 
 def lifted_model(
@@ -92,7 +94,8 @@ def lifted_model(
     drive_b = np.array([0.0, (1 - av) * kv])
     process = np.array([[af, (1 - af) * kc], [0.0, 1.0]])
     a1, b1 = process @ drive, process @ drive_b
-    peaks = _peak_samples(job, float(sim.get("engagement", 0.5)), samples_per_control, dt, window)
+    tooth_hz = float(job["spindle_rpm"]) / 60.0 * int(job["flutes"])
+    peaks = _peak_samples(tooth_hz, float(sim.get("engagement", 0.5)), int(samples_per_control), dt, window)
     S, Bs = np.eye(2), np.zeros(2)
     c_f, d_f, c_v, d_v = np.zeros(2), 0.0, np.zeros(2), 0.0
     for k in range(1, samples_per_control + 1):
