@@ -19,6 +19,8 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ValidationError
 
+from arsc_rt.config.bounded import MAX_FILE_BYTES, check_numbers, load_text
+from arsc_rt.config.bounded import dotted as _dotted
 from arsc_rt.config.schema import JobConfig
 from arsc_rt.errors import ConfigError
 
@@ -84,19 +86,6 @@ def _model_at(loc: Iterable[Any]) -> type[BaseModel] | None:
     return annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
 
 
-def _dotted(loc: Iterable[Any]) -> str:
-    """``("control", "pole_cases", 1, 0, "r")`` → ``control.pole_cases[1][0].r``."""
-    parts: list[str] = []
-    for item in loc:
-        if isinstance(item, int):
-            parts.append(f"[{item}]")
-        else:
-            if str(item).startswith(("function-", "tagged-union")):
-                continue
-            parts.append(("." if parts else "") + str(item))
-    return "".join(parts) or "(top level)"
-
-
 _EXPECT = {
     "greater_than": "a number greater than {gt}",
     "greater_than_equal": "a number >= {ge}",
@@ -125,6 +114,11 @@ _FIELD_EXPECT = {
     ("estimator", "forgetting"): "a forgetting factor in (0, 1], or a list of them (one per output)",
     ("backend", "can", "dbc_file"): "the path of an existing DBC file",
     ("backend", "sim", "depth_profile"): "[x_mm, depth_mm] points with x_mm strictly increasing and depth_mm >= 0",
+    ("job", "name"): (
+        "a plain file name (letters, digits, spaces, '.', '_', '+', '-'; starting with a letter or digit; at most "
+        "100 characters): "
+        "it names the run directory inside record.dir"
+    ),
 }
 
 #: Which section backend.NAME needs (mirrors BackendSection).
@@ -246,11 +240,15 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     key = key.strip()
     if not key or any(not part for part in key.split(".")):
         raise ConfigError(f"--set {item}: got the key {key!r} with an empty part; expected dotted.key=value")
+    path = key.split(".")
+    if len(raw.encode("utf-8", "surrogateescape")) > MAX_FILE_BYTES:
+        raise ConfigError(f"--set {key}: got a value of {len(raw):,} characters; expected at most {MAX_FILE_BYTES:,} bytes")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = load_text(raw, "--set ", tuple(path)) if raw.strip() else ""
     except yaml.YAMLError as err:
-        raise ConfigError(f"--set {key}: got {raw!r}; expected a YAML value ({_yaml_problem(err)})") from None
-    return key.split("."), value
+        raise ConfigError(f"--set {key}: got {_short(raw)}; expected a YAML value ({_yaml_problem(err)})") from None
+    check_numbers(value, tuple(path), "--set ")
+    return path, value
 
 
 #: Short spellings accepted by ``--set``: the first matching prefix is expanded.
@@ -293,6 +291,8 @@ def _apply(data: dict[str, Any], settings: Iterable[tuple[list[str], Any, str]])
             if isinstance(node, list):
                 try:
                     index = int(part)
+                    if index < 0:
+                        raise IndexError(index)  # Python would count from the end: refused
                     if last:
                         node[index] = value
                     else:
@@ -300,7 +300,7 @@ def _apply(data: dict[str, Any], settings: Iterable[tuple[list[str], Any, str]])
                 except (ValueError, IndexError):
                     raise ConfigError(
                         f"{label}{dotted}: got index {part!r} into the list {parent}; "
-                        f"expected an index below {len(node)}"
+                        f"expected an index from 0 to {len(node) - 1}"
                     ) from None
             elif isinstance(node, dict):
                 if part.lstrip("-").isdigit() and int(part) in node:
@@ -360,13 +360,23 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     """Read a YAML mapping; syntax errors and empty files become ConfigError."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        with p.open("rb") as fh:
+            blob = fh.read(MAX_FILE_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"{p}: got no such file; expected a job YAML file") from None
     except OSError as err:
         raise ConfigError(f"{p}: cannot read ({err.strerror}); expected a readable job YAML file") from None
+    if len(blob) > MAX_FILE_BYTES:
+        raise ConfigError(f"{p}: got a file larger than {MAX_FILE_BYTES:,} bytes; expected a job file of at most 1 MiB")
     try:
-        data = yaml.safe_load(text)
+        text = blob.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"{p}: got bytes that are not UTF-8 text (byte 0x{blob[err.start]:02x} at offset {err.start}); "
+            f"expected a UTF-8 YAML file"
+        ) from None
+    try:
+        data = load_text(text, f"{p}: ")
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         context, context_mark = getattr(err, "context", None), getattr(err, "context_mark", None)
@@ -392,7 +402,8 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
 
 
 def validate(data: Mapping[str, Any]) -> JobConfig:
-    """Validate a raw mapping into a JobConfig, including cross-section checks."""
+    """Validate a raw mapping into a JobConfig, including cross-section and safety checks."""
+    check_numbers(data)
     try:
         cfg = JobConfig.model_validate(data)
     except ValidationError as err:

@@ -4,33 +4,65 @@ Every section forbids unknown keys. Units are physical and carried in the key na
 (``_n``, ``_mm``, ``_mm_min``, ``_v``, ``_s``, ``_hz``, ``_rpm``); the controller works on
 nondimensional signals obtained by dividing by ``measurement.outputs[*].scale`` and
 ``actuator.scale_v`` (the seeds' nondimensionalization).
+
+Types are strict (``'150'`` is not a number, ``true`` is not a period) and every number is
+finite. The checks that span sections, the safety values among them, are in
+:mod:`arsc_rt.config.semantic`.
 """
 
 from __future__ import annotations
 
 import cmath
 import math
+import re
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
 GainEntry = Union[float, str]
 
 
+def _list_as_tuple(value: Any) -> Any:
+    """YAML has no tuples: a list stands for a fixed-length pair (still type-checked item by item)."""
+    return tuple(value) if isinstance(value, list) else value
+
+
+Pair = Annotated[tuple[float, float], BeforeValidator(_list_as_tuple)]
+
+#: The command that stops the feed, in volts: the drive's feed is
+#: ``actuator.feed_per_volt_mm_min`` × command, so zero feed is a zero command. Feed hold
+#: (every fault, activate, deactivate) writes exactly this.
+FEED_STOP_V = 0.0
+
+#: What a job name may be: it names the run directory inside record.dir.
+JOB_NAME = re.compile(r"\w(?:[\w .+-]*[\w.+-])?")
+JOB_NAME_MAX = 100
+
+
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_default=True)
+    model_config = ConfigDict(extra="forbid", validate_default=True, strict=True, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------- job
 class JobSection(Strict):
+    #: Names the run directory (record.dir/<name>): letters, digits, spaces, '.', '_', '+', '-'.
     name: str = "job"
     material: str = "Al2024"
     tool_diameter_mm: PositiveFloat = 9.525
     flutes: Annotated[int, Field(ge=1, le=16)] = 4
     spindle_rpm: PositiveFloat = 300.0
     path_length_mm: PositiveFloat = 1000.0
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if len(v) > JOB_NAME_MAX:
+            raise ValueError(f"{len(v)} characters, more than {JOB_NAME_MAX}")
+        if not JOB_NAME.fullmatch(v):
+            raise ValueError("not a plain file name")
+        return v
 
 
 # ----------------------------------------------------------------- set point
@@ -190,7 +222,8 @@ class ControlSection(Strict):
     poles: list[PoleSpec] | None = None
     pole_case: Annotated[int, Field(ge=1)] | None = None
     #: Each case is a list of poles, or a PoleCase (poles plus the settings its design needs).
-    pole_cases: dict[int, list[PoleSpec] | PoleCase] = Field(default_factory=dict)
+    #: (The keys are read laxly, so that a JSON copy of the config, whose keys are strings, validates.)
+    pole_cases: dict[Annotated[int, Field(strict=False)], list[PoleSpec] | PoleCase] = Field(default_factory=dict)
     structure: GainsSection
     initial_gains: dict[str, float] = Field(default_factory=dict)
     acceptance: AcceptanceSection = Field(default_factory=AcceptanceSection)
@@ -272,7 +305,7 @@ class SafetySection(Strict):
 
 # -------------------------------------------------------------- backends
 class DepthPoint(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     x_mm: float
     depth_mm: NonNegFloat
 
@@ -315,7 +348,7 @@ class RobotSimSection(Strict):
 
 class SimSection(Strict):
     plant: Literal["cutting", "robot"] = "cutting"
-    depth_profile: list[tuple[float, float]] = Field(
+    depth_profile: list[Pair] = Field(
         default_factory=lambda: [(0.0, 0.2), (500.0, 1.0), (1000.0, 0.2)]
     )
     noise_pct: NonNegFloat = 1.0
@@ -365,9 +398,10 @@ class CanSection(Strict):
     #: With ``dbc_file``: the DBC signal that carries the actuator command (its message is the command frame).
     command_signal: str = "command_v"
     #: Physical range of each channel (values outside are rejected and counted).
-    value_range: tuple[float, float] = (-1e6, 1e6)
-    #: The feed-hold command written on activate, deactivate and every fault, in volts.
-    safe_command_v: float = 0.0
+    value_range: Pair = (-1e6, 1e6)
+    #: The feed-hold command written on activate, deactivate and every fault, in volts. It
+    #: must be the command that stops the feed, 0 V (see FEED_STOP_V); any other value is refused.
+    safe_command_v: float = FEED_STOP_V
 
     @field_validator("dbc_file")
     @classmethod
@@ -387,9 +421,10 @@ class SerialSection(Strict):
     reconnect_delay_s: NonNegFloat = 0.2
     channels: list[str] = Field(default_factory=lambda: ["force_n", "position_mm"])
     #: Physical range of each channel (values outside are rejected and counted).
-    value_range: tuple[float, float] = (-1e6, 1e6)
-    #: The feed-hold command written on activate, deactivate and every fault, in volts.
-    safe_command_v: float = 0.0
+    value_range: Pair = (-1e6, 1e6)
+    #: The feed-hold command written on activate, deactivate and every fault, in volts. It
+    #: must be the command that stops the feed, 0 V (see FEED_STOP_V); any other value is refused.
+    safe_command_v: float = FEED_STOP_V
 
 
 class BackendSection(Strict):
@@ -443,6 +478,11 @@ class JobConfig(Strict):
     record: RecordSection = Field(default_factory=RecordSection)
     service: ServiceSection = Field(default_factory=ServiceSection)
     run: RunSection = Field(default_factory=RunSection)
+
+    @property
+    def safe_command_v(self) -> float:
+        """The feed-hold command, in volts: the command that stops the feed (validated to lie in the actuator range)."""
+        return FEED_STOP_V
 
     def samples_per_control(self) -> int:
         return max(1, round(self.control.period_s * self.timing.sample_rate_hz))

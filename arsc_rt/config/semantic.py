@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from arsc_rt.config.schema import JobConfig, PoleCase
+from arsc_rt.config.schema import FEED_STOP_V, JobConfig, PoleCase
 from arsc_rt.errors import ConfigError
 
 #: Channels each backend provides (for the network backends: as configured).
@@ -224,3 +224,73 @@ def check_semantics(cfg: JobConfig) -> None:
                 f"measurement.outputs[{i}].channel: got {out.channel!r}; expected one of the "
                 f"{name} backend's channels {list(available)}"
             )
+    check_safety(cfg, available)
+
+
+#: The hard force limit must exceed the largest force set point by this fraction of it: the
+#: servo's entry transient and the tooth-to-tooth spread of the peaks must stay below the
+#: limit in normal cutting, and a limit at (or below) the set point is a typo, not a choice.
+HARD_LIMIT_MARGIN = 0.2
+#: Largest sample ring (it is preallocated, in shared memory when the sampler is a process).
+RING_MAX_BYTES = 64 << 20
+
+
+def setpoint_peak(cfg: JobConfig) -> float:
+    """The largest magnitude the reference reaches, in the regulated output's unit.
+
+    A sinusoid reaches ``|value| + |amplitude|``; the other kinds hold ``value``. The entry
+    ramp runs from the measured output to this reference, so it never goes beyond it.
+    """
+    sp = cfg.setpoint
+    return abs(sp.value) + (abs(sp.amplitude) if sp.kind == "sinusoid" else 0.0)
+
+
+def check_safety(cfg: JobConfig, available: tuple[str, ...]) -> None:
+    """The safety values as safety values: feed hold stops the feed, the hard limit is a limit."""
+    a = cfg.actuator
+    stop = f"the feed-hold command {FEED_STOP_V} V (the command that stops the feed) must lie in [min_v, max_v]"
+    if a.min_v > FEED_STOP_V:
+        raise ConfigError(f"actuator.min_v: got {a.min_v}; expected a number <= {FEED_STOP_V}: {stop}")
+    if a.max_v <= FEED_STOP_V:
+        raise ConfigError(f"actuator.max_v: got {a.max_v}; expected a number > {FEED_STOP_V}: {stop}")
+    if not a.min_v <= a.manual_v <= a.max_v:
+        raise ConfigError(
+            f"actuator.manual_v: got {a.manual_v}; expected a command within [actuator.min_v, actuator.max_v] = "
+            f"[{a.min_v}, {a.max_v}]"
+        )
+    for name in ("can", "serial"):
+        section = getattr(cfg.backend, name)
+        if section is not None and section.safe_command_v != FEED_STOP_V:
+            raise ConfigError(
+                f"backend.{name}.safe_command_v: got {section.safe_command_v}; expected {FEED_STOP_V}, the command "
+                f"that stops the feed (feed = actuator.feed_per_volt_mm_min × command): feed hold always writes it"
+            )
+
+    outputs = cfg.measurement.outputs
+    s = cfg.safety
+    if any(o.kind == "force_peak" for o in outputs) and s.force_channel not in available:
+        raise ConfigError(
+            f"safety.force_channel: got {s.force_channel!r}; expected one of the {cfg.backend.name} backend's "
+            f"channels {list(available)}: with a force_peak output the hard force limit must watch a real channel"
+        )
+    force_regulated = [
+        i for i in cfg.model.regulated if outputs[i].kind == "force_peak" and outputs[i].channel == s.force_channel
+    ]
+    if force_regulated:
+        peak = setpoint_peak(cfg)
+        floor = (1.0 + HARD_LIMIT_MARGIN) * peak
+        if s.hard_force_limit_n < floor:
+            sp = cfg.setpoint
+            what = f"setpoint.value {sp.value}" + (f" + amplitude {sp.amplitude}" if sp.kind == "sinusoid" else "")
+            raise ConfigError(
+                f"safety.hard_force_limit_n: got {s.hard_force_limit_n}; expected at least {floor:.6g} N, "
+                f"{HARD_LIMIT_MARGIN:.0%} above the force set point ({what})"
+            )
+
+    width = 2 + len(available)
+    ring_bytes = (cfg.timing.ring_samples * width + 1) * 8
+    if ring_bytes > RING_MAX_BYTES:
+        raise ConfigError(
+            f"timing.ring_samples: got {cfg.timing.ring_samples} ({ring_bytes / 2**20:,.0f} MiB for {width} columns "
+            f"of float64); expected at most {(RING_MAX_BYTES // 8 - 1) // width:,} samples ({RING_MAX_BYTES >> 20} MiB)"
+        )
