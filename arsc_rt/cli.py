@@ -81,9 +81,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from arsc_rt.config import load_job
+    """Everything start-up checks: the config, every pole case with settings, the initial design, the record folder."""
+    from arsc_rt.config import load_checked, preflight
 
-    cfg, _ = load_job(args.job, args.overrides)
+    cfg, _ = load_checked(args.job, args.overrides)
+    preflight(cfg)
     print(f"{args.job}: ok ({cfg.job.name}, backend {cfg.backend.name})")
     return EXIT_OK
 
@@ -131,11 +133,11 @@ def _progress_bar(job: object) -> object:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from arsc_rt.config import load_job
+    from arsc_rt.config import load_checked, preflight
     from arsc_rt.runtime.engine import Job
 
-    cfg, raw = load_job(args.job, args.overrides)
-    out = Path(args.out) if args.out else Path(cfg.record.dir) / cfg.job.name
+    cfg, raw = load_checked(args.job, args.overrides)
+    out = preflight(cfg, Path(args.out) if args.out else None)
     job = Job(cfg, raw, out, law=args.law)
     summary = job.run_virtual(progress=_progress_bar(job) if sys.stderr.isatty() else None)
     if sys.stderr.isatty():
@@ -156,16 +158,16 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     import structlog
 
-    from arsc_rt.config import load_job
+    from arsc_rt.config import load_checked, preflight
     from arsc_rt.runtime import build
     from arsc_rt.runtime.engine import Job
     from arsc_rt.runtime.realtime import RealtimeRunner
     from arsc_rt.service.notify import SdNotifier
 
-    cfg, raw = load_job(args.job, args.overrides)
+    cfg, raw = load_checked(args.job, args.overrides)
     log = structlog.get_logger("arsc_rt.cli")
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    out = Path(args.out) if args.out else Path(cfg.record.dir) / f"{cfg.job.name}-{stamp}"
+    out = preflight(cfg, Path(args.out) if args.out else None, suffix=f"-{stamp}")
     job = Job(cfg, raw, out, law=args.law)
     notifier = SdNotifier.from_env()
     timeout = notifier.watchdog_interval_s()
@@ -175,7 +177,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     def reload() -> None:
         try:
-            new_cfg, _ = load_job(args.job, args.overrides)
+            new_cfg, _ = load_checked(args.job, args.overrides)
         except ConfigError as err:
             log.error("reload_failed", error=str(err), note="keeping the running poles and set point")
             return
