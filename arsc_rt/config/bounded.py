@@ -47,10 +47,12 @@ _Resolver.add_implicit_resolver(
     list("-+0123456789."),
 )
 
-if hasattr(yaml, "CParser"):
-    class _Loader(yaml.CParser, yaml.constructor.SafeConstructor, _Resolver):  # type: ignore[misc]
+if yaml.__with_libyaml__:
+    from yaml.cyaml import CParser
+
+    class _Loader(CParser, yaml.constructor.SafeConstructor, _Resolver):  # type: ignore[misc]
         def __init__(self, stream: Any) -> None:
-            yaml.CParser.__init__(self, stream)
+            CParser.__init__(self, stream)
             yaml.constructor.SafeConstructor.__init__(self)
             _Resolver.__init__(self)
 else:  # pragma: no cover - PyYAML without libyaml

@@ -11,6 +11,7 @@ from __future__ import annotations
 import errno
 import os
 import tempfile
+import warnings
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -54,13 +55,19 @@ def initial_design(cfg: JobConfig) -> None:
     """
     from arsc_rt.runtime import build
 
-    try:
-        build.build_law(cfg, "arsc")
-    except Exception as err:  # noqa: BLE001 - any failure of the design is reported as one line
-        raise ConfigError(
-            f"control: got an initial design at model.theta0 that fails ({type(err).__name__}: {err}); "
-            f"expected gains that can be computed from model.theta0 and the poles"
-        ) from None
+    # Overflow warnings of a failing design would add lines to the one-line error.
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        try:
+            build.build_law(cfg, "arsc")
+        except Exception as err:  # noqa: BLE001 - any failure of the design is reported as one line
+            failure = err
+        else:
+            return
+    raise ConfigError(
+        f"control: got an initial design at model.theta0 that fails ({type(failure).__name__}: {failure}); "
+        f"expected gains that can be computed from model.theta0 and the poles"
+    ) from None
 
 
 def run_dir(cfg: JobConfig, suffix: str = "") -> Path:
