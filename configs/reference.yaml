@@ -21,7 +21,10 @@
 # ------------------------------------------------------------------------------- job
 # What is being cut (descriptive; flutes and spindle_rpm also set the tooth period).
 job:
-  name: reference            # Name in logs, records and the systemd status line. default: "job"
+  name: reference            # Name in logs, records and the systemd status line; names the run directory
+                             # record.dir/<name>, so it is a plain file name: letters, digits, spaces,
+                             # '.', '_', '+', '-', starting with a letter or digit, at most 100
+                             # characters (no '/', no '..'). default: "job"
   material: Al2024           # Workpiece material (free text). default: "Al2024"
   tool_diameter_mm: 9.525    # End-mill diameter, mm, > 0. default: 9.525
   flutes: 4                  # Number of teeth of the end mill, 1..16. default: 4
@@ -66,13 +69,14 @@ measurement:
 # -------------------------------------------------------------------------- actuator
 # The command u: the feed-drive voltage.
 actuator:
-  min_v: 0.0                 # Lowest command, V. default: 0.0
-  max_v: 10.0                # Highest command, V; must be greater than min_v. Output limits double as
-                             # anti-windup. default: 10.0
+  min_v: 0.0                 # Lowest command, V, <= 0: the feed-hold command 0 V (zero feed) must lie
+                             # inside [min_v, max_v]. default: 0.0
+  max_v: 10.0                # Highest command, V; finite, > 0 and greater than min_v. Output limits
+                             # double as anti-windup. default: 10.0
   scale_v: 2.0               # Volts that map to 1.0 in the controller, > 0. default: 2.0
   rate_v_per_s: 0.0          # Largest change of the command per second, V/s, >= 0; 0 = unlimited. default: 0.0
-  manual_v: 0.0              # Command applied before automatic control starts (open loop / manual), V.
-                             # default: 0.0
+  manual_v: 0.0              # Command applied before automatic control starts (open loop / manual), V,
+                             # within [min_v, max_v]. default: 0.0
   feed_per_volt_mm_min: 450.0  # The drive's nominal feed per volt at no load, (mm/min)/V, > 0: converts
                              # the idle and minimum feeds into commands. default: 450.0
 
@@ -204,8 +208,11 @@ timing:
 # ---------------------------------------------------------------------------- safety
 safety:
   hard_force_limit_n: 300.0  # |force| above this on force_channel is a fault (feed hold), checked on every
-                             # sample in the sampler, N, > 0. default: 300.0
-  force_channel: force_n     # Channel checked against the hard limit (every sample). default: force_n
+                             # sample in the sampler, N, finite; when the regulated output is the force,
+                             # at least 20 % above the largest set point (value, + amplitude for a
+                             # sinusoid, in every pole case's settings too). default: 300.0
+  force_channel: force_n     # Channel checked against the hard limit (every sample); with a force_peak
+                             # output it must be one of the backend's channels. default: force_n
   stale_samples: 8           # Consecutive bad samples (non-finite, or stale: no new sequence number or a
                              # bit-for-bit repeat) tolerated before a sensor fault, >= 1. default: 8
   idle_feed_mm_min: 600.0    # Feed commanded during an air cut (open loop), mm/min, >= 0. default: 600.0
@@ -299,7 +306,8 @@ backend:
   #                          # default: null
   #   value_range: [-1.0e+6, 1.0e+6]  # Physical range of every channel; values outside are rejected
   #                          # and counted. default: [-1.0e+6, 1.0e+6]
-  #   safe_command_v: 0.0    # Feed-hold command written on activate, deactivate and every fault, V.
+  #   safe_command_v: 0.0    # Feed-hold command written on activate, deactivate and every fault, V:
+  #                          # the command that stops the feed, so 0.0 (anything else is refused).
   #                          # default: 0.0
   # serial:                  # Serial link through pyserial (backend.name: serial).
   #   port: /dev/ttyUSB0     # Device path. default: /dev/ttyUSB0
@@ -311,13 +319,15 @@ backend:
   #                          # default: [force_n, position_mm]
   #   value_range: [-1.0e+6, 1.0e+6]  # Physical range of every channel; values outside are rejected
   #                          # and counted. default: [-1.0e+6, 1.0e+6]
-  #   safe_command_v: 0.0    # Feed-hold command written on activate, deactivate and every fault, V.
+  #   safe_command_v: 0.0    # Feed-hold command written on activate, deactivate and every fault, V:
+  #                          # the command that stops the feed, so 0.0 (anything else is refused).
   #                          # default: 0.0
 
 # ---------------------------------------------------------------------------- record
 record:
   dir: runs                  # Directory of the run records (relative to the working directory; under
-                             # systemd that is /var/lib/arsc-rt). default: runs
+                             # systemd that is /var/lib/arsc-rt); must take files (check writes and
+                             # removes a probe file). default: runs
   flush_rows: 20             # Write the record to disk every this many rows, >= 1. default: 20
   raw_samples: false         # Also record every raw sample (large). default: false
   figures: true              # Draw the summary figures at the end of a run. default: true
