@@ -58,3 +58,31 @@ def test_logs_go_to_stderr_and_results_to_stdout(cli, tmp_path):
     assert proc.returncode == 0
     assert "state_change" not in proc.stdout
     assert any(json.loads(line)["event"] == "state_change" for line in proc.stderr.splitlines() if line.startswith("{"))
+
+
+def test_a_job_check_accepts_starts(cli, tmp_path):
+    """`check` runs what start-up runs: each shipped simulated job it accepts also simulates (exit 0)."""
+    from tests.conftest import CONFIGS, ROBOT, SEEDS
+
+    for config in (CUTTING, SEEDS, ROBOT, CONFIGS / "reference.yaml"):
+        proc = cli("check", str(config), cwd=tmp_path)
+        assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+        assert list(tmp_path.iterdir()) == []  # the record-folder probe leaves nothing behind
+        out = tmp_path / config.stem
+        proc = cli("simulate", str(config), "--set", "run.duration_s=1", "--no-figures", "--out", str(out), cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr
+        assert (out / "steps.csv").is_file()
+        for p in out.iterdir():
+            p.unlink()
+        out.rmdir()
+
+
+def test_config_errors_are_one_line_and_exit_2_for_every_command(cli, tmp_path):
+    bad = ("--set", "safety.hard_force_limit_n=.inf")
+    for command in (("check",), ("simulate", "--no-figures"), ("design",), ("compare",), ("learn", "--steps", "5")):
+        proc = cli(command[0], str(CUTTING), *command[1:], *bad, cwd=tmp_path)
+        assert proc.returncode == 2, (command, proc.stderr)
+        assert proc.stderr.splitlines() == [
+            "arsc-rt: config error: --set safety.hard_force_limit_n: got inf; expected a finite number (no NaN or infinity)"
+        ]
+    assert list(tmp_path.iterdir()) == []

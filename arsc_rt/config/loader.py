@@ -324,6 +324,8 @@ def _case_settings(data: Mapping[str, Any]) -> tuple[Any, dict[str, Any]] | None
     if not isinstance(control, dict) or control.get("poles") is not None:
         return None
     case, cases = control.get("pole_case"), control.get("pole_cases")
+    if isinstance(case, (dict, list)):
+        return None  # not a case number: validation names it
     entry = cases.get(case) if isinstance(cases, dict) else None
     if not isinstance(entry, dict) or entry.get("set") is None:
         return None
