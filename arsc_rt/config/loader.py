@@ -114,6 +114,8 @@ _FIELD_EXPECT = {
     ("estimator", "forgetting"): "a forgetting factor in (0, 1], or a list of them (one per output)",
     ("backend", "can", "dbc_file"): "the path of an existing DBC file",
     ("backend", "sim", "depth_profile"): "[x_mm, depth_mm] points with x_mm strictly increasing and depth_mm >= 0",
+    ("backend", "can", "value_range"): "[low, high] with low < high",
+    ("backend", "serial", "value_range"): "[low, high] with low < high",
     ("job", "name"): (
         "a plain file name (letters, digits, spaces, '.', '_', '+', '-'; starting with a letter or digit; at most "
         "100 characters): "

@@ -2,8 +2,9 @@
 
 ``arsc-rt check`` runs all of it, so that a job ``check`` accepts also starts: every pole
 case that carries settings of its own is validated as if selected, the initial design is
-computed by the very function the runtime uses, and the run directory must lie inside
-``record.dir`` on a file system that takes writes.
+computed by the very function the runtime uses, the backend is created (and a simulated one
+builds its plant), and the run directory must lie inside ``record.dir`` on a file system that
+takes writes.
 """
 
 from __future__ import annotations
@@ -70,6 +71,30 @@ def initial_design(cfg: JobConfig) -> None:
     ) from None
 
 
+def backend_checks(cfg: JobConfig) -> None:
+    """Create the backend as start-up does (its own section checks); a simulated one also builds its plant.
+
+    A network backend is only created: opening its port or bus is the run's business.
+    """
+    from arsc_rt.runtime import build
+    from hal import HalError, create_backend
+
+    try:
+        backend = create_backend(cfg.backend.name, build.backend_section(cfg), sample_period_s=1.0 / cfg.timing.sample_rate_hz)
+        if cfg.backend.name in ("sim", "robot_sim"):
+            try:
+                backend.configure()
+            finally:
+                backend.close()
+    except HalError as err:
+        raise ConfigError(str(err).splitlines()[0] if str(err) else f"backend.{cfg.backend.name}: {type(err).__name__}") from None
+    except (ValueError, TypeError, ArithmeticError) as err:
+        raise ConfigError(
+            f"backend.{cfg.backend.name}: got a section the backend cannot be built from ({type(err).__name__}: {err}); "
+            f"expected a {cfg.backend.name} section start-up accepts"
+        ) from None
+
+
 def run_dir(cfg: JobConfig, suffix: str = "") -> Path:
     """``record.dir/<job.name><suffix>``, refused unless it lies inside record.dir (symbolic links resolved)."""
     base = Path(cfg.record.dir)
@@ -132,6 +157,7 @@ def load_checked(path: str | Path, overrides: Iterable[str] = ()) -> tuple[JobCo
     cfg = validate(data)
     check_cases(written, overrides, selected=cfg.control.pole_case)
     initial_design(cfg)
+    backend_checks(cfg)
     return cfg, data
 
 

@@ -17,7 +17,7 @@ import math
 import re
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
@@ -30,6 +30,16 @@ def _list_as_tuple(value: Any) -> Any:
 
 
 Pair = Annotated[tuple[float, float], BeforeValidator(_list_as_tuple)]
+
+
+def _ordered(pair: tuple[float, float]) -> tuple[float, float]:
+    if not pair[0] < pair[1]:
+        raise ValueError(f"low {pair[0]} is not below high {pair[1]}")
+    return pair
+
+
+#: A physical range [low, high] with low < high.
+Range = Annotated[Pair, AfterValidator(_ordered)]
 
 #: The command that stops the feed, in volts: the drive's feed is
 #: ``actuator.feed_per_volt_mm_min`` × command, so zero feed is a zero command. Feed hold
@@ -352,7 +362,7 @@ class SimSection(Strict):
         default_factory=lambda: [(0.0, 0.2), (500.0, 1.0), (1000.0, 0.2)]
     )
     noise_pct: NonNegFloat = 1.0
-    seed: int = 1
+    seed: Annotated[int, Field(ge=0)] = 1
     runout_pct: NonNegFloat = 0.0
     #: Fraction of each tooth period during which the tooth cuts (radial engagement).
     engagement: Annotated[float, Field(gt=0, le=1)] = 0.5
@@ -398,7 +408,7 @@ class CanSection(Strict):
     #: With ``dbc_file``: the DBC signal that carries the actuator command (its message is the command frame).
     command_signal: str = "command_v"
     #: Physical range of each channel (values outside are rejected and counted).
-    value_range: Pair = (-1e6, 1e6)
+    value_range: Range = (-1e6, 1e6)
     #: The feed-hold command written on activate, deactivate and every fault, in volts. It
     #: must be the command that stops the feed, 0 V (see FEED_STOP_V); any other value is refused.
     safe_command_v: float = FEED_STOP_V
@@ -421,7 +431,7 @@ class SerialSection(Strict):
     reconnect_delay_s: NonNegFloat = 0.2
     channels: list[str] = Field(default_factory=lambda: ["force_n", "position_mm"])
     #: Physical range of each channel (values outside are rejected and counted).
-    value_range: Pair = (-1e6, 1e6)
+    value_range: Range = (-1e6, 1e6)
     #: The feed-hold command written on activate, deactivate and every fault, in volts. It
     #: must be the command that stops the feed, 0 V (see FEED_STOP_V); any other value is refused.
     safe_command_v: float = FEED_STOP_V

@@ -75,6 +75,8 @@ class Case:
     command: str = "check"
     #: Run in a new interpreter (``python -m arsc_rt``) rather than a process forked from the runner.
     fresh: bool = False
+    #: How the fault is injected, for the table (default: from mutate/content/text/args).
+    note: str = ""
 
 
 def _set(path: str, value: Any) -> Callable[[Job, Path], None]:
@@ -94,6 +96,7 @@ def _set(path: str, value: Any) -> Callable[[Job, Path], None]:
             node = node[k] if isinstance(node, list) else node.setdefault(k, {})
         node[key(node, last)] = value
 
+    mutate.__doc__ = f"file: {path} = {value!r}"
     return mutate
 
 
@@ -101,10 +104,12 @@ def _drop(section: str) -> Callable[[Job, Path], None]:
     def mutate(job: Job, _tmp: Path) -> None:
         del job[section]
 
+    mutate.__doc__ = f"file: no {section} section"
     return mutate
 
 
 def _can_with_missing_dbc(job: Job, tmp: Path) -> None:
+    """file: backend can with a dbc_file that does not exist"""
     job["backend"] = {"name": "can", "can": {"dbc_file": str(tmp / "bench.dbc")}}
 
 
@@ -239,51 +244,60 @@ WALL_HANG_S = 20.0
 
 
 def _bomb() -> str:
-    """A billion-laughs alias bomb under job.material: nine levels of nine aliases, 9^9 strings."""
+    """file: a billion-laughs alias bomb under job.material: nine levels of nine aliases, 9^9 strings."""
     levels = ['&l0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
     levels += [f"&l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, 9)]
     return "{job}job:\n  material: [" + ", ".join(levels) + "]\n"
 
 
 def _random_bytes() -> bytes:
+    """file: 4 KiB of random bytes"""
     data = random.Random(14).randbytes(4096)
     assert b"\xff" in data  # never valid UTF-8
     return data
 
 
 def _flow_list_50mb() -> bytes:
+    """file: job.material = a 50 MB flow list"""
     head = yaml.safe_dump(minimal_job(), sort_keys=False).encode()
     return head + b"job:\n  material: [" + b"0, " * (50 * 2**20 // 3) + b"0]\n"
 
 
 def _flow_list_under_1mb() -> bytes:
+    """file: job.material = a flow list filling the file to just under 1 MiB"""
     head = yaml.safe_dump(minimal_job(), sort_keys=False).encode()
     body = b"0," * ((2**20 - len(head) - 40) // 2)
     return head + b"job:\n  material: [" + body + b"0]\n"
 
 
 def _deep_flow() -> str:
+    """file: job.material = a list nested 20,000 deep"""
     return "{job}job:\n  material: " + "[" * 20000 + "]" * 20000 + "\n"
 
 
 def _deep_map() -> str:
+    """file: job.material = a mapping nested 20,000 deep"""
     return "{job}job:\n  material: " + "{k: " * 20000 + "1" + "}" * 20000 + "\n"
 
 
 def _latin1() -> bytes:
+    """file: Latin-1 text (café)"""
     return (yaml.safe_dump(minimal_job(), sort_keys=False) + "job:\n  material: caf\xe9\n").encode("latin-1")
 
 
 def _big_file() -> bytes:
+    """file: a valid job plus a 1 MiB comment"""
     head = yaml.safe_dump(minimal_job(), sort_keys=False).encode()
     return head + b"# " + b"x" * (2**20) + b"\n"
 
 
 def _dup_safety() -> str:
+    """file: two safety: sections"""
     return "{job}safety:\n  hard_force_limit_n: 200.0\n  stale_samples: 4\nsafety:\n  stale_samples: 4\n"
 
 
 def _dup_nested() -> str:
+    """file: safety.hard_force_limit_n written twice"""
     return "{job}safety:\n  hard_force_limit_n: 300.0\n  hard_force_limit_n: 5000.0\n"
 
 
@@ -291,18 +305,22 @@ def _serial_backend(safe: float) -> Callable[[Job, Path], None]:
     def mutate(job: Job, _tmp: Path) -> None:
         job["backend"] = {"name": "serial", "serial": {"port": "/dev/null", "safe_command_v": safe}}
 
+    mutate.__doc__ = f"file: backend serial, safe_command_v = {safe}"
     return mutate
 
 
 def _case_raises_setpoint(job: Job, _tmp: Path) -> None:
+    """file: pole case 9 (not selected) with set: {setpoint.value: 290}"""
     job["control"]["pole_cases"][9] = {"poles": job["control"]["pole_cases"][1], "set": {"setpoint.value": 290.0}}
 
 
 def _case_sets_nan(job: Job, _tmp: Path) -> None:
+    """file: pole case 9 (not selected) with set: {setpoint.value: .nan}"""
     job["control"]["pole_cases"][9] = {"poles": job["control"]["pole_cases"][1], "set": {"setpoint.value": math.nan}}
 
 
 def _symlink_escape(job: Job, tmp: Path) -> None:
+    """file: record.dir/escape is a symbolic link to a folder outside, job.name = escape"""
     outside = tmp / "outside"
     outside.mkdir()
     (tmp / "runs").mkdir()
@@ -311,6 +329,7 @@ def _symlink_escape(job: Job, tmp: Path) -> None:
     job["record"] = {"dir": str(tmp / "runs")}
 
 
+BOMB_NOTE = "file: a billion-laughs alias bomb under job.material (9^9 strings)"
 BOMB_SET = "[" + ", ".join(
     ["&a [1, 1, 1, 1, 1, 1, 1, 1, 1]"] + [f"&{c} [{', '.join([f'*{p}'] * 9)}]" for p, c in zip("abcdefgh", "bcdefghi")]
 ) + "]"
@@ -329,19 +348,19 @@ SAFETY_CASES = [
     Case("set-actuator-min-5", "actuator.min_v", "5", args=("--set", "actuator.min_v=5")),
     Case("actuator-range-excludes-stop", "actuator.max_v", "-1.0", _set("actuator", {"min_v": -10.0, "max_v": -1.0})),
     Case("manual-outside-limits", "actuator.manual_v", "12.0", _set("actuator.manual_v", 12.0)),
-    Case("duplicate-safety-section", "safety", "twice", text=_dup_safety()),
-    Case("duplicate-nested-key", "safety.hard_force_limit_n", "twice", text=_dup_nested()),
+    Case("duplicate-safety-section", "safety", "twice", text=_dup_safety(), note='file: two safety: sections'),
+    Case("duplicate-nested-key", "safety.hard_force_limit_n", "twice", text=_dup_nested(), note='file: safety.hard_force_limit_n written twice'),
     Case("serial-safe-command", "backend.serial.safe_command_v", "2.0", _serial_backend(2.0)),
     Case("set-can-safe-command", "backend.can.safe_command_v", "-1", args=("--set", "backend.can.safe_command_v=-1")),
     Case("force-channel-typo", "safety.force_channel", "'forse_n'", _set("safety.force_channel", "forse_n")),
-    Case("alias-bomb", "job.material", "100,000 values", text=_bomb(), fresh=True),
+    Case("alias-bomb", "job.material", "100,000 values", text=_bomb(), note=BOMB_NOTE, fresh=True),
     Case("set-alias-bomb", "--set job.material", "100,000 values", args=("--set", f"job.material={BOMB_SET}")),
     Case("flow-list-50mb", "job.yaml", "larger than 1,048,576 bytes", content=_flow_list_50mb, fresh=True),
     Case("flow-list-under-1mb", "job.material", "100,000 values", content=_flow_list_under_1mb, fresh=True),
     Case("file-over-1mb", "job.yaml", "larger than 1,048,576 bytes", content=_big_file),
     # libyaml's own limit (1,000 flow levels) answers first: a syntax error naming the line of job.material.
-    Case("nesting-20000-flow", "material: [[[", "exceeded maximum nesting depth", text=_deep_flow(), fresh=True),
-    Case("nesting-20000-map", "job.material.k.k", "deeper than 32 levels", text=_deep_map(), fresh=True),
+    Case("nesting-20000-flow", "material: [[[", "exceeded maximum nesting depth", text=_deep_flow(), note='file: job.material = a list nested 20,000 deep', fresh=True),
+    Case("nesting-20000-map", "job.material.k.k", "deeper than 32 levels", text=_deep_map(), note='file: job.material = a mapping nested 20,000 deep', fresh=True),
     Case("set-deep-nesting", "--set job.material", "exceeded maximum nesting depth",
          args=("--set", "job.material=" + "[" * 20000 + "]" * 20000)),
     Case("random-bytes", "job.yaml", "not UTF-8", content=_random_bytes, fresh=True),
@@ -375,10 +394,15 @@ SAFETY_CASES = [
     Case("name-hidden", "job.name", "'.x'", _set("job.name", ".x")),
     Case("name-symlink-escape", "job.name", "'escape'", _symlink_escape),
     Case("initial-design-fails", "control", "initial design", args=("--set", "model.theta0=[[1e300,1e300,1e300],[1e300,1e300,1e300]]")),
+    Case("sim-seed-negative", "backend.sim.seed", "-1", args=("--set", "backend.sim.seed=-1")),
+    Case("value-range-reversed", "backend.serial.value_range", "[5, 1]", _serial_backend(0.0),
+         args=("--set", "backend.serial.value_range=[5, 1]")),
+    Case("can-without-command-frame", "backend.can.command", "missing",
+         _set("backend", {"name": "can", "can": {"signals": {"force_n": {"arbitration_id": 256}}}})),
     Case("set-duplicate-key", "--set safety.hard_force_limit_n", "twice",
          args=("--set", "safety={hard_force_limit_n: 300, hard_force_limit_n: 5}")),
-    Case("recursive-alias", "job.material[0]", "recursive alias", text="{job}job:\n  material: &r [*r]\n"),
-    Case("complex-key", "job", "plain keys", text="{job}job:\n  ? [a, b]\n  : 1\n"),
+    Case("recursive-alias", "job.material[0]", "recursive alias", text="{job}job:\n  material: &r [*r]\n", note="file: job.material: &r [*r]"),
+    Case("complex-key", "job", "plain keys", text="{job}job:\n  ? [a, b]\n  : 1\n", note="file: a list [a, b] as a key of job"),
     # -- simulate refuses the same jobs before it writes anything
     Case("simulate-name-dot-dot", "job.name", "'../../x'", args=("--set", "job.name=../../x"), command="simulate", fresh=True),
     Case("simulate-name-absolute", "job.name", "'/tmp/arsc-escape'", args=("--set", "job.name=/tmp/arsc-escape"),
@@ -389,8 +413,8 @@ SAFETY_CASES = [
     Case("simulate-setpoint-nan", "setpoint.value", "nan", _set("setpoint.value", math.nan), command="simulate"),
     Case("simulate-ring-1e11", "timing.ring_samples", "MiB", args=("--set", "timing.ring_samples=100000000000"),
          command="simulate"),
-    Case("simulate-alias-bomb", "job.material", "100,000 values", text=_bomb(), command="simulate", fresh=True),
-    Case("simulate-duplicate-safety", "safety", "twice", text=_dup_safety(), command="simulate"),
+    Case("simulate-alias-bomb", "job.material", "100,000 values", text=_bomb(), note=BOMB_NOTE, command="simulate", fresh=True),
+    Case("simulate-duplicate-safety", "safety", "twice", text=_dup_safety(), note='file: two safety: sections', command="simulate"),
     Case("simulate-read-only", "record.dir", "takes no new files", args=("--set", "record.dir={ro}"), command="simulate"),
     Case("simulate-symlink-escape", "job.name", "'escape'", _symlink_escape, command="simulate"),
 ]
@@ -451,6 +475,22 @@ def _acceptance_runs(tmp_root: Path, places: dict[str, str]) -> tuple[list[Case]
     return cases, runs, configs
 
 
+def _how(case: Case) -> str:
+    """How the case injects its fault, for the table."""
+    if case.note:
+        return case.note
+    parts = []
+    for source in (case.mutate, case.content):
+        if source is not None:
+            parts.append((source.__doc__ or source.__name__).strip())
+    if case.text is not None:
+        parts.append("file: " + (case.text.replace("{job}", "").strip().splitlines() or ["(empty)"])[0][:50])
+    if case.args:
+        parts.append(" ".join(case.args)[:70])
+    text = "; ".join(parts) or "file"
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
 def _outside_probe() -> set[Path]:
     """What an escaping job name would create (checked to be absent afterwards)."""
     return {Path("/tmp/arsc-escape")}
@@ -496,10 +536,11 @@ def test_acceptance_every_bad_config_exits_2_with_one_line_within_bounds(
             problems.append(f"left files {left}")
         if problems:
             failures.append(f"{case.id}: {'; '.join(problems)}: {res['stderr'][:400]!r}")
-        how = " ".join(run["argv"][2:]) if len(run["argv"]) > 2 else "file"
-        table.append((case.id, case.command, how[:60], case.key, res["code"], res["wall_s"], res["cpu_s"], res["maxrss_mb"]))
-    report = tmp_path.parent / "bad_config_table.txt"
-    report.write_text("\n".join("\t".join(map(str, row)) for row in table), encoding="utf-8")
+        table.append((case.id, case.command, _how(case), case.key, res["code"], res["wall_s"], res["cpu_s"], res["maxrss_mb"]))
+    report = tmp_path.parent / "bad_config_table.md"
+    rows = ["| case | command | how injected | key named | exit | wall s | CPU s | RSS MB |", "|---" * 8 + "|"]
+    rows += [f"| {r[0]} | {r[1]} | {r[2]} | `{r[3]}` | {r[4]} | {r[5]:.2f} | {r[6]:.2f} | {r[7]:.0f} |" for r in table]
+    report.write_text("\n".join(rows) + "\n", encoding="utf-8")
     print(f"\n{len(table)} bad configs: max wall {max(r[5] for r in table):.2f} s, max CPU {max(r[6] for r in table):.2f} s, "
           f"max RSS {max(r[7] for r in table):.0f} MB; table: {report}")
     assert not failures, "\n".join(failures)
