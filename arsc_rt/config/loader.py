@@ -302,7 +302,7 @@ def _apply(data: dict[str, Any], settings: Iterable[tuple[list[str], Any, str]])
                 except (ValueError, IndexError):
                     raise ConfigError(
                         f"{label}{dotted}: got index {part!r} into the list {parent}; "
-                        f"expected an index from 0 to {len(node) - 1}"
+                        + (f"expected an index from 0 to {len(node) - 1}" if node else "expected no index (it is empty)")
                     ) from None
             elif isinstance(node, dict):
                 if part.lstrip("-").isdigit() and int(part) in node:
