@@ -217,3 +217,36 @@ def test_aliases_within_the_node_budget_are_fine() -> None:
     levels = [f"&l0 {nine}"] + [f"&l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, 6)]
     with pytest.raises(ConfigError, match=f"more than {MAX_NODES:,} values"):
         load_text("x: [" + ", ".join(levels) + "]")
+
+
+def test_the_depth_limit_is_exact() -> None:
+    from arsc_rt.config.bounded import MAX_DEPTH
+
+    def nested(levels: int) -> str:
+        return "{a: " * (levels - 1) + "[1]" + "}" * (levels - 1)
+
+    assert load_text(nested(MAX_DEPTH)) is not None
+    with pytest.raises(ConfigError, match=f"deeper than {MAX_DEPTH} levels"):
+        load_text(nested(MAX_DEPTH + 1))
+
+
+def test_the_size_limit_is_exact(tmp_path: Path) -> None:
+    from arsc_rt.config import read_yaml
+    from arsc_rt.config.bounded import MAX_FILE_BYTES
+
+    text = REFERENCE.read_text(encoding="utf-8")
+    path = tmp_path / "job.yaml"
+    path.write_bytes(text.encode() + b"#" * (MAX_FILE_BYTES - len(text.encode())))
+    assert read_yaml(path)["job"]["name"] == "reference"
+    path.write_bytes(path.read_bytes() + b"#")
+    with pytest.raises(ConfigError, match=r"job\.yaml: got a file larger than 1,048,576 bytes"):
+        read_yaml(path)
+
+
+def test_the_shipped_jobs_are_far_inside_the_limits() -> None:
+    from arsc_rt.config.bounded import MAX_FILE_BYTES, _scan
+
+    for config in sorted(CONFIGS.glob("*.yaml")):
+        text = config.read_text(encoding="utf-8")
+        assert len(text.encode()) < MAX_FILE_BYTES / 20
+        _scan(text, "", ())  # no limit reached
