@@ -203,7 +203,7 @@ timing:
                              # default: 0.0
     switch_interval_s: 1.0e-04  # sys.setswitchinterval while the sampler is a thread (the GIL
                              # hand-over period), s, > 0. default: 1.0e-04
-    sampler_cpu: -1          # CPU to pin the sampler to; -1 = no pinning. default: -1
+    sampler_cpu: -1          # CPU to pin the sampler to, -1..8191; -1 = no pinning. default: -1
 
 # ---------------------------------------------------------------------------- safety
 safety:

@@ -274,8 +274,8 @@ class RealtimeSection(Strict):
     spin_us: NonNegFloat = 0.0
     #: sys.setswitchinterval while the sampler is a thread (the GIL hand-over period).
     switch_interval_s: PositiveFloat = 1e-4
-    #: CPU to pin the sampler to (-1 = no pinning).
-    sampler_cpu: int = -1
+    #: CPU to pin the sampler to (-1 = no pinning); Linux numbers CPUs below 8192.
+    sampler_cpu: Annotated[int, Field(ge=-1, le=8191)] = -1
 
 
 class TimingSection(Strict):

@@ -394,6 +394,8 @@ SAFETY_CASES = [
     Case("name-hidden", "job.name", "'.x'", _set("job.name", ".x")),
     Case("name-symlink-escape", "job.name", "'escape'", _symlink_escape),
     Case("initial-design-fails", "control", "initial design", args=("--set", "model.theta0=[[1e300,1e300,1e300],[1e300,1e300,1e300]]")),
+    Case("sampler-cpu-huge", "timing.realtime.sampler_cpu", "1099511627776",
+         args=("--set", "timing.realtime.sampler_cpu=1099511627776")),
     Case("sim-seed-negative", "backend.sim.seed", "-1", args=("--set", "backend.sim.seed=-1")),
     Case("value-range-reversed", "backend.serial.value_range", "[5, 1]", _serial_backend(0.0),
          args=("--set", "backend.serial.value_range=[5, 1]")),
