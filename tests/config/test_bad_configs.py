@@ -489,7 +489,7 @@ def _how(case: Case) -> str:
         parts.append("file: " + (case.text.replace("{job}", "").strip().splitlines() or ["(empty)"])[0][:50])
     if case.args:
         parts.append(" ".join(case.args)[:70])
-    text = "; ".join(parts) or "file"
+    text = "; ".join(part if len(part) <= 80 else part[:77] + "..." for part in parts) or "file"
     return text.replace("|", "\\|").replace("\n", " ")
 
 
