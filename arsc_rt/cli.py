@@ -151,43 +151,56 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     import signal
+    import threading
     import time
     from pathlib import Path
 
     import structlog
 
     from arsc_rt.config import load_job
-    from arsc_rt.runtime import build
     from arsc_rt.runtime.engine import Job
     from arsc_rt.runtime.realtime import RealtimeRunner
     from arsc_rt.service.notify import SdNotifier
 
+    # A stop asked for during start-up is honoured as soon as the job runs (never a traceback).
+    stop = threading.Event()
+    reload_requested = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGHUP, lambda *_: reload_requested.set())
     cfg, raw = load_job(args.job, args.overrides)
     log = structlog.get_logger("arsc_rt.cli")
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     out = Path(args.out) if args.out else Path(cfg.record.dir) / f"{cfg.job.name}-{stamp}"
     job = Job(cfg, raw, out, law=args.law)
-    notifier = SdNotifier.from_env()
-    timeout = notifier.watchdog_interval_s()
-    period = timeout / 2 if timeout else (cfg.service.watchdog_s / 2 if notifier.enabled else None)
-    runner = RealtimeRunner(job, duration_s=args.duration_s, notifier=notifier, watchdog_period_s=period,
-                            status_every_s=cfg.service.status_every_s)
+    runner: RealtimeRunner | None = None
+    try:
+        notifier = SdNotifier.from_env()
+        timeout = notifier.watchdog_interval_s()
+        period = timeout / 2 if timeout else (cfg.service.watchdog_s / 2 if notifier.enabled else None)
+        runner = RealtimeRunner(job, duration_s=args.duration_s, notifier=notifier, watchdog_period_s=period,
+                                status_every_s=cfg.service.status_every_s, stop=stop)
+        runner.reload_requested = reload_requested
 
-    def reload() -> None:
-        try:
-            new_cfg, _ = load_job(args.job, args.overrides)
-        except ConfigError as err:
-            log.error("reload_failed", error=str(err), note="keeping the running poles and set point")
-            return
-        job.estimator.pending_poles = new_cfg.control.pole_list()
-        job.estimator.pending_setpoint = build.reference_fn(new_cfg)
-        log.info("reload", poles=len(new_cfg.control.pole_list()), setpoint=new_cfg.setpoint.value)
+        def reload() -> None:
+            try:
+                new_cfg, _ = load_job(args.job, args.overrides)
+            except ConfigError as err:
+                log.error("reload_refused", reason="invalid config", error=str(err),
+                          note="the running job keeps its config")
+                return
+            applied, fields = job.reload(new_cfg)
+            if applied:
+                log.info("reload", **fields)
+            else:
+                log.warning("reload_refused", **fields, note="the running job keeps its config")
 
-    runner.on_reload = reload
-    signal.signal(signal.SIGTERM, lambda *_: runner.stop.set())
-    signal.signal(signal.SIGINT, lambda *_: runner.stop.set())
-    signal.signal(signal.SIGHUP, lambda *_: runner.reload_requested.set())
-    summary = runner.run()
+        runner.on_reload = reload
+        summary = runner.run()
+    except BaseException:
+        if runner is None or not runner.started:
+            job.discard_record()  # a run that never started leaves no run folder
+        raise
     _print_summary(summary)
     print(f"{'record':>24}: {out}")
     return EXIT_FAULT if summary["final_state"] == "FAULT" else EXIT_OK
@@ -260,8 +273,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # Logs go to stderr (JSON lines under systemd or when piped), results to stdout.
     configure_logging(getattr(args, "log", None) or "auto")
+    from arsc_rt.errors import RuntimeFault
+    from hal.base import BackendUnavailable, HalConfigError, HalError
+
     try:
         return COMMANDS[args.command](args)
     except ConfigError as err:
         print(f"arsc-rt: config error: {err}", file=sys.stderr)
         return EXIT_CONFIG
+    except (HalConfigError, BackendUnavailable) as err:
+        # The configured device does not exist or cannot be driven: bad input.
+        print(f"arsc-rt: config error: {err}", file=sys.stderr)
+        return EXIT_CONFIG
+    except (RuntimeFault, HalError) as err:
+        print(f"arsc-rt: fault: {err}", file=sys.stderr)
+        return EXIT_FAULT

@@ -36,10 +36,12 @@ The receiver decodes incrementally with :class:`FrameDecoder`. It never raises o
 - a CRC failure counts one *crc_error*, unless another plausible header (sync, valid
   type and count) starts inside the failed frame's span: then the failed frame was cut
   short by the next one and counts one *truncated*;
-- every frame type has its own sequence: a forward step of ``d`` (``1 ≤ d < 2**31``,
+- every frame type has its own sequence: a forward step of ``d`` (``1 ≤ d ≤ SEQ_WINDOW``,
   modulo 2**32) counts ``d − 1`` *lost_frames*; a repeated ``seq`` is a *duplicate* and
-  is dropped; any other step (backwards) is a *seq_restart* (the peer restarted) and the
-  frame is accepted;
+  is dropped; any other step (backwards, or forwards beyond the plausible window of
+  ``SEQ_WINDOW`` frames: a restarted peer, a corrupted or forged counter) is a
+  *seq_restart*: the sequence starts again at that frame, which is accepted, and nothing
+  is counted lost;
 - a frame with a non-finite value, a value outside ``value_range`` or the wrong number of
   values is *rejected* (not returned); it still counts for the sequence, so a rejected
   sample shows up downstream as a gap, never as a false "lost" count here.
@@ -58,6 +60,9 @@ HEADER_LEN = 12
 CRC_LEN = 2
 MAX_VALUES = 16
 SEQ_MODULO = 1 << 32
+#: The largest forward sequence step taken as lost frames: 2**16 frames, nearly three
+#: minutes of a 400 Hz stream. A longer jump cannot be frames lost on a live link.
+SEQ_WINDOW = 1 << 16
 
 _HEADER = struct.Struct("<2sBBII")
 _CRC = struct.Struct("<H")
@@ -305,7 +310,7 @@ class FrameDecoder:
         if delta == 0:
             self.stats.duplicates += 1
             return False
-        if delta < SEQ_MODULO // 2:
+        if delta <= SEQ_WINDOW:
             self.stats.lost_frames += delta - 1
         else:
             self.stats.seq_restarts += 1

@@ -30,6 +30,7 @@ Disconnects
 from __future__ import annotations
 
 import io
+import os
 import select
 import time
 from collections.abc import Mapping
@@ -44,6 +45,7 @@ from hal.base import HalConfigError, HalError, Sample, StreamingBackend
 from hal.protocol import (
     MAX_VALUES,
     SEQ_MODULO,
+    SEQ_WINDOW,
     FrameDecoder,
     FrameType,
     ProtocolError,
@@ -93,6 +95,12 @@ class SerialBackend(StreamingBackend):
 
     # -- lifecycle hooks ---------------------------------------------------------
     def _configure(self) -> None:
+        port = self.config.port
+        if "://" not in port and not os.path.exists(port):
+            # At start-up a missing device is a wrong port in the job (bad input); later, in
+            # a reconnect, the same absence is a link failure (HalError).
+            raise HalConfigError(f"backend.serial.port: {port!r} does not exist; expected a serial device "
+                                 f"such as /dev/ttyUSB0 or a pyserial URL")
         self._port = self._open()
 
     def _activate(self) -> None:
@@ -252,8 +260,9 @@ class SerialBackend(StreamingBackend):
                 self._seq = frame.seq
             else:
                 delta = (frame.seq - self._last_frame_seq) % SEQ_MODULO
-                # A backward jump is a DAQ restart: keep counting up.
-                self._seq += delta if delta < SEQ_MODULO // 2 else 1
+                # A backward jump or one beyond the plausible window is a restart of the
+                # DAQ's counter (or a forged one), not lost frames: keep counting up by one.
+                self._seq += delta if delta <= SEQ_WINDOW else 1
             self._last_frame_seq = frame.seq
             newest = frame
         if newest is None:

@@ -10,6 +10,7 @@ drives the same objects from priority threads (``run``). Both go through the ver
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -29,13 +30,43 @@ from arsc_rt.runtime.sampler import Boundary, CommandSlot, Sampler, SamplerLoop
 from arsc_rt.runtime.summary import summarize
 from arsc_rt.runtime.supervisor import Lifecycle, PeriodGuard, SampleGuard, State
 from arsc_rt.runtime.tasks import GainJob, GainTask
-from arsc_rt.service.record import RunRecord
+from arsc_rt.service.record import RecordWriter, RunRecord
 from hal import backend_class, create_backend
 from hal.base import Backend, HalError
 
 log = structlog.get_logger("arsc_rt.engine")
 
 BASE_COLUMNS = ["t_s", "step", "mode", "reference", "output", "feed_mm_min", "u", "depth_mm"]
+
+#: Config keys a reload (SIGHUP) applies to the running job, between two control steps.
+#: A change to any other key (the safety values, the actuator and feed limits, timing,
+#: backend, model) is refused: those are built into the running parts at start.
+RELOADABLE = ("control.pole_case", "control.poles", "setpoint.value", "setpoint.amplitude")
+
+
+def _flatten(data: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(data, Mapping):
+        out: dict[str, Any] = {}
+        for key, value in data.items():
+            out.update(_flatten(value, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    if isinstance(data, (list, tuple)) and data and all(isinstance(v, (Mapping, list, tuple)) for v in data):
+        out = {}
+        for i, value in enumerate(data):
+            out.update(_flatten(value, f"{prefix}[{i}]"))
+        return out
+    return {prefix: data}
+
+
+def _nonfinite_keys(flat: Mapping[str, Any]) -> list[str]:
+    def bad(v: Any) -> bool:
+        if isinstance(v, float):
+            return not math.isfinite(v)
+        if isinstance(v, (list, tuple)):
+            return any(bad(x) for x in v)
+        return False
+
+    return [k for k, v in flat.items() if bad(v)]
 
 
 def sampler_channels(cfg: JobConfig, backend: Backend) -> tuple[str, ...]:
@@ -97,6 +128,7 @@ class Job:
         self.control_period_s = self.spc * self.period_s
         self.lifecycle = Lifecycle()
         self.fault_fields: dict[str, object] = {}
+        self._fault_lock = threading.Lock()
         if backend_factory is not None:
             self.backend = backend_factory()
         else:
@@ -137,13 +169,10 @@ class Job:
         self.rows: list[StepRow] = []
         self._raw_count = 0
         self.record: RunRecord | None = None
+        self.writer: RecordWriter | None = None
         self.out_dir = Path(out_dir) if out_dir is not None else None
         if self.out_dir is not None:
-            self.record = RunRecord(
-                self.out_dir, self.columns(), flush_rows=cfg.record.flush_rows,
-                config=raw if raw is not None else cfg.model_dump(mode="json"),
-                raw_columns=["t_s", "seq", *channels] if cfg.record.raw_samples else None,
-            )
+            self.record = self._open_record(raw)
         y_scales = np.array([o.scale for o in cfg.measurement.outputs])
         self.estimator = EstimatorTask(
             law=self.law, guard=self.period_guard, slot=self.slot, gain_task=self.gain_task,
@@ -160,6 +189,23 @@ class Job:
         self.t_end_s = 0.0
 
     # -- construction helpers ------------------------------------------------------
+    def _open_record(self, raw: Mapping[str, Any] | None) -> RunRecord:
+        cfg = self.cfg
+        assert self.out_dir is not None
+        return RunRecord(
+            self.out_dir, self.columns(), flush_rows=cfg.record.flush_rows,
+            config=raw if raw is not None else cfg.model_dump(mode="json"),
+            raw_columns=["t_s", "seq", *self.channels] if cfg.record.raw_samples else None,
+        )
+
+    def start_record(self, *, threaded: bool) -> None:
+        """Start writing the record: a writer thread (real time) or inline (virtual clock)."""
+        if self.record is not None and self.writer is None:
+            self.writer = RecordWriter(self.record, self._record_failed, threaded=threaded)
+
+    def _record_failed(self, err: BaseException) -> None:
+        self._fault("record_failed", {"task": "recorder", "error": f"{type(err).__name__}: {err}"})
+
     def _true_theta(self) -> np.ndarray:
         """The plant's frozen-time model at the present depth, in the configured structure.
 
@@ -191,28 +237,74 @@ class Job:
 
     # -- events ------------------------------------------------------------------
     def _fault(self, reason: str, fields: dict[str, object]) -> None:
-        if self.lifecycle.faulted:
-            return
-        self.fault_fields = {"reason": reason, **fields}
+        """FAULT and feed hold; the first fault of a run wins (thread-safe: any task may call it)."""
+        with self._fault_lock:
+            if self.lifecycle.faulted or self.fault_fields:
+                return
+            self.fault_fields = {"reason": reason, **fields}
         log.error("fault", reason=reason, **fields)
         self.lifecycle.to(State.FAULT, reason)
         if self.sampler.fault is None:
             self.sampler.request_hold(reason)
+
+    def task_failed(self, task: str, err: BaseException) -> None:
+        """A task raised: FAULT and feed hold, one ``fault`` event naming the task and the exception."""
+        tb = err.__traceback__
+        while tb is not None and tb.tb_next is not None:
+            tb = tb.tb_next
+        where = f"{tb.tb_frame.f_code.co_filename.rsplit('/', 1)[-1]}:{tb.tb_lineno}" if tb is not None else ""
+        self._fault("task_failed", {"task": task, "error": f"{type(err).__name__}: {err}", "where": where})
+
+    # -- reload ------------------------------------------------------------------------
+    def reload(self, new_cfg: JobConfig) -> tuple[bool, dict[str, object]]:
+        """Apply a reloaded config to the running job, or refuse it; never half of it.
+
+        Only the :data:`RELOADABLE` keys can change while running: the new poles and set
+        point are handed to the estimator task as one change, applied between two control
+        steps. A config that changes any other key (a safety value, say) or holds a
+        non-finite number is refused as a whole and the running values stay in force.
+        Returns (applied, fields for the log line).
+        """
+        old = _flatten(self.cfg.model_dump(mode="python"))
+        new = _flatten(new_cfg.model_dump(mode="python"))
+        nonfinite = _nonfinite_keys(new)
+        if nonfinite:
+            return False, {"reason": "non-finite value", "keys": nonfinite}
+        changed = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+        fixed = [k for k in changed if not any(k == r or k.startswith(r + "[") for r in RELOADABLE)]
+        if fixed:
+            safety = [k for k in fixed if k.split(".", 1)[0] in ("safety", "actuator", "limits")]
+            return False, {"reason": "these keys take effect only at start; restart the job to change them",
+                           "keys": fixed, "safety_keys": safety}
+        if not changed:
+            return False, {"reason": "nothing reloadable changed", "keys": []}
+        poles = new_cfg.control.pole_list()
+        reference = build.reference_fn(new_cfg)
+        probe = [reference(0.0)] + [c for p in poles for c in (complex(p).real, complex(p).imag)]
+        if not all(math.isfinite(v) for v in probe):
+            return False, {"reason": "non-finite set point or pole", "keys": changed}
+        self.estimator.request_change(poles=poles, setpoint=reference)
+        self.cfg = new_cfg
+        return True, {"keys": changed, "poles": len(poles), "setpoint": new_cfg.setpoint.value}
+
 
     def _on_row(self, row: StepRow) -> None:
         truth = self.backend.truth() if hasattr(self.backend, "truth") else {}
         row.extra = truth
         self.rows.append(row)
         if self.record is not None:
+            if self.writer is None:
+                self.start_record(threaded=False)
+            assert self.writer is not None
             depth = truth.get("depth_mm", math.nan)
-            self.record.row(
+            self.writer.row(
                 [row.t_s, row.step, row.mode, row.reference, row.output, row.feed_mm_min, row.u, depth,
                  *row.outputs, *self.law.gains(), *self.law.theta()]
             )
             if self.cfg.record.raw_samples:
                 # Every sample received since the last row: a streaming backend may deliver
                 # more than one period's worth after a host stall.
-                self.record.raw(self.ring.since(self._raw_count))
+                self.writer.raw(self.ring.since(self._raw_count))
                 self._raw_count = self.ring.count
 
     # -- lifecycle ---------------------------------------------------------------------
@@ -245,9 +337,11 @@ class Job:
             self.backend.write_safe()
         except HalError as err:
             log.error("safe_write_failed", error=str(err))
-        if self.record is not None:
-            self.record.flush()
-        self.backend.close()
+        self.close_record()
+        try:
+            self.backend.close()
+        except HalError as err:
+            log.error("backend_close_failed", error=str(err))
         self.finished_reason = reason
         if not self.lifecycle.faulted:
             self.lifecycle.to(State.FINALIZED, reason)
@@ -274,6 +368,7 @@ class Job:
     def run_virtual(self, progress: Callable[[float], None] | None = None) -> dict[str, Any]:
         """Run the job to its end on a virtual clock; returns the summary."""
         t0 = time.perf_counter()
+        self.start_record(threaded=False)
         self.configure()
         self.activate()
         step, gains = self.estimator.step, self.gain_task
@@ -281,9 +376,16 @@ class Job:
 
         def on_boundary(boundary: Boundary) -> None:
             # The three tasks in priority order, each to completion: sampler (done), input, gains.
-            step(boundary)
+            # A task that raises is a fault: feed hold from the next sample on.
+            try:
+                step(boundary)
+            except Exception as err:  # noqa: BLE001 - supervised: any exception of a task is a fault
+                self.task_failed("estimator", err)
             if gains is not None:
-                gains.run_pending_virtual()
+                try:
+                    gains.run_pending_virtual()
+                except Exception as err:  # noqa: BLE001
+                    self.task_failed("gain", err)
             if progress is not None:
                 progress(boundary.index * self.control_period_s)
             state["reason"] = self.done()
@@ -299,9 +401,28 @@ class Job:
         self.wall_s = time.perf_counter() - t0
         return self.finish()
 
+    def discard_record(self) -> None:
+        """Remove the record of a run that never started (no half-written run folder)."""
+        if self.writer is not None:
+            self.writer.close(timeout_s=1.0)
+        if self.record is not None:
+            self.record.discard()
+            self.record = None
+
+    def close_record(self) -> None:
+        """Write what the record writer still holds, then flush and close the record."""
+        if self.writer is not None:
+            if not self.writer.close():
+                log.error("record_writer_hung", note="the record may miss its last rows")
+        elif self.record is not None:
+            try:
+                self.record.close()
+            except OSError as err:
+                self._record_failed(err)
+
     def finish(self, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        self.close_record()  # (a no-op after shutdown)
         summary = summarize(self, extra or {})
         if self.record is not None:
             self.record.write_summary(summary)
-            self.record.close()
         return summary

@@ -25,7 +25,7 @@ import structlog
 from arsc_rt.runtime.laws import ArscLaw, Law
 from arsc_rt.runtime.sampler import Boundary, CommandSlot
 from arsc_rt.runtime.supervisor import Mode, PeriodGuard
-from arsc_rt.runtime.tasks import ExecStats, GainJob, GainTask
+from arsc_rt.runtime.tasks import ExecStats, GainJob, GainTask, Mailbox
 
 log = structlog.get_logger("arsc_rt.estimator")
 
@@ -79,7 +79,7 @@ class EstimatorTask:
         self.reg = int(regulated_output)
         self.feed = feed_output
         self.period_s = float(period_s)
-        self.stats = ExecStats(budget_s)
+        self.stats = ExecStats(budget_s, "estimator")
         self.gain_every = int(gain_every)
         self.idle_v = guard.idle_command_v(idle_feed_mm_min)
         self.manual_steps = int(manual_steps)
@@ -96,8 +96,14 @@ class EstimatorTask:
         self.last_reject_reason = ""
         self.closed_loop_start_s: float | None = None
         self.degraded_logged = False
-        self.pending_poles: list[complex] | None = None
-        self.pending_setpoint: Callable[[float], float] | None = None
+        #: A reload's new (poles, set point), handed over as one reference: applied whole,
+        #: between two control steps.
+        self._change = Mailbox()
+
+    def request_change(self, *, poles: list[complex] | None = None,
+                       setpoint: Callable[[float], float] | None = None) -> None:
+        """Apply new poles and/or a new set point at the start of the next step (a reload)."""
+        self._change.post((list(poles) if poles is not None else None, setpoint))
 
     def _set_mode(self, mode: Mode, t_s: float) -> None:
         if mode is not self.mode:
@@ -145,14 +151,15 @@ class EstimatorTask:
             self.u_last_v = self.safe_v
             self._row(b, t, math.nan, self.safe_v)
             return
-        if self.pending_poles is not None:
-            self.law.set_poles(self.pending_poles)
-            log.info("poles_changed", step=j, poles=[str(p) for p in self.pending_poles])
-            self.pending_poles = None
-        if self.pending_setpoint is not None:
-            self.reference = self.pending_setpoint
-            log.info("setpoint_changed", step=j, value=self.reference(t))
-            self.pending_setpoint = None
+        change = self._change.take()
+        if change is not None:
+            poles, setpoint = change
+            if poles is not None:
+                self.law.set_poles(poles)
+                log.info("poles_changed", step=j, poles=[str(p) for p in poles])
+            if setpoint is not None:
+                self.reference = setpoint
+                log.info("setpoint_changed", step=j, value=self.reference(t))
         self._offer(j)
         y_phys = b.outputs
         r_phys = self._ramped(t, self.reference(t))

@@ -284,6 +284,20 @@ class SamplerProcess:
         else:
             self.request("safe")
 
+    def wake_for_hold(self) -> None:
+        """A stalled child (SIGSTOP, starved): resume it so that it writes the queued feed hold.
+
+        The hold request is already in its pipe; SIGCONT undoes a stop and is harmless
+        otherwise. A child that still does not answer is terminated at the stop.
+        """
+        proc = self._process
+        if proc is not None and proc.pid is not None and proc.is_alive():
+            try:
+                os.kill(proc.pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+            log.warning("sampler_process_resumed", pid=proc.pid, note="to write the feed hold")
+
     def set_worker_busy(self, cell: int, busy: bool) -> None:
         """Publish a parent worker's busy flag (``ESTIMATOR_BUSY``/``GAIN_BUSY``) to the child."""
         if self._status is not None:
@@ -341,6 +355,10 @@ class SamplerProcess:
         elif kind == "error":
             self.error = f"{msg[2]}: {msg[3]}"
             log.error("sampler_process_error", stage=msg[1], kind=msg[2], error=msg[3])
+            if msg[1] == "loop":
+                # The child's sampler raised; it writes the safe command on its way out.
+                last = msg[3].strip().splitlines()[-1] if msg[3].strip() else msg[2]
+                self.job._fault("task_failed", {"task": "sampler", "error": last, "process": "sampler"})
         elif kind == "final":
             self._final(msg[1])
 
@@ -374,6 +392,10 @@ class SamplerProcess:
         sampler.boundary_index = report["boundary_index"]
         sampler.last_tick_s = report["last_tick_s"]
         sampler.fault = sampler.fault or report["fault"]
+        if report["fault"] is not None and not self.job.lifecycle.faulted:
+            # A fault the child ended on without a boundary to carry it (e.g. a signal).
+            self.job._fault(report["fault"], {"task": "sampler", "process": "sampler",
+                                              "detail": "reported in the sampler's final report"})
         backend.final_stats = report["backend_stats"]
         backend.latest_truth = report["truth"] or backend.latest_truth
         backend.record_command(report["last_command"])
@@ -458,6 +480,7 @@ class _Child:
         self._poller = select.poll()
         self._poller.register(conn.fileno(), select.POLLIN)
         self.parent_lost = False
+        self.running = False
         self.pending_fault: dict[str, object] | None = None
         self.fault_command: tuple[float, ...] | None = None
         cfg = self.cfg = JobConfig.model_validate(cfg_data)
@@ -474,6 +497,14 @@ class _Child:
             self.sampler, MonotonicClock(spin_s=cfg.timing.realtime.spin_us * 1e-6), period_s, self._send_boundary,
             busy=lambda: status[ESTIMATOR_BUSY] != 0.0 or status[GAIN_BUSY] != 0.0, on_start=self._realtime,
         )
+
+    def terminated(self, signame: str) -> None:
+        """The child was sent a termination signal: feed hold now, reported as a fault."""
+        if self.sampler.fault is None and self.pending_fault is None:
+            self.pending_fault = {"task": "sampler", "signal": signame, "process": "sampler"}
+            self.sampler.request_hold("sampler_terminated")
+        if not self.running:
+            self.loop.stop.set()
 
     def send(self, msg: tuple[Any, ...]) -> None:
         if not self.parent_lost:
@@ -492,6 +523,7 @@ class _Child:
                 if kind in ("configure", "activate", "safe"):
                     self._request(kind)
                 elif kind == "start":
+                    self.running = True
                     self.loop.run()
                     return
                 elif kind == "stop":
@@ -635,7 +667,9 @@ def child_main(conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, st
         finally:
             conn.close()
         return
-    # A SIGTERM sent to the child itself (KillMode=control-group, an operator) is a stop, not a crash.
-    signal.signal(signal.SIGTERM, lambda *_: child.loop.stop.set())
+    # A SIGTERM sent to the sampler process itself is a fault: the service stops through its
+    # main process (KillMode=mixed), so a sampler killed alone leaves the job without a
+    # sampler. Feed hold on the next sample, reported to the parent as the fault.
+    signal.signal(signal.SIGTERM, lambda *_: child.terminated("SIGTERM"))
     _forward_logs(child)
     child.serve()

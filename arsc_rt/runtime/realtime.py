@@ -8,10 +8,20 @@
 - gain thread (lowest): ``GainTask.run_thread``, never waited for.
 
 The main thread handles signals, the systemd notify protocol (READY once the backend is
-active, WATCHDOG while the sampler ticks, STATUS, STOPPING) and the graceful stop:
-safe output → record flushed → backend closed. In process mode the sampler process
+active, WATCHDOG while every task is alive and on time, STATUS, STOPPING) and the graceful
+stop: safe output → record flushed → backend closed. In process mode the sampler process
 writes the safe output and closes the backend as soon as it is told to stop, then the
 record is flushed here.
+
+Supervision. Every task (sampler or sampler relay, estimator, gain, record writer) runs
+under a guard: an exception in it is the fault ``task_failed`` naming the task and the
+exception, with feed hold. The main thread checks every ``SUPERVISE_S`` that each task is
+alive and on time: a task that has not completed its cycle within its stall budget
+(``STALL_K`` × its deadline, at least ``MIN_STALL_S``) is the fault ``task_stalled``.
+The deadlines: one control period for the sampler (a boundary per period; in process mode
+the child's last wake, read from shared memory on the wall clock) and for the estimator
+(a step per boundary), the gain budget or one control period, whichever is longer, for a
+gain solve, and ``RECORD_STALL_S`` for one write of the record.
 """
 
 from __future__ import annotations
@@ -31,6 +41,15 @@ from arsc_rt.runtime.procsampler import ESTIMATOR_BUSY, GAIN_BUSY, SamplerProces
 from arsc_rt.runtime.sampler import Boundary, SamplerLoop
 
 log = structlog.get_logger("arsc_rt.realtime")
+
+#: A task is stalled when its cycle has not completed within STALL_K × its deadline.
+STALL_K = 4
+#: Floor of every stall budget: below it, the host's scheduling noise alone would trip it.
+MIN_STALL_S = 0.25
+#: Stall budget of one write of the record (a disk may pause; the queue absorbs that).
+RECORD_STALL_S = 2.0
+#: How often the main thread checks the tasks.
+SUPERVISE_S = 0.02
 
 
 class Notifier(Protocol):
@@ -78,6 +97,21 @@ class RealtimeRunner:
         self.rt_problems: list[str] = []
         self.rt_applied: list[str] = []
         self._queue: queue.SimpleQueue[Boundary | None] = queue.SimpleQueue()
+        #: Monotonic time the estimator took the boundary it is working on (0.0: idle).
+        self._estimator_since = 0.0
+        self._threads: dict[str, threading.Thread] = {}
+        self._t_sampling_s = 0.0
+        control_s = job.control_period_s
+        gain_s = max(job.cfg.timing.gain_budget_s, control_s)
+        #: Stall budget of each task, in seconds (see the module docstring).
+        self.stall_budget_s = {
+            "sampler": max(STALL_K * control_s, MIN_STALL_S),
+            "estimator": max(STALL_K * control_s, MIN_STALL_S),
+            "gain": max(STALL_K * gain_s, MIN_STALL_S),
+            "recorder": RECORD_STALL_S,
+        }
+        #: True once the tasks run (an exception before that is a failed start-up).
+        self.started = False
         cfg = job.cfg.timing.realtime
         self.mode = job.cfg.timing.sampler
         self.process: SamplerProcess | None = None
@@ -109,6 +143,22 @@ class RealtimeRunner:
             ok, why = rt.pin_cpu(cpu)
             (self.rt_applied if ok else self.rt_problems).append(f"{name}: {why}")
 
+    def _guarded(self, task: str, target: Callable[[], None]) -> Callable[[], None]:
+        """``target`` under supervision: an exception in it is a fault naming ``task``."""
+
+        def run() -> None:
+            try:
+                target()
+            except BaseException as err:  # noqa: BLE001 - every exception of a task is a fault
+                if task == "sampler" and self.process is None:
+                    # The sampler thread owned the backend: write the hold here, on its way out.
+                    sampler = self.job.sampler
+                    sampler._fault("task_failed", task=task, error=f"{type(err).__name__}: {err}")
+                else:
+                    self.job.task_failed(task, err)
+
+        return run
+
     def _estimator_thread(self) -> None:
         self._thread_rt("estimator", self.job.cfg.timing.realtime.estimator_priority)
         step, proc, slot = self.job.estimator.step, self.process, self.job.slot
@@ -116,14 +166,17 @@ class RealtimeRunner:
             b = self._queue.get()
             if b is None:
                 return
+            self._estimator_since = time.monotonic()
             if proc is None:
                 step(b)
+                self._estimator_since = 0.0
                 continue
             proc.set_worker_busy(ESTIMATOR_BUSY, True)
             try:
                 step(b)
             finally:
                 proc.set_worker_busy(ESTIMATOR_BUSY, False)
+            self._estimator_since = 0.0
             # The sampler process has its own command slot: forward what the step posted.
             command = slot.take(b.index + 1)
             if command is not None:
@@ -161,28 +214,40 @@ class RealtimeRunner:
             self._flag_gain_solves(self.process)
         job.configure()
         job.activate()
+        job.start_record(threaded=True)
         self.notifier.ready()
         if self.watchdog_period_s:
             from arsc_rt.service.notify import WatchdogPinger
 
-            self.pinger = WatchdogPinger(self.notifier, self._sampler_healthy, self.watchdog_period_s)
+            self.pinger = WatchdogPinger(self.notifier, self._healthy, self.watchdog_period_s)
         # The GIL hand-over period matters only while the sampler is a thread of this interpreter.
         old_switch = rt.set_switch_interval(cfg.timing.realtime.switch_interval_s) if self.process is None else None
         if cfg.timing.realtime.mlockall:
             ok, why = rt.mlockall()
             (self.rt_applied if ok else self.rt_problems).append(f"process: {why}")
-        threads = [threading.Thread(target=self._estimator_thread, name="arsc-estimator", daemon=True)]
+        threads = [threading.Thread(target=self._guarded("estimator", self._estimator_thread),
+                                    name="arsc-estimator", daemon=True)]
+        self._threads["estimator"] = threads[0]
         if job.gain_task is not None:
             gain_prio = cfg.timing.realtime.gain_priority
+            gain_task = job.gain_task
             threads.append(threading.Thread(
-                target=job.gain_task.run_thread, kwargs={"on_start": lambda: self._thread_rt("gain", gain_prio)},
+                target=self._guarded("gain", lambda: gain_task.run_thread(
+                    on_start=lambda: self._thread_rt("gain", gain_prio))),
                 name="arsc-gain", daemon=True,
             ))
-        sampler_thread = threading.Thread(target=self.loop.run, name="arsc-sampler", daemon=True)
+            self._threads["gain"] = threads[-1]
+        sampler_thread = threading.Thread(target=self._guarded("sampler", self.loop.run), name="arsc-sampler",
+                                          daemon=True)
+        self._threads["sampler"] = sampler_thread
         for t in threads:
             t.start()
+        self._t_sampling_s = time.monotonic()
         sampler_thread.start()
+        self.started = True
         reason = self._supervise(sampler_thread)
+        if job.lifecycle.faulted:
+            self.notifier.status(self._fault_status())
         self.notifier.stopping()
         self.loop.stop.set()
         # The relay ends with the child's final report (safe output written, backend closed).
@@ -203,18 +268,75 @@ class RealtimeRunner:
         return job.finish({**self.loop.stats.summary(), "realtime": True, "sampler_mode": self.mode,
                            "realtime_applied": self.rt_applied, "realtime_unavailable": self.rt_problems})
 
-    def _sampler_healthy(self) -> bool:
-        """The sampler ticked within the last half second and has not faulted."""
-        last = self.job.sampler.last_tick_s
-        return self.job.sampler.fault is None and (last == 0.0 or time.monotonic() - last < 0.5)
+    def _healthy(self) -> bool:
+        """Every task alive and on time, and no fault: what the systemd watchdog is fed on."""
+        job = self.job
+        return not job.lifecycle.faulted and job.sampler.fault is None and self.check_tasks() is None
+
+    def check_tasks(self, now: float | None = None) -> tuple[str, dict[str, object]] | None:
+        """The first task that died or stalled, as (fault reason, fields); None when all are well."""
+        now = time.monotonic() if now is None else now
+        job = self.job
+        for task, thread in self._threads.items():
+            if not thread.is_alive():
+                return "task_exited", {"task": task, "detail": "the task's thread ended"}
+        budget = self.stall_budget_s
+        last = job.sampler.last_tick_s
+        since = last if last > 0.0 else self._t_sampling_s
+        if since > 0.0 and now - since > budget["sampler"]:
+            return "task_stalled", {"task": "sampler", "stalled_s": round(now - since, 3),
+                                    "budget_s": budget["sampler"]}
+        started = self._estimator_since
+        if started > 0.0 and now - started > budget["estimator"]:
+            return "task_stalled", {"task": "estimator", "stalled_s": round(now - started, 3),
+                                    "budget_s": budget["estimator"]}
+        gain = job.gain_task
+        started = gain.started_s if gain is not None else 0.0
+        if started > 0.0 and now - started > budget["gain"]:
+            return "task_stalled", {"task": "gain", "stalled_s": round(now - started, 3), "budget_s": budget["gain"]}
+        writer = job.writer
+        if writer is not None:
+            if not writer.alive and writer.failed is None:
+                return "record_failed", {"task": "recorder", "error": "the record writer thread ended"}
+            started = writer.busy_since
+            if started > 0.0 and now - started > budget["recorder"]:
+                return "record_failed", {"task": "recorder", "error": "a write did not complete",
+                                         "stalled_s": round(now - started, 3), "budget_s": budget["recorder"]}
+        return None
+
+    def _fault_status(self) -> str:
+        f = self.job.fault_fields
+        detail = " ".join(f"{k}={f[k]}" for k in ("task", "error", "stalled_s") if k in f)
+        return f"state=FAULT reason={f.get('reason', self.job.lifecycle.fault_reason)} {detail} feed hold".strip()
+
+    def _on_problem(self, reason: str, fields: dict[str, object]) -> None:
+        """A task died or stalled: FAULT and feed hold, by whatever path still reaches the backend."""
+        job = self.job
+        job._fault(reason, fields)
+        if fields.get("task") != "sampler":
+            return
+        if self.process is not None:
+            self.process.wake_for_hold()  # the hold is queued for the child: let it write it
+        else:
+            # The sampler thread is stuck: write the hold from here (the shutdown writes it again).
+            try:
+                job.backend.write_safe()
+            except Exception as err:  # noqa: BLE001 - the fault stands whatever the backend says
+                log.error("safe_write_failed", error=f"{type(err).__name__}: {err}")
 
     def _supervise(self, sampler_thread: threading.Thread) -> str:
         job = self.job
         next_status = time.monotonic()
         warned = False
         while True:
-            time.sleep(0.02)
+            time.sleep(SUPERVISE_S)
             now = time.monotonic()
+            if job.lifecycle.faulted:
+                return "fault"
+            problem = self.check_tasks(now)
+            if problem is not None:
+                self._on_problem(*problem)
+                return "fault"
             problems = self.rt_problems + (self.process.rt_problems if self.process is not None else [])
             if problems and not warned:
                 warned = True
@@ -224,14 +346,16 @@ class RealtimeRunner:
             if self.reload_requested.is_set():
                 self.reload_requested.clear()
                 if self.on_reload is not None:
-                    self.on_reload()
-            if self.duration_s is not None and job.sampler.n * job.period_s >= self.duration_s:
-                return "duration"
+                    try:
+                        self.on_reload()
+                    except Exception as err:  # noqa: BLE001 - a failed reload keeps the running job
+                        log.error("reload_failed", error=f"{type(err).__name__}: {err}",
+                                  note="the running job keeps its config")
+            if self.duration_s is not None and now - self._t_sampling_s >= self.duration_s:
+                return "duration"  # wall time since sampling started
             reason = job.done()
             if reason is not None:
                 return reason
-            if not sampler_thread.is_alive():
-                return "sampler_stopped"
             if self.pinger is not None:
                 self.pinger.tick(now)
             if now >= next_status:

@@ -24,6 +24,7 @@ from arsc_rt.runtime.clock import Clock
 from arsc_rt.runtime.measure import MeasurementChain
 from arsc_rt.runtime.ring import RingBuffer
 from arsc_rt.runtime.supervisor import SampleGuard
+from arsc_rt.runtime.tasks import RateLimitedLog
 from hal.base import Backend, HalError, Sample
 
 log = structlog.get_logger("arsc_rt.sampler")
@@ -31,6 +32,12 @@ log = structlog.get_logger("arsc_rt.sampler")
 #: Largest sequence gap (in samples) filled for the measurement chain; a longer one is a
 #: restart of the sample clock, not a few lost frames.
 MAX_GAP_FILL = 4096
+
+#: The sampler's overrun budget: a sampler that skipped more than this fraction of its
+#: sample periods over OVERRUN_WINDOW_S (or two control periods, if longer) cannot keep
+#: its rate, and faults instead of running on with a control step now and then.
+OVERRUN_BUDGET = 0.5
+OVERRUN_WINDOW_S = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,6 +96,9 @@ class Sampler:
         self.force_index = guard.force_index
         self.command: tuple[float, ...] = backend.safe_command()
         self._hold: str | None = None
+        #: The sample count at which a requested feed hold was written (None: not yet).
+        self.hold_sample: int | None = None
+        self.late_log = RateLimitedLog("overrun", task="estimator", action="held previous command")
         self.last_tick_s = 0.0
         self._last_seq: int | None = None
         #: ``take_passed_over()`` of a streaming backend (serial, CAN): the samples its last
@@ -141,11 +151,16 @@ class Sampler:
             return None
         if self._hold is not None:
             self.fault = self._hold  # already reported by the task that asked for it
+            written = True
             try:
                 self.backend.write_safe()
-            except HalError:
-                pass
+            except HalError as err:
+                written = False
+                log.error("safe_write_failed", reason=self.fault, error=str(err))
             self.command = self.backend.safe_command()
+            self.hold_sample = self.n
+            log.info("feed_hold", reason=self.fault, sample=self.n, boundary=self.boundary_index,
+                     command_v=list(self.command), written=written)
             return Boundary(self.boundary_index + 1, math.nan, [], 0, self.fault, self.command)
         try:
             sample = self.backend.read()
@@ -173,7 +188,7 @@ class Sampler:
         if command is None:
             if self.boundary_index > 1:
                 self.late_commands += 1  # estimator late or absent: hold the previous command
-                log.warning("overrun", task="estimator", boundary=self.boundary_index, action="held previous command")
+                self.late_log.hit(boundary=self.boundary_index)
         else:
             try:
                 self.backend.write(command)
@@ -232,13 +247,25 @@ class SamplerLoop:
         self.on_start = on_start
         self.stop = threading.Event()
         self.stats = JitterStats()
+        self.overrun_log = RateLimitedLog("overrun", task="sampler")
 
     def run(self) -> None:
+        try:
+            self._run()
+        finally:
+            self.overrun_log.final()
+            late_log = getattr(self.sampler, "late_log", None)
+            if late_log is not None:
+                late_log.final()
+
+    def _run(self) -> None:
         if self.on_start is not None:
             self.on_start()
         clock, period, sampler, stats = self.clock, self.period_s, self.sampler, self.stats
         late_append = stats.late_us.append
         deadline = clock.now() + period
+        window_s = max(OVERRUN_WINDOW_S, 2 * getattr(sampler, "spc", 1) * period)
+        window_end, window_skipped = deadline + window_s, 0
         while not self.stop.is_set():
             clock.sleep_until(deadline)
             now = clock.now()
@@ -249,8 +276,16 @@ class SamplerLoop:
             if late >= period:
                 skipped = int(late // period)
                 stats.overruns += skipped
+                window_skipped += skipped
                 deadline += skipped * period
-                log.warning("overrun", task="sampler", missed=skipped, late_us=round(late * 1e6, 1))
+                self.overrun_log.hit(skipped, late_us=round(late * 1e6, 1))
+            if now >= window_end:
+                if window_skipped > OVERRUN_BUDGET * (window_s + now - window_end) / period:
+                    boundary = self._overrun_fault(window_skipped, window_s + now - window_end)
+                    if boundary is not None:
+                        self.on_boundary(boundary)
+                    break
+                window_end, window_skipped = now + window_s, 0
             boundary = sampler.tick()
             sampler.last_tick_s = now
             if boundary is not None:
@@ -258,3 +293,13 @@ class SamplerLoop:
                 if boundary.fault is not None:
                     break
             deadline += period
+
+    def _overrun_fault(self, skipped: int, window_s: float) -> Boundary | None:
+        """Feed hold: the sampler missed more than its overrun budget of sample periods."""
+        sampler = self.sampler
+        if sampler.fault is not None:
+            return None
+        expected = max(1, int(round(window_s / self.period_s)))
+        sampler._fault("sampler_overrun", task="sampler", skipped=skipped, expected=expected,
+                       window_s=round(window_s, 3), budget=OVERRUN_BUDGET)
+        return Boundary(sampler.boundary_index + 1, math.nan, [], 0, sampler.fault, sampler.command)

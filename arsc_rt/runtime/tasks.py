@@ -25,19 +25,54 @@ import structlog
 log = structlog.get_logger("arsc_rt.tasks")
 
 
+class RateLimitedLog:
+    """One warning event, at most once per ``interval_s``, with the count of what it stood for.
+
+    The first occurrence is logged at once; later ones within the interval are counted and
+    reported by the next logged line (``suppressed``) and by :meth:`final` (``total``), so a
+    task that overruns every period cannot flood the log.
+    """
+
+    def __init__(self, event: str, *, interval_s: float = 1.0, **fixed: object) -> None:
+        self.event = event
+        self.interval_s = float(interval_s)
+        self.fixed = fixed
+        self.total = 0
+        self._suppressed = 0
+        self._next_s = -math.inf
+        self._lock = threading.Lock()
+
+    def hit(self, count: int = 1, **fields: object) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.total += count
+            if now < self._next_s:
+                self._suppressed += count
+                return
+            suppressed, self._suppressed = self._suppressed, 0
+            self._next_s = now + self.interval_s
+        log.warning(self.event, **self.fixed, **fields, suppressed=suppressed, total=self.total)
+
+    def final(self) -> None:
+        """The closing count (logged only when there was anything to count)."""
+        if self.total:
+            log.warning(f"{self.event}_total", **self.fixed, total=self.total, suppressed=self._suppressed)
+
+
 class ExecStats:
     """Execution times of a task against its budget (CPU wall time of the call)."""
 
-    def __init__(self, budget_s: float) -> None:
+    def __init__(self, budget_s: float, task: str = "") -> None:
         self.budget_s = float(budget_s)
         self.times_s = array("d")
         self.overruns = 0
+        self.overrun_log = RateLimitedLog("overrun", task=task)
 
     def add(self, seconds: float, task: str = "") -> None:
         self.times_s.append(seconds)
         if seconds > self.budget_s:
             self.overruns += 1
-            log.warning("overrun", task=task, exec_us=round(seconds * 1e6, 1), budget_us=round(self.budget_s * 1e6, 1))
+            self.overrun_log.hit(exec_us=round(seconds * 1e6, 1), budget_us=round(self.budget_s * 1e6, 1))
 
     def summary(self, prefix: str) -> dict[str, float | int]:
         a = np.frombuffer(self.times_s, dtype=np.float64) if len(self.times_s) else np.zeros(1)
@@ -49,6 +84,29 @@ class ExecStats:
             f"{prefix}_overruns": int(self.overruns),
             f"{prefix}_runs": len(self.times_s),
         }
+
+
+class Mailbox:
+    """A one-slot mailbox: the newest posted item, taken (and cleared) by one reader.
+
+    ``take`` reads and clears the slot under the same lock ``post`` writes it under, so a
+    result posted while the reader takes the previous one is never cleared unseen. A post
+    that replaces an item nobody took returns it (newer replaces older, by design).
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._item: Any = None
+
+    def post(self, item: Any) -> Any:
+        with self._lock:
+            replaced, self._item = self._item, item
+        return replaced
+
+    def take(self) -> Any:
+        with self._lock:
+            item, self._item = self._item, None
+        return item
 
 
 @dataclass(frozen=True)
@@ -88,16 +146,20 @@ class GainTask:
         virtual_cost_s: Callable[[GainJob], float] | None = None,
     ) -> None:
         self.solve = solve
-        self.stats = ExecStats(budget_s)
+        self.stats = ExecStats(budget_s, "gain")
         self.control_period_s = float(control_period_s)
         self.virtual_cost_s = virtual_cost_s
         self._job: GainJob | None = None
-        self._outcome: GainOutcome | None = None
+        self._mailbox = Mailbox()
         self._delayed: list[tuple[int, GainOutcome]] = []
         self._cv = threading.Condition()
         self._stop = False
         self.busy = False
         self.dropped_jobs = 0
+        #: Monotonic time the running solve started (0.0 while idle) and solves completed:
+        #: what the supervisor's stall check reads.
+        self.started_s = 0.0
+        self.cycles = 0
 
     # -- shared ---------------------------------------------------------------
     def submit(self, job: GainJob) -> None:
@@ -113,17 +175,18 @@ class GainTask:
             ready = [o for due, o in self._delayed if due <= step_index]
             self._delayed = [(due, o) for due, o in self._delayed if due > step_index]
             if ready:
-                self._outcome = ready[-1]
-        out, self._outcome = self._outcome, None
-        return out
+                self._mailbox.post(ready[-1])
+        return self._mailbox.take()
 
     def _execute(self, job: GainJob) -> GainOutcome:
         self.busy = True
         t0 = time.perf_counter()
+        self.started_s = time.monotonic()
         try:
             result = self.solve(job.request)
         finally:
             self.busy = False
+            self.started_s = 0.0
         exec_s = time.perf_counter() - t0
         self.stats.add(exec_s, "gain")
         return GainOutcome(job.step_index, result, exec_s)
@@ -138,13 +201,13 @@ class GainTask:
             cost = float(self.virtual_cost_s(job))
             if cost > self.stats.budget_s:
                 self.stats.overruns += 1
-                log.warning("overrun", task="gain", virtual_cost_us=round(cost * 1e6, 1),
-                            budget_us=round(self.stats.budget_s * 1e6, 1))
+                self.stats.overrun_log.hit(virtual_cost_us=round(cost * 1e6, 1),
+                                           budget_us=round(self.stats.budget_s * 1e6, 1))
             late_steps = int(math.floor(cost / self.control_period_s))
             if late_steps > 0:
                 self._delayed.append((job.step_index + 1 + late_steps, outcome))
                 return
-        self._outcome = outcome
+        self._mailbox.post(outcome)
 
     # -- real time -----------------------------------------------------------------
     def run_thread(self, on_start: Callable[[], None] | None = None) -> None:
@@ -157,7 +220,8 @@ class GainTask:
                 if self._stop:
                     return
                 job, self._job = self._job, None
-            self._outcome = self._execute(job)
+            self._mailbox.post(self._execute(job))
+            self.cycles += 1
 
     def stop(self) -> None:
         with self._cv:
