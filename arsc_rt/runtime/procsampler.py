@@ -231,6 +231,7 @@ class SamplerProcess:
         finally:
             child_conn.close()  # only the child holds its end: the parent's exit is the child's EOF
         self._expect("built", self.start_timeout_s)
+        log.info("sampler_process_started", pid=self._process.pid)
         self.backend = BackendProxy(self, job.backend, job.channels)
         self.sampler = SamplerProxy(self, self.backend, self.ring, job)
         job.attach_sampler_process(self.sampler, self.backend, self.ring)

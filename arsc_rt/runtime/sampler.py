@@ -113,12 +113,17 @@ class Sampler:
         if self.fault is not None:
             return
         self.fault = reason
+        written = True
         try:
             self.backend.write_safe()
         except HalError as err:
+            written = False
             fields["safe_write_error"] = str(err)
         self.command = self.backend.safe_command()
+        self.hold_sample = self.n
         self.on_fault(reason, dict(fields))
+        log.info("feed_hold", reason=reason, sample=self.n, boundary=self.boundary_index,
+                 command_v=list(self.command), written=written)
 
     def _check(self, sample: Sample) -> Boundary | None:
         """The per-sample guard; on a fault, feed hold now and the fault boundary."""
@@ -150,18 +155,7 @@ class Sampler:
         if self.fault is not None:
             return None
         if self._hold is not None:
-            self.fault = self._hold  # already reported by the task that asked for it
-            written = True
-            try:
-                self.backend.write_safe()
-            except HalError as err:
-                written = False
-                log.error("safe_write_failed", reason=self.fault, error=str(err))
-            self.command = self.backend.safe_command()
-            self.hold_sample = self.n
-            log.info("feed_hold", reason=self.fault, sample=self.n, boundary=self.boundary_index,
-                     command_v=list(self.command), written=written)
-            return Boundary(self.boundary_index + 1, math.nan, [], 0, self.fault, self.command)
+            return self._write_hold()
         try:
             sample = self.backend.read()
         except HalError as err:
@@ -185,6 +179,8 @@ class Sampler:
         # Control boundary: write the command computed one period ago, then hand over the window.
         self.boundary_index += 1
         command = self.slot.take(self.boundary_index)
+        if self._hold is not None:
+            return self._write_hold()  # asked for while this tick read (a stalled read, say)
         if command is None:
             if self.boundary_index > 1:
                 self.late_commands += 1  # estimator late or absent: hold the previous command
@@ -199,6 +195,21 @@ class Sampler:
         return Boundary(
             self.boundary_index, sample.t_s, self.chain.take(), self.guard.end_period(), None, self.command
         )
+
+    def _write_hold(self) -> Boundary:
+        """Write the feed hold another task asked for; the fault boundary."""
+        self.fault = self._hold  # already reported by the task that asked for it
+        written = True
+        try:
+            self.backend.write_safe()
+        except HalError as err:
+            written = False
+            log.error("safe_write_failed", reason=self.fault, error=str(err))
+        self.command = self.backend.safe_command()
+        self.hold_sample = self.n
+        log.info("feed_hold", reason=self.fault, sample=self.n, boundary=self.boundary_index,
+                 command_v=list(self.command), written=written)
+        return Boundary(self.boundary_index + 1, math.nan, [], 0, self.fault, self.command)
 
 
 class JitterStats:
