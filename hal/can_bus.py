@@ -39,6 +39,7 @@ Reading
 from __future__ import annotations
 
 import math
+import os
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
@@ -85,7 +86,17 @@ def parse_section(section: Mapping[str, Any]) -> CanSection:
 
 
 def open_bus(interface: str, channel: str, bitrate: int) -> can.BusABC:
-    """Open a python-can bus; driver errors become :class:`HalError`."""
+    """Open a python-can bus; driver errors become :class:`HalError`.
+
+    An interface type python-can does not know, or a SocketCAN channel that is not a network
+    interface of this host, is a wrong job (:class:`HalConfigError`, naming the key).
+    """
+    if interface not in can.VALID_INTERFACES:
+        raise HalConfigError(f"backend.can.interface: got {interface!r}; expected one of python-can's "
+                             f"interfaces, e.g. socketcan, virtual, pcan")
+    if interface == "socketcan" and not os.path.exists(f"/sys/class/net/{channel}"):
+        raise HalConfigError(f"backend.can.channel: {channel!r} is not a network interface on this host; "
+                             f"expected a CAN interface such as can0 (ip link show type can)")
     try:
         return can.Bus(interface=interface, channel=channel, bitrate=bitrate)
     except (can.CanError, ImportError, OSError, ValueError) as err:

@@ -260,7 +260,17 @@ def test_reconnects_to_a_replugged_port(tmp_path: Path) -> None:
 
 
 def test_opening_a_missing_port_raises(tmp_path: Path) -> None:
+    """At start-up a port that does not exist is bad input naming the key (exit 2 in the CLI)."""
     backend = SerialBackend(_section(str(tmp_path / "no-such-tty")), sample_period_s=PERIOD_S)
+    with pytest.raises(HalConfigError, match="backend.serial.port: .* does not exist"):
+        backend.configure()
+    backend.close()
+
+
+def test_a_port_that_cannot_be_opened_raises_the_open_error(tmp_path: Path) -> None:
+    path = tmp_path / "not-a-tty"
+    path.write_text("")
+    backend = SerialBackend(_section(str(path)), sample_period_s=PERIOD_S)
     with pytest.raises(HalError, match="cannot open") as info:
         backend.configure()
     assert isinstance(info.value.__cause__, serial.SerialException)
