@@ -241,7 +241,8 @@ class Job:
         with self._fault_lock:
             if self.lifecycle.faulted or self.fault_fields:
                 return
-            # The samples taken when the fault was raised: the feed hold's latency is counted from here.
+            # Samples in the ring when the fault was raised: the feed hold's latency is counted
+            # from here (``ring_count`` of the ``feed_hold`` event).
             fields = {**fields, "at_sample": self.ring.count}
             self.fault_fields = {"reason": reason, **fields}
         log.error("fault", reason=reason, **fields)

@@ -324,7 +324,7 @@ class RealtimeRunner:
             except Exception as err:  # noqa: BLE001 - the fault stands whatever the backend says
                 log.error("safe_write_failed", error=f"{type(err).__name__}: {err}")
             else:
-                log.info("feed_hold", reason=reason, sample=job.ring.count, by="supervisor",
+                log.info("feed_hold", reason=reason, ring_count=job.ring.count, by="supervisor",
                          command_v=list(job.backend.safe_command()), written=True)
 
     def _supervise(self, sampler_thread: threading.Thread) -> str:

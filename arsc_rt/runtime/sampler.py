@@ -122,8 +122,8 @@ class Sampler:
         self.command = self.backend.safe_command()
         self.hold_sample = self.n
         self.on_fault(reason, dict(fields))
-        log.info("feed_hold", reason=reason, sample=self.n, boundary=self.boundary_index,
-                 command_v=list(self.command), written=written)
+        log.info("feed_hold", reason=reason, sample=self.n, ring_count=self.ring.count,
+                 boundary=self.boundary_index, command_v=list(self.command), written=written)
 
     def _check(self, sample: Sample) -> Boundary | None:
         """The per-sample guard; on a fault, feed hold now and the fault boundary."""
@@ -207,8 +207,8 @@ class Sampler:
             log.error("safe_write_failed", reason=self.fault, error=str(err))
         self.command = self.backend.safe_command()
         self.hold_sample = self.n
-        log.info("feed_hold", reason=self.fault, sample=self.n, boundary=self.boundary_index,
-                 command_v=list(self.command), written=written)
+        log.info("feed_hold", reason=self.fault, sample=self.n, ring_count=self.ring.count,
+                 boundary=self.boundary_index, command_v=list(self.command), written=written)
         return Boundary(self.boundary_index + 1, math.nan, [], 0, self.fault, self.command)
 
 

@@ -8,7 +8,7 @@ or one signal sent to the sampler process, under a real ``NOTIFY_SOCKET`` with
 - in FAULT, exit 3, with summary.json written and parsing;
 - with exactly one ``fault`` event, naming the task (and the exception, for a raise);
 - with the feed hold written: for a raise within 2 control periods of the fault (counted in
-  samples: the ``feed_hold`` sample against the fault's ``at_sample``); for a stall detected
+  samples: the ``feed_hold``'s ``ring_count`` against the fault's ``at_sample``); for a stall detected
   within the task's stall budget (``STALL_K`` × its deadline) plus two supervision polls;
 - with the safe command the last one the backend was given;
 - with no ``WATCHDOG=1`` after the fault (and some before it), and a ``STATUS=`` naming it.
@@ -96,7 +96,7 @@ def test_a_task_fault_ends_in_fault_with_feed_hold_and_no_watchdog(tmp_path, nam
     hold = holds[0]
     figures: dict[str, Any] = {"fault": fault["reason"], "task": fault["task"]}
     if kind == "raise":
-        periods = (hold["sample"] - fault["at_sample"]) / SPC
+        periods = (hold["ring_count"] - fault["at_sample"]) / SPC
         figures["hold_latency_periods"] = round(periods, 3)
         figures["hold_after_fault_ms"] = round((event_s(hold) - event_s(fault)) * 1e3, 2)
         assert 0 <= periods <= 2, figures

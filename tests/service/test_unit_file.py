@@ -97,11 +97,53 @@ def test_realtime_directives(unit: dict[str, dict[str, list[str]]]) -> None:
     priority = int(one(unit, "Service", "CPUSchedulingPriority"))
     limit = int(one(unit, "Service", "LimitRTPRIO"))
     assert 1 <= priority <= limit <= 99
-    caps = one(unit, "Service", "AmbientCapabilities").split()
-    assert {"CAP_SYS_NICE", "CAP_IPC_LOCK"} <= set(caps)
-    assert set(one(unit, "Service", "CapabilityBoundingSet").split()) == set(caps)
+    # SCHED_FIFO up to RLIMIT_RTPRIO and mlockall up to RLIMIT_MEMLOCK need no capability
+    # (sched(7), mlock(2)): the limits replace CAP_SYS_NICE and CAP_IPC_LOCK.
+    assert one(unit, "Service", "LimitMEMLOCK") == "infinity"
+    assert one(unit, "Service", "CapabilityBoundingSet") == ""
+    assert "AmbientCapabilities" not in unit["Service"]
     # RestrictRealtime=yes would forbid the SCHED_FIFO the service exists for.
     assert unit["Service"].get("RestrictRealtime", ["no"]) == ["no"]
+
+
+@pytest.mark.parametrize(("key", "expected"), [
+    ("SystemCallFilter", "@system-service"),
+    ("SystemCallErrorNumber", "EPERM"),
+    ("RemoveIPC", "yes"),
+    ("ProcSubset", "pid"),
+    ("PrivateMounts", "yes"),
+    ("IPAddressDeny", "any"),
+    ("KillMode", "mixed"),  # only the main process gets SIGTERM: a SIGTERM to the sampler alone is a fault
+])
+def test_hardening_directive(unit: dict[str, dict[str, list[str]]], key: str, expected: str) -> None:
+    assert one(unit, "Service", key) == expected
+
+
+def test_the_syscall_filter_keeps_what_the_realtime_settings_call() -> None:
+    """@system-service must allow sched_setscheduler, sched_setaffinity and mlockall."""
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze is not installed")
+    groups = {}
+    for name in ("@resources", "@memlock"):
+        out = subprocess.run(["systemd-analyze", "syscall-filter", name], capture_output=True, text=True).stdout
+        groups[name] = set(out.split())
+    listing = subprocess.run(["systemd-analyze", "syscall-filter", "@system-service"],
+                             capture_output=True, text=True).stdout.split()
+    assert "@resources" in listing and "@memlock" in listing
+    assert {"sched_setscheduler", "sched_setaffinity"} <= groups["@resources"]
+    assert "mlockall" in groups["@memlock"]
+
+
+def test_systemd_analyze_security_exposure_is_low() -> None:
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze is not installed")
+    proc = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(UNIT)], capture_output=True,
+                          text=True)
+    match = re.search(r"Overall exposure level for \S+: ([0-9.]+)", proc.stdout)
+    if match is None:
+        pytest.skip(f"this systemd-analyze has no offline security check: {proc.stderr.strip()[:200]}")
+    print(f"\nFIGURES systemd-analyze security: {match.group(1)}")
+    assert float(match.group(1)) <= 2.0
 
 
 def test_reference_priorities_fit_under_limit_rtprio(unit: dict[str, dict[str, list[str]]]) -> None:

@@ -1,0 +1,40 @@
+"""The estimator raising, over a real pty with the DAQ emulator: the feed hold reaches the wire.
+
+The emulator (:class:`arsc_rt.daqsim.SerialDaqSim`, what ``arsc-rt daq-sim --serial`` runs)
+serves the simulated bench on a new pseudo-terminal in this process and keeps every command
+frame it receives; the daemon runs ``configs/hil_serial.yaml`` on that pty in a subprocess
+with an estimator that raises at boundary 10. The last command on the wire must be the safe
+command, the drive having been commanded above it before.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from arsc_rt.config import load_job
+from arsc_rt.daqsim import SerialDaqSim
+from tests.faults.harness import Daemon, event_s
+from tests.hil.test_hil_serial import HIL_SERIAL
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.mark.parametrize("mode", ["thread", "process"])
+def test_an_estimator_fault_puts_the_safe_command_last_on_the_wire(tmp_path, mode):
+    cfg, _ = load_job(HIL_SERIAL)
+    with SerialDaqSim(cfg) as daq:
+        with Daemon(tmp_path / "run", spec="estimator:raise:10", job=HIL_SERIAL,
+                    sets=(f"backend.serial.port={daq.port}", f"timing.sampler={mode}")) as d:
+            d.finish()
+        received = list(daq.commands)
+    assert d.returncode == 3, d.other[-10:]
+    summary = d.summary
+    (fault,) = d.named("fault")
+    assert fault["task"] == "estimator" and "InjectedFault" in fault["error"]
+    safe_v = summary["safe_command_v"][0]
+    assert received and max(received) > safe_v + 0.5  # the drive was commanded above the safe value
+    assert received[-1] == pytest.approx(safe_v, abs=1e-3)
+    hold = [e for e in d.named("feed_hold") if e.get("written")][0]
+    print(f"\nFIGURES pty {mode}: {len(received)} commands on the wire, last {received[-1]:.3f} V "
+          f"(safe {safe_v} V, max before {max(received):.2f} V), hold {1e3 * (event_s(hold) - event_s(fault)):.1f} ms "
+          f"after the fault, {(hold['ring_count'] - fault['at_sample']) / 60:.2f} periods")
