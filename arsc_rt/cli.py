@@ -73,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run the daemon in real time on the configured backend")
     _add_job(p)
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds of sampling")
+    p.add_argument("--duration-s", type=float, default=None,
+                   help="stop after this many seconds of wall time from the start of sampling")
     p.add_argument("--out", default=None, help="run directory (default: record.dir/<job name>-<UTC time>)")
     p.add_argument("--law", default="arsc", choices=["arsc", "fixed_servo", "pi", "constant_feed", "oracle"], help=argparse.SUPPRESS)
     p.add_argument("--log", default="auto", choices=["auto", "json", "console"], help="log format")

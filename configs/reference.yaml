@@ -189,7 +189,7 @@ timing:
                              # in-process virtual bus). default: process
   ring_samples: 8192         # Capacity of the sample ring buffer, rows, >= 64 and at least 4 control
                              # periods of samples. default: 8192
-  realtime:                  # Real-time scheduling (needs LimitRTPRIO/LimitMEMLOCK or the capabilities, see systemd/).
+  realtime:                  # Real-time scheduling (LimitRTPRIO/LimitMEMLOCK in the unit, see systemd/).
     sched_fifo: true         # Run the threads under SCHED_FIFO. default: true
     sampler_priority: 80     # SCHED_FIFO priority of the sampler, 1..99. default: 80
     estimator_priority: 60   # SCHED_FIFO priority of the estimator, 1..99. default: 60

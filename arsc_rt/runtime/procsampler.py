@@ -231,7 +231,6 @@ class SamplerProcess:
         finally:
             child_conn.close()  # only the child holds its end: the parent's exit is the child's EOF
         self._expect("built", self.start_timeout_s)
-        log.info("sampler_process_started", pid=self._process.pid)
         self.backend = BackendProxy(self, job.backend, job.channels)
         self.sampler = SamplerProxy(self, self.backend, self.ring, job)
         job.attach_sampler_process(self.sampler, self.backend, self.ring)
@@ -312,6 +311,7 @@ class SamplerProcess:
             self.on_start()
         self._running = True
         self.send(("start",))
+        log.info("sampler_process_started", pid=self._process.pid if self._process is not None else None)
         stop_deadline: float | None = None
         while self.final is None:
             if self.stop.is_set() and stop_deadline is None:

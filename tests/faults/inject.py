@@ -6,6 +6,7 @@ A spec ``TASK:KIND:AT[:SECONDS]`` chooses one fault:
   for S seconds) in its step at boundary J;
 - ``gain:raise:N`` — the gain task's N-th solve raises;
 - ``recorder:raise:N`` — the record raises on its N-th row;
+- ``recorder:stall:N:S`` — the record's N-th row blocks for S seconds (a hung disk);
 - ``recorder:enospc:N`` — steps.csv is on a "disk" that is full from row N on: its file
   object raises ``OSError(ENOSPC)`` on the write that would hold row N;
 - ``sampler:raise:N`` / ``sampler:stall:N:S`` — the sampler (thread mode) raises on (or
@@ -76,11 +77,14 @@ class FullDiskFile:
 
     def __init__(self, fh: Any, at: int) -> None:
         self._fh, self._at, self._rows = fh, at, 0
+        self._logged = False
 
     def write(self, text: str) -> int:
         self._rows += text.count("\n")
         if self._rows > self._at:
-            log.warning("injected", task="recorder", kind="enospc", row=self._at)
+            if not self._logged:
+                self._logged = True
+                log.warning("injected", task="recorder", kind="enospc", row=self._at)
             raise OSError(errno.ENOSPC, "No space left on device")
         return self._fh.write(text)
 
@@ -88,7 +92,7 @@ class FullDiskFile:
         return getattr(self._fh, name)
 
 
-def _record(kind: str, at: int) -> type[RunRecord]:
+def _record(kind: str, at: int, seconds: float) -> type[RunRecord]:
     class FaultyRecord(RunRecord):
         def _open_stream(self, path: Any) -> Any:
             fh = super()._open_stream(path)
@@ -97,9 +101,11 @@ def _record(kind: str, at: int) -> type[RunRecord]:
             return fh
 
         def row(self, values: Any) -> None:
-            if kind == "raise" and self.rows + 1 == at:
-                log.warning("injected", task="recorder", kind="raise", row=at)
-                raise InjectedFault(f"injected into the record at row {at}")
+            if kind in ("raise", "stall") and self.rows + 1 == at:
+                log.warning("injected", task="recorder", kind=kind, row=at)
+                if kind == "raise":
+                    raise InjectedFault(f"injected into the record at row {at}")
+                time.sleep(seconds)
             super().row(values)
 
     return FaultyRecord
@@ -129,8 +135,8 @@ def install(spec: str, setattr_: Callable[[Any, str, Any], None] = setattr) -> N
         setattr_(engine, "EstimatorTask", _estimator(kind, at, seconds))
     elif task == "gain" and kind == "raise":
         setattr_(engine, "GainTask", _gain(at))
-    elif task == "recorder" and kind in ("raise", "enospc"):
-        setattr_(engine, "RunRecord", _record(kind, at))
+    elif task == "recorder" and kind in ("raise", "stall", "enospc"):
+        setattr_(engine, "RunRecord", _record(kind, at, seconds))
     elif task == "sampler" and kind in ("raise", "stall"):
         setattr_(engine, "Sampler", _sampler(kind, at, seconds))
     else:

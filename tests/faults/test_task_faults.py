@@ -16,13 +16,14 @@ or one signal sent to the sampler process, under a real ``NOTIFY_SOCKET`` with
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 from typing import Any
 
 import pytest
 
-from arsc_rt.runtime.realtime import STALL_K, SUPERVISE_S
+from arsc_rt.runtime.realtime import MIN_STALL_S, RECORD_STALL_S, STALL_K, SUPERVISE_S
 from tests.faults.harness import Daemon, event_s, sampler_pids
 
 pytestmark = pytest.mark.timeout(60)
@@ -39,6 +40,7 @@ CASES = [
     ("sampler-raise", "thread", "sampler:raise:400", None, "task_failed", "sampler", "raise"),
     ("sampler-stall", "thread", "sampler:stall:400:3", None, "task_stalled", "sampler", "stall"),
     ("estimator-stall", "thread", "estimator:stall:8:3", None, "task_stalled", "estimator", "stall"),
+    ("recorder-stall", "thread", "recorder:stall:8:4", None, "record_failed", "recorder", "stall"),
     ("estimator-raise", "process", "estimator:raise:8", None, "task_failed", "estimator", "raise"),
     ("gain-raise", "process", "gain:raise:3", None, "task_failed", "gain", "raise"),
     ("recorder-raise", "process", "recorder:raise:8", None, "record_failed", "recorder", "raise"),
@@ -73,8 +75,6 @@ def test_a_task_fault_ends_in_fault_with_feed_hold_and_no_watchdog(tmp_path, nam
             d.wait_event("mode_change", new="AUTO")
             time.sleep(0.45)
             (pid,) = sampler_pids(d)
-            import os
-
             os.kill(pid, sig)
             sent_s = time.time()
         d.finish()
@@ -102,7 +102,8 @@ def test_a_task_fault_ends_in_fault_with_feed_hold_and_no_watchdog(tmp_path, nam
         assert 0 <= periods <= 2, figures
     elif kind == "stall":
         figures["stalled_s"], figures["budget_s"] = fault["stalled_s"], fault["budget_s"]
-        assert fault["budget_s"] == pytest.approx(max(STALL_K * 0.15, 0.25))
+        expected = RECORD_STALL_S if task == "recorder" else max(STALL_K * 0.15, MIN_STALL_S)
+        assert fault["budget_s"] == pytest.approx(expected)
         assert fault["stalled_s"] <= fault["budget_s"] + 2 * SUPERVISE_S + 0.05, figures
         if sent_s is not None:
             figures["hold_after_sigstop_s"] = round(event_s(hold) - sent_s, 3)
