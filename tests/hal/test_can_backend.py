@@ -226,8 +226,15 @@ def test_bad_sections_are_rejected_up_front(extra: dict[str, Any], message: str)
         CanBackend(_section("unused", **extra), sample_period_s=PERIOD_S)
 
 
-def test_unknown_interface_is_a_hal_error() -> None:
+def test_unknown_interface_is_a_config_error_naming_the_key() -> None:
     backend = CanBackend(_section("x", interface="no_such_interface"), sample_period_s=PERIOD_S)
-    with pytest.raises(HalError, match="cannot open"):
+    with pytest.raises(HalConfigError, match="backend.can.interface: got 'no_such_interface'"):
+        backend.configure()
+    backend.close()
+
+
+def test_a_socketcan_channel_that_does_not_exist_is_a_config_error_naming_the_key() -> None:
+    backend = CanBackend(_section("nosuchcan7", interface="socketcan"), sample_period_s=PERIOD_S)
+    with pytest.raises(HalConfigError, match="backend.can.channel: 'nosuchcan7' is not a network interface"):
         backend.configure()
     backend.close()
