@@ -39,11 +39,10 @@ from arsc_rt.runtime.clock import MonotonicClock
 from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.procsampler import ESTIMATOR_BUSY, GAIN_BUSY, SamplerProcess
 from arsc_rt.runtime.sampler import Boundary, SamplerLoop
+from arsc_rt.runtime.supervisor import STALL_K
 
 log = structlog.get_logger("arsc_rt.realtime")
 
-#: A task is stalled when its cycle has not completed within STALL_K × its deadline.
-STALL_K = 4
 #: Floor of every stall budget: below it, the host's scheduling noise alone would trip it.
 MIN_STALL_S = 0.25
 #: Stall budget of one write of the record (a disk may pause; the queue absorbs that).

@@ -23,7 +23,7 @@ import structlog
 from arsc_rt.runtime.clock import Clock
 from arsc_rt.runtime.measure import MeasurementChain
 from arsc_rt.runtime.ring import RingBuffer
-from arsc_rt.runtime.supervisor import SampleGuard
+from arsc_rt.runtime.supervisor import STALL_K, SampleGuard
 from arsc_rt.runtime.tasks import RateLimitedLog
 from hal.base import Backend, HalError, Sample
 
@@ -93,6 +93,8 @@ class Sampler:
         self.boundary_index = 0
         self.fault: str | None = None
         self.late_commands = 0
+        #: Consecutive boundaries without a new command.
+        self.late_run = 0
         self.force_index = guard.force_index
         self.command: tuple[float, ...] = backend.safe_command()
         self._hold: str | None = None
@@ -184,8 +186,18 @@ class Sampler:
         if command is None:
             if self.boundary_index > 1:
                 self.late_commands += 1  # estimator late or absent: hold the previous command
+                self.late_run += 1
                 self.late_log.hit(boundary=self.boundary_index)
+                if self.late_run > STALL_K:
+                    # No new command for more than STALL_K periods: the estimator (or, with a
+                    # sampler process, the whole parent) has stopped. Never hold the feed on.
+                    control_s = self.spc * self.backend.sample_period_s
+                    self._fault("task_stalled", task="estimator", detail="no command from the estimator",
+                                stalled_s=round(self.late_run * control_s, 3),
+                                budget_s=round(STALL_K * control_s, 3), late_periods=self.late_run)
+                    return Boundary(self.boundary_index, sample.t_s, [], 0, self.fault, self.command)
         else:
+            self.late_run = 0
             try:
                 self.backend.write(command)
             except HalError as err:

@@ -17,6 +17,11 @@ import structlog
 
 log = structlog.get_logger("arsc_rt.supervisor")
 
+#: A task is stalled when its cycle has not completed within STALL_K × its deadline: the
+#: runner's supervision (on the wall clock) and the sampler's own count of control periods
+#: without a new command both use it.
+STALL_K = 4
+
 
 class State(enum.Enum):
     UNCONFIGURED = "UNCONFIGURED"

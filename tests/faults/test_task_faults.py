@@ -23,7 +23,8 @@ from typing import Any
 
 import pytest
 
-from arsc_rt.runtime.realtime import MIN_STALL_S, RECORD_STALL_S, STALL_K, SUPERVISE_S
+from arsc_rt.runtime.realtime import MIN_STALL_S, RECORD_STALL_S, SUPERVISE_S
+from arsc_rt.runtime.supervisor import STALL_K
 from tests.faults.harness import Daemon, event_s, sampler_pids
 
 pytestmark = pytest.mark.timeout(60)
