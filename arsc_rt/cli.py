@@ -204,7 +204,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise
     _print_summary(summary)
     print(f"{'record':>24}: {out}")
-    return EXIT_FAULT if summary["final_state"] == "FAULT" else EXIT_OK
+    # A fault after a clean stop (the record failing to close, say) is still a runtime fault.
+    return EXIT_FAULT if summary["final_state"] == "FAULT" or summary.get("fault") else EXIT_OK
 
 
 def cmd_design(args: argparse.Namespace) -> int:

@@ -25,6 +25,7 @@ As a program, for the daemon in a subprocess::
 from __future__ import annotations
 
 import errno
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -73,10 +74,13 @@ def _gain(at: int) -> type[GainTask]:
 
 
 class FullDiskFile:
-    """A text file object on a disk that is full from row ``at`` on (the header is row 0)."""
+    """A text file object on a disk that is full from row ``at`` on (the header is row 0).
 
-    def __init__(self, fh: Any, at: int) -> None:
-        self._fh, self._at, self._rows = fh, at, 0
+    ``code`` is the errno raised: ENOSPC (full), EIO (a failing disk), EDQUOT ...
+    """
+
+    def __init__(self, fh: Any, at: int, code: int = errno.ENOSPC) -> None:
+        self._fh, self._at, self._rows, self._code = fh, at, 0, code
         self._logged = False
 
     def write(self, text: str) -> int:
@@ -85,7 +89,7 @@ class FullDiskFile:
             if not self._logged:
                 self._logged = True
                 log.warning("injected", task="recorder", kind="enospc", row=self._at)
-            raise OSError(errno.ENOSPC, "No space left on device")
+            raise OSError(self._code, os.strerror(self._code))
         return self._fh.write(text)
 
     def __getattr__(self, name: str) -> Any:

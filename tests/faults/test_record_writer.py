@@ -46,18 +46,20 @@ def test_a_hung_disk_never_blocks_the_control_path_and_a_full_queue_is_a_failure
     assert writer.dropped > 0
 
 
-def test_a_full_disk_is_reported_once_and_later_rows_are_dropped(tmp_path):
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EIO])
+def test_a_full_or_failing_disk_is_reported_once_and_later_rows_are_dropped(tmp_path, code):
     failures: list[BaseException] = []
 
     class Full(RunRecord):
         def _open_stream(self, path):
-            return inject.FullDiskFile(super()._open_stream(path), 3)
+            return inject.FullDiskFile(super()._open_stream(path), 3, code)
 
     writer = RecordWriter(Full(tmp_path / "run", ["a"]), failures.append)
     for i in range(50):
         writer.row([i])
     writer.close()
-    assert len(failures) == 1 and isinstance(failures[0], OSError) and failures[0].errno == errno.ENOSPC
+    assert len(failures) == 1 and isinstance(failures[0], OSError) and failures[0].errno == code
+    assert writer.dropped > 0
 
 
 def test_the_summary_goes_into_its_reserved_space_on_a_full_disk(tmp_path):
