@@ -151,10 +151,11 @@ class RealtimeRunner:
             except BaseException as err:  # noqa: BLE001 - every exception of a task is a fault
                 if task == "sampler" and self.process is None:
                     # The sampler thread owned the backend: write the hold here, on its way out.
-                    sampler = self.job.sampler
-                    sampler._fault("task_failed", task=task, error=f"{type(err).__name__}: {err}")
-                else:
-                    self.job.task_failed(task, err)
+                    try:
+                        self.job.sampler._fault("task_failed", task=task, error=f"{type(err).__name__}: {err}")
+                    except Exception:  # noqa: BLE001 - the backend is broken too: the supervisor holds
+                        pass
+                self.job.task_failed(task, err)  # (a no-op when the line above reported it)
 
         return run
 
@@ -257,6 +258,9 @@ class RealtimeRunner:
         for t in threads:
             t.join(timeout=2.0)
         job.t_end_s = job.sampler.n * job.period_s
+        job.estimator.stats.overrun_log.final()
+        if job.gain_task is not None:
+            job.gain_task.stats.overrun_log.final()
         job.shutdown(reason)
         if old_switch is not None:
             rt.set_switch_interval(old_switch)
