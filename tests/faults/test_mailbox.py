@@ -60,8 +60,13 @@ def test_every_posted_result_is_taken_or_replaced_by_a_newer_one(fast_switching)
     assert taken[-1] == N  # the newest result is always delivered
 
 
-def test_a_racy_read_then_clear_mailbox_is_caught_by_the_same_check(fast_switching):
-    """The check above can fail: the unlocked read-then-clear the mailbox replaced loses results."""
+def test_a_racy_read_then_clear_mailbox_is_caught_by_the_same_check():
+    """The check above can fail: an unlocked read-then-clear loses a result posted in between.
+
+    The interleaving is forced (the writer posts while the reader is between its read and its
+    clear), so this shows deterministically what the hammering above looks for.
+    """
+    in_window, posted = threading.Event(), threading.Event()
 
     class Racy:
         item = None
@@ -72,19 +77,33 @@ def test_a_racy_read_then_clear_mailbox_is_caught_by_the_same_check(fast_switchi
 
         def take(self):
             item = self.item
-            for _ in range(20):  # widen the window between the read and the clear
-                pass
+            if item == 1:  # open the window once
+                in_window.set()
+                posted.wait(5)
             self.item = None
             return item
 
-    lost = 0
-    for _ in range(5):
-        box = Racy()
-        taken, replaced = hammer(box.post, box.take)
-        lost += N - len(set(taken + replaced))
-        if lost:
-            break
-    assert lost > 0
+    box = Racy()
+    replaced: list[int] = []
+    box.post(1)
+
+    def writer() -> None:
+        in_window.wait(5)
+        old = box.post(2)
+        if old is not None:
+            replaced.append(old)
+        posted.set()
+
+    t = threading.Thread(target=writer)
+    t.start()
+    taken = [box.take()]
+    t.join(5)
+    rest = box.take()
+    if rest is not None:
+        taken.append(rest)
+    # Result 2 was neither taken nor replaced: lost. (The locked Mailbox serialises the two.)
+    assert sorted(taken + replaced) != [1, 2]
+    assert 2 not in taken
 
 
 def test_the_gain_task_collects_through_the_locked_mailbox(fast_switching):
