@@ -340,6 +340,11 @@ class Job:
             self.backend.write_safe()
         except HalError as err:
             log.error("safe_write_failed", error=str(err))
+        else:
+            if self.lifecycle.faulted and self.sampler.fault is None:
+                # The sampler ended before it wrote the hold the fault asked for: this is it.
+                log.info("feed_hold", reason=self.lifecycle.fault_reason, ring_count=self.ring.count,
+                         by="shutdown", command_v=list(self.backend.safe_command()), written=True)
         self.close_record()
         try:
             self.backend.close()

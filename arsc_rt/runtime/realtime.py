@@ -248,6 +248,12 @@ class RealtimeRunner:
         reason = self._supervise(sampler_thread)
         if job.lifecycle.faulted:
             self.notifier.status(self._fault_status())
+            # Let the sampler write the feed hold itself on its next sample (it may be inside a
+            # read that waits for a frame) before its loop is told to stop.
+            deadline = time.monotonic() + max(0.1, 4 * job.period_s)
+            while (self.process is None and job.sampler.fault is None and sampler_thread.is_alive()
+                   and time.monotonic() < deadline):
+                time.sleep(job.period_s / 4)
         self.notifier.stopping()
         self.loop.stop.set()
         # The relay ends with the child's final report (safe output written, backend closed).
@@ -334,11 +340,19 @@ class RealtimeRunner:
         job = self.job
         next_status = time.monotonic()
         warned = False
+        prev_s = time.monotonic()
         while True:
             time.sleep(SUPERVISE_S)
             now = time.monotonic()
+            gap, prev_s = now - prev_s, now
             if job.lifecycle.faulted:
                 return "fault"
+            if gap > MIN_STALL_S:
+                # This thread was itself stopped (the whole process, say): the other tasks'
+                # clocks are as stale as its own. Let them report what happened meanwhile first.
+                time.sleep(4 * SUPERVISE_S)
+                prev_s = time.monotonic()
+                continue
             problem = self.check_tasks(now)
             if problem is not None:
                 self._on_problem(*problem)
