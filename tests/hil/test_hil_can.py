@@ -157,7 +157,8 @@ def test_can_hil_virtual_bus_regulates_within_the_bound(tmp_path: Path) -> None:
     assert run.daq.error is None, run.daq.error
     assert summary["final_state"] == "FINALIZED" and summary["finished_reason"] == "duration"
     assert summary["backend"] == "can"
-    assert summary["machining_time_s"] == pytest.approx(HIL_DURATION_S, abs=0.2)
+    # The duration is wall time; the tick count falls short of it by the ticks a loaded host passed over.
+    assert HIL_DURATION_S - 1.0 <= summary["machining_time_s"] <= HIL_DURATION_S + 0.2
     assert not run.named("fault")
     assert_regulated(measured, min_samples=reference["error_samples"] - 5)
     stats = summary["backend_stats"]

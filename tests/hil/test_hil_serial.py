@@ -392,7 +392,9 @@ def test_serial_hil_two_processes_regulates_within_the_bound(tmp_path: Path) -> 
            daemon_threads=";".join(summary["realtime_applied"] + summary["realtime_unavailable"]) or "-")
     assert summary["final_state"] == "FINALIZED" and summary["finished_reason"] == "duration"
     assert summary["backend"] == "serial"
-    assert summary["machining_time_s"] == pytest.approx(HIL_DURATION_S, abs=0.2)
+    # --duration-s is wall time; machining_time_s counts the sampler's ticks, which fall short of
+    # it by the ticks a loaded host passed over (their frames are still measured, in the next read).
+    assert HIL_DURATION_S - 1.0 <= summary["machining_time_s"] <= HIL_DURATION_S + 0.2
     assert not run.named("fault")
     # The force is regulated within the bound of the in-process simulation …
     assert_regulated(measured, min_samples=reference["error_samples"] - 5)
