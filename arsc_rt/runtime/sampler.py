@@ -61,6 +61,11 @@ class CommandSlot:
     def post(self, boundary_index: int, values: tuple[float, ...]) -> None:
         self._slot = (boundary_index, values)  # one reference assignment: atomic under the GIL
 
+    def latest_index(self) -> int | None:
+        """The boundary the newest posted command is for (None: nothing posted yet)."""
+        slot = self._slot
+        return slot[0] if slot is not None else None
+
     def take(self, boundary_index: int) -> tuple[float, ...] | None:
         slot = self._slot
         if slot is not None and slot[0] == boundary_index:
@@ -93,8 +98,9 @@ class Sampler:
         self.boundary_index = 0
         self.fault: str | None = None
         self.late_commands = 0
-        #: Consecutive boundaries without a new command.
-        self.late_run = 0
+        #: Consecutive boundaries at which nothing new had been posted, and the last post seen.
+        self.quiet_run = 0
+        self._seen_post: int | None = None
         self.force_index = guard.force_index
         self.command: tuple[float, ...] = backend.safe_command()
         self._hold: str | None = None
@@ -183,21 +189,25 @@ class Sampler:
         command = self.slot.take(self.boundary_index)
         if self._hold is not None:
             return self._write_hold()  # asked for while this tick read (a stalled read, say)
+        posted = self.slot.latest_index()
+        if posted != self._seen_post or self.boundary_index <= 1:
+            self._seen_post, self.quiet_run = posted, 0
+        else:
+            self.quiet_run += 1
+            if self.quiet_run > STALL_K:
+                # Nothing posted for more than STALL_K periods (late commands still count as
+                # posted): the estimator, or with a sampler process the whole parent, has
+                # stopped. Never hold the feed on.
+                control_s = self.spc * self.backend.sample_period_s
+                self._fault("task_stalled", task="estimator", detail="no command from the estimator",
+                            stalled_s=round(self.quiet_run * control_s, 3),
+                            budget_s=round(STALL_K * control_s, 3), quiet_periods=self.quiet_run)
+                return Boundary(self.boundary_index, sample.t_s, [], 0, self.fault, self.command)
         if command is None:
             if self.boundary_index > 1:
                 self.late_commands += 1  # estimator late or absent: hold the previous command
-                self.late_run += 1
                 self.late_log.hit(boundary=self.boundary_index)
-                if self.late_run > STALL_K:
-                    # No new command for more than STALL_K periods: the estimator (or, with a
-                    # sampler process, the whole parent) has stopped. Never hold the feed on.
-                    control_s = self.spc * self.backend.sample_period_s
-                    self._fault("task_stalled", task="estimator", detail="no command from the estimator",
-                                stalled_s=round(self.late_run * control_s, 3),
-                                budget_s=round(STALL_K * control_s, 3), late_periods=self.late_run)
-                    return Boundary(self.boundary_index, sample.t_s, [], 0, self.fault, self.command)
         else:
-            self.late_run = 0
             try:
                 self.backend.write(command)
             except HalError as err:

@@ -71,9 +71,9 @@ def test_a_stopped_parent_makes_the_sampler_process_hold_the_feed_on_its_own(tmp
     assert d.returncode == 3, d.other[-10:]
     (fault,) = d.named("fault")
     assert fault["reason"] == "task_stalled" and fault["task"] == "estimator", fault
-    assert fault["late_periods"] == STALL_K + 1
+    assert fault["quiet_periods"] == STALL_K + 1
     safe_v = d.summary["safe_command_v"][0]
     assert before_v > safe_v + 0.5
     assert during_v == pytest.approx(safe_v, abs=1e-3)
     print(f"\nFIGURES parent SIGSTOP: drive {before_v:.2f} V before, {during_v:.3f} V while the parent was stopped "
-          f"(held after {fault['late_periods']} periods without a command, {fault['stalled_s']} s)")
+          f"(held after {fault['quiet_periods']} periods without a command, {fault['stalled_s']} s)")

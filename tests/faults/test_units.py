@@ -1,6 +1,12 @@
-"""The record off the control path: a slow, hung or full disk never blocks the caller, and a
-failure is reported once; summary.json survives a full disk; a record that cannot be opened
-leaves nothing behind. Plus the virtual clock: a task that raises is a fault there too."""
+"""In-process checks of the fault paths.
+
+- The record off the control path: a slow, hung or full disk never blocks the caller, and a
+  failure is reported once; summary.json survives a full disk; a record that cannot be
+  opened leaves nothing behind.
+- The virtual clock: a task that raises is a fault there too.
+- The sampler's own stall check: commands that come late are held, no command at all for
+  more than STALL_K periods is a stall with feed hold.
+"""
 
 from __future__ import annotations
 
@@ -95,3 +101,37 @@ def test_a_raising_task_on_the_virtual_clock_is_a_fault_with_feed_hold(tmp_path,
     assert "InjectedFault" in summary["fault"]["error"]
     assert summary["last_command_v"] == summary["safe_command_v"]
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["final_state"] == "FAULT"
+
+
+def _boundaries(job, n, post):
+    """Tick the job's sampler through ``n`` boundaries; ``post(j)`` may post after boundary j."""
+    seen = []
+    while len(seen) < n:
+        b = job.sampler.tick()
+        if b is None:
+            continue
+        seen.append(b)
+        if b.fault is not None:
+            break
+        post(b.index)
+    return seen
+
+
+def test_a_lagging_estimator_is_held_but_a_silent_one_is_a_stall():
+    from arsc_rt.runtime.supervisor import STALL_K
+
+    cfg, raw = load(CUTTING, "timing.sampler=thread")
+    lagging = Job(cfg, raw, None)
+    lagging.configure()
+    lagging.activate()
+    # Every command arrives one boundary too late: held (late_commands), never a stall.
+    seen = _boundaries(lagging, 20, lambda j: lagging.slot.post(j, (1.0,)))
+    assert all(b.fault is None for b in seen) and lagging.sampler.late_commands == 19
+    silent = Job(cfg, raw, None)
+    silent.configure()
+    silent.activate()
+    silent.slot.post(2, (1.0,))
+    seen = _boundaries(silent, 20, lambda j: None)
+    assert seen[-1].fault == "task_stalled" and silent.fault_fields["task"] == "estimator"
+    assert silent.fault_fields["quiet_periods"] == STALL_K + 1
+    assert silent.backend.last_command == silent.backend.safe_command()
