@@ -32,7 +32,7 @@ def backend_section(cfg: JobConfig) -> dict[str, Any]:
     else:
         assert b.serial is not None
         section = b.serial.model_dump(mode="python")
-    section["safe_command_v"] = min(max(0.0, cfg.actuator.min_v), cfg.actuator.max_v)
+    section["safe_command_v"] = cfg.safe_command_v  # the feed-stop command, validated inside the limits
     return section
 
 
