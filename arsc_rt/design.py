@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from arsc_rt.config.schema import JobConfig
-from arsc_rt.control import ClosedLoop, assumption_report, desired_coefficients, place_poles_theta
+from arsc_rt.control import ClosedLoop, InternalModel, assumption_report, desired_coefficients, place_poles_theta
 from arsc_rt.runtime import build
 
 
@@ -76,3 +76,257 @@ def format_design(rep: dict[str, Any]) -> str:
     v = rep["verdict"]
     lines.append(f"  verdict: {'ACCEPTED' if v['accepted'] else 'REJECTED'} ({v['reason']})")
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ automatic robust design
+def _lam_range(cfg: JobConfig) -> tuple[float, float]:
+    """The declared process-gain range as weights λ on the model's adaptation direction.
+
+    With learning cuts at two depths d1 (the job's start) and d2, λ = 0 is d1 and λ = 1 is d2,
+    and a depth d of a material ``f`` times harder or softer is λ = (d·f − d1)/(d2 − d1). From
+    one cut (the process-gain direction) λ is the relative change of the process gain.
+    """
+    com = cfg.commission
+    f = com.material_factor
+    depths = com.depths_mm or []
+    rng = com.depth_range_mm or ([min(depths), max(depths)] if depths else None)
+    if len(depths) >= 2:
+        d1 = depths[0]
+        d2 = max(depths, key=lambda d: abs(d - d1))
+        lo, hi = (min(rng[0] / f, rng[1] * f), max(rng[0] / f, rng[1] * f))
+        a, b = (lo - d1) / (d2 - d1), (hi - d1) / (d2 - d1)
+        return (min(a, b), max(a, b))
+    ratio = (rng[1] / rng[0]) if rng else 1.0
+    return (1.0 / f - 1.0, ratio * f - 1.0)
+
+
+def _plant_thetas(cfg: JobConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    lt = cfg.commission.learned_thetas
+    if not lt or len(lt) < 2:
+        return None
+    a, b = np.array(lt[0], dtype=float), np.array(lt[1], dtype=float)
+    if a.shape != np.shape(cfg.model.theta0) or b.shape != a.shape:
+        return None
+    return a, b
+
+
+def _forgetting(cfg: JobConfig, a: int) -> tuple[float, ...]:
+    f = cfg.estimator.forgetting
+    return tuple(float(v) for v in f) if isinstance(f, list) else (float(f),) * a
+
+
+def _lam_double(cfg: JobConfig) -> float:
+    depths = cfg.commission.depths_mm or []
+    if len(depths) >= 2:
+        d1 = depths[0]
+        d2 = max(depths, key=lambda d: abs(d - d1))
+        return d1 / (d2 - d1)
+    return 1.0
+
+
+def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSpec":
+    from arsc_rt.control.tuning import DesignSpec, pad_poles
+
+    structure = build.model_structure(cfg)
+    im = build.internal_model(cfg)
+    reg = structure.regulated[0]
+    dirs = cfg.model.directions
+    theta0 = np.array(cfg.model.theta0, dtype=float)
+    if dirs is not None and dirs[reg]:
+        direction = np.array(dirs[reg][0], dtype=float)
+    else:
+        from arsc_rt.control import process_gain_mask
+
+        direction = np.where(process_gain_mask(structure, reg), theta0[reg], 0.0)
+    outs = cfg.measurement.outputs
+    y_scale = outs[reg].scale
+    sp = cfg.setpoint.value
+    act = cfg.actuator
+    v_entry = cfg.safety.idle_feed_mm_min / act.feed_per_volt_mm_min if act.feed_per_volt_mm_min > 0 else act.min_v
+    noise_n = cfg.commission.noise_n if cfg.commission.noise_n is not None else 0.01 * abs(sp)
+    tmp = ClosedLoop(structure, im, _template_structure())
+    lo, hi = build.u_limits_nd(cfg)
+    return DesignSpec(
+        structure=structure, internal_model=im, theta0=theta0, direction=direction, lam_range=_lam_range(cfg),
+        poles=tuple(pad_poles(poles if poles is not None else cfg.control.pole_list(), tmp.M)),
+        u_min=lo, u_max=hi, y_ref=sp / y_scale, u_entry=min(max(v_entry, act.min_v), act.max_v) / act.scale_v,
+        noise_sd=noise_n / y_scale, period_s=cfg.control.period_s,
+        parameter_uncertainty=cfg.commission.parameter_uncertainty,
+        max_compensator_radius=min(cfg.control.acceptance.max_compensator_radius, 0.95),
+        plant_thetas=_plant_thetas(cfg),
+        policy=build.policy(cfg), lam_double=_lam_double(cfg), forgetting=_forgetting(cfg, structure.n_outputs),
+    )
+
+
+def _template_structure():
+    from arsc_rt.control import GainStructure
+    from arsc_rt.control.tuning import SEEDS_FIXED, gain_structure_for
+
+    g = gain_structure_for(SEEDS_FIXED)
+    return GainStructure(g["G0"], g["G1"], g["G2"], g["Ky"], g["Ke"], g["Kn"])
+
+
+def _pole_specs(poles: tuple[complex, ...]) -> list[dict[str, Any]]:
+    """Poles in the config's form: real ones and conjugate pairs (r∠±deg), repeats merged."""
+    out: list[dict[str, Any]] = []
+    for p in poles:
+        if p.imag < -1e-12:
+            continue
+        r, deg = round(abs(p), 6), round(float(np.degrees(np.angle(p))), 4) if abs(p.imag) > 1e-12 else 0.0
+        spec: dict[str, Any] = {"r": r} if deg == 0.0 else {"r": r, "deg": deg}
+        if out and {k: v for k, v in out[-1].items() if k != "times"} == spec:
+            out[-1]["times"] = out[-1].get("times", 1) + 1
+        else:
+            out.append(spec)
+    return out
+
+
+def auto_design(cfg: JobConfig, poles: list[complex] | None = None) -> dict[str, Any]:
+    """The automatic robust design for the job's pole case; a JSON/YAML-ready report.
+
+    ``report["config"]`` holds the settings to write into the job: the gain structure with
+    its fixed entries, the poles (padded with the fixed modes at z = 0) and the soft entry.
+    """
+    from arsc_rt.control.tuning import FIXED_NAMES, gain_structure_for, robust_design
+
+    spec = design_spec(cfg, poles)
+    res = robust_design(spec)
+    best = res.best
+
+    def cand(c: Any) -> dict[str, Any]:
+        return {
+            "fixed": dict(zip(FIXED_NAMES, (round(v, 6) for v in c.fixed))),
+            "feasible": bool(c.feasible),
+            "reason": c.reason,
+            "compensator_radius": round(float(c.compensator_radius), 6),
+            "robust_radius": round(float(c.robust_radius), 6),
+            "other_parameters_radius": round(float(c.other_radius), 6),
+            "max_abs_gain": round(float(c.max_gain), 6),
+            "simulated": {k: round(float(v), 6) for k, v in c.sim.items()},
+            "entry_ramp_s": c.entry_ramp_s,
+        }
+
+    config = {
+        "control.structure": gain_structure_for([round(v, 6) for v in best.fixed]),
+        "poles": _pole_specs(best.poles),
+        "setpoint.entry_ramp_s": float(best.entry_ramp_s),
+    }
+    return {
+        "job": cfg.job.name,
+        "accepted": bool(res.feasible),
+        "reason": "ok" if res.feasible else best.reason,
+        "lambda_range": [round(v, 6) for v in spec.lam_range],
+        "requested_poles": [_c(p) for p in res.requested_poles],
+        "designed_poles": [_c(p) for p in best.poles],
+        "pole_scale": res.pole_scale,
+        "design": cand(best),
+        "seeds_fixed_gains": cand(res.seeds),
+        "candidates_evaluated": res.evaluated,
+        "notes": res.notes,
+        "config": config,
+    }
+
+
+def format_auto(rep: dict[str, Any]) -> str:
+    d = rep["design"]
+    lines = [f"automatic robust design of {rep['job']}: {'ACCEPTED' if rep['accepted'] else 'REFUSED'}"
+             + ("" if rep["accepted"] else f" ({rep['reason']})"),
+             f"  process-gain range λ ∈ [{rep['lambda_range'][0]:.3g}, {rep['lambda_range'][1]:.3g}] along the "
+             f"adaptation direction; {rep['candidates_evaluated']} candidates evaluated",
+             "  fixed entries: " + ", ".join(f"{k} = {v:.4g}" for k, v in d["fixed"].items()),
+             f"  compensator radius {d['compensator_radius']:.3g}, closed-loop radius at ±gain error "
+             f"{d['robust_radius']:.3g}, at ±error on every parameter {d['other_parameters_radius']:.3g}, "
+             f"max |gain| {d['max_abs_gain']:.3g}",
+             "  simulated on the learned model: " + ", ".join(f"{k} {v:.3g}" for k, v in d["simulated"].items())
+             + f", soft entry {d['entry_ramp_s']:g} s"]
+    s = rep["seeds_fixed_gains"]
+    lines.append(f"  the seeds' fixed gains (000 eq. 32): {'feasible' if s['feasible'] else 'infeasible: ' + s['reason']}")
+    for n in rep["notes"]:
+        lines.append(f"  note: {n}")
+    return "\n".join(lines)
+
+
+def merge_learned(raw: dict[str, Any], model: dict[str, Any], noise_n: float | None,
+                  learned_thetas: list[Any] | None = None) -> dict[str, Any]:
+    """The job mapping with a learned ``model:`` block, its pole cases padded to the new order.
+
+    The poles of every case keep their non-zero values; poles at z = 0 fill up to the closed-loop
+    order of the learned structure (its fixed modes). A case's own settings (``set``) that
+    belonged to the previous model or design are dropped: the design makes them anew.
+    """
+    import copy
+
+    from arsc_rt.control import ModelStructure
+    from arsc_rt.control.tuning import pad_poles
+    from arsc_rt.config.schema import PoleSpec
+
+    out = copy.deepcopy(raw)
+    out["model"] = {**(out.get("model") or {}), **model}
+    if noise_n is not None:
+        out.setdefault("commission", {})
+        out["commission"] = {**(out["commission"] or {}), "noise_n": float(f"{noise_n:.6g}")}
+    if learned_thetas is not None:
+        out.setdefault("commission", {})
+        out["commission"] = {**(out["commission"] or {}), "learned_thetas": learned_thetas}
+    st = ModelStructure(n_outputs=len(out["measurement"]["outputs"]), n_inputs=model.get("inputs", 1),
+                        n=model["n"], m=model["m"], d=model["d"], comp_delay=model.get("computational_delay", 1),
+                        regulated=tuple(model.get("regulated", [0])))
+    M = ClosedLoop(st, InternalModel.constant(), _template_structure()).M
+    control = out["control"]
+    control["structure"] = {k: v for k, v in _template_config().items()}
+    cases = control.get("pole_cases") or {}
+    for key, entry in list(cases.items()):
+        specs = entry["poles"] if isinstance(entry, dict) else entry
+        poles: list[complex] = []
+        for s in specs:
+            poles.extend(PoleSpec.model_validate(s).expand())
+        cases[key] = _pole_specs(tuple(pad_poles(poles, M)))
+    if control.get("poles") is not None:
+        poles = []
+        for s in control["poles"]:
+            poles.extend(PoleSpec.model_validate(s).expand())
+        control["poles"] = _pole_specs(tuple(pad_poles(poles, M)))
+    return out
+
+
+def _template_config() -> dict[str, Any]:
+    from arsc_rt.control.tuning import SEEDS_FIXED, gain_structure_for
+
+    return gain_structure_for(SEEDS_FIXED)
+
+
+def tune(raw: dict[str, Any], *, cases: list[int] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Learning cut(s), then the automatic robust design of every pole case: the commissioned job.
+
+    Returns the new job mapping and a report (the learning report and one design per case).
+    """
+    from arsc_rt.config import validate
+    from arsc_rt.runtime.learn import run_learning
+
+    cfg = validate(raw)
+    learned = run_learning(cfg)
+    reg = learned.structure.regulated[0]
+    noise_n = float(learned.fits[0].rms_error[reg] * cfg.measurement.outputs[reg].scale)
+    out = merge_learned(raw, learned.model_block(cfg), noise_n, learned.commission_block()["learned_thetas"])
+    control = out["control"]
+    designs: dict[int, Any] = {}
+    todo = sorted(control.get("pole_cases") or {}) or [None]
+    cases_env = cases
+    for case in todo:
+        if cases_env and case not in cases_env:
+            continue
+        trial = dict(out, control=dict(control, pole_case=case)) if case is not None else out
+        rep = auto_design(validate(trial))
+        designs[case] = rep
+        conf = rep["config"]
+        settings = {f"control.structure.{k}": v for k, v in conf["control.structure"].items()}
+        settings["setpoint.entry_ramp_s"] = conf["setpoint.entry_ramp_s"]
+        if case is not None:
+            control["pole_cases"][case] = {"poles": conf["poles"], "set": settings}
+        else:
+            control["poles"] = conf["poles"]
+    first = control.get("pole_case") if control.get("poles") is None else None
+    base = designs.get(first) or next(iter(designs.values()))
+    control["structure"] = base["config"]["control.structure"]
+    out.setdefault("setpoint", {})["entry_ramp_s"] = base["config"]["setpoint.entry_ramp_s"]
+    return out, {"learning": learned.report(), "designs": designs}

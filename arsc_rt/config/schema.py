@@ -183,6 +183,12 @@ class AcceptanceSection(Strict):
     max_condition: PositiveFloat = 1e8
     max_gain: PositiveFloat = 1e4
     max_spectral_radius: PositiveFloat = 0.999
+    #: Largest spectral radius of the compensator's own matrix G0: above 1 it is unstable by
+    #: itself, and a saturated drive turns that into a limit cycle.
+    max_compensator_radius: PositiveFloat = 1.0
+    #: The gain set must keep the loop stable when the true process gain is this fraction
+    #: above or below the estimate (0 = no robustness check).
+    robust_gain_margin: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.25
 
 
 class ControlSection(Strict):
@@ -428,6 +434,33 @@ class RunSection(Strict):
     max_time_s: PositiveFloat = 600.0
 
 
+class CommissionSection(Strict):
+    """The learning cut and the automatic robust design (``arsc-rt learn``, ``design --auto``, ``tune``)."""
+
+    #: Depths of cut of the learning cuts, in mm. On the simulated bench each is a constant-depth
+    #: cut; on a machine the operator sets each one up. Two or more depths give the adaptation
+    #: direction from data; none = one cut on the job's own path.
+    depths_mm: list[PositiveFloat] | None = None
+    #: Declared depth range of the job (mm) for the robust design; default: the learning depths.
+    depth_range_mm: list[PositiveFloat] | None = Field(default=None, min_length=2, max_length=2)
+    #: Material uncertainty: the process gain may be this factor above or below the learned one.
+    material_factor: Annotated[float, Field(ge=1.0, le=10.0)] = 1.5
+    #: Relative uncertainty of the other (not adapted) parameters the design must tolerate.
+    parameter_uncertainty: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.25
+    #: Control periods of excitation per learning cut.
+    steps: Annotated[int, Field(ge=40, le=5000)] = 180
+    #: Seed of the excitation sequence.
+    seed: int = 7
+    #: The excitation keeps the force under this fraction of safety.hard_force_limit_n.
+    force_fraction: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.75
+    #: Force measurement noise per control period (N rms) the design assumes; ``arsc-rt learn``
+    #: writes the learning cut's force residual here. None = 1 % of the set point.
+    noise_n: NonNegFloat | None = None
+    #: The full models fitted to the first and the deepest learning cut (written by ``arsc-rt
+    #: learn``): the plant family the design's simulation checks run on. None = the model itself.
+    learned_thetas: list[list[list[float]]] | None = None
+
+
 class JobConfig(Strict):
     job: JobSection = Field(default_factory=JobSection)
     setpoint: SetpointSection = Field(default_factory=SetpointSection)
@@ -443,6 +476,7 @@ class JobConfig(Strict):
     record: RecordSection = Field(default_factory=RecordSection)
     service: ServiceSection = Field(default_factory=ServiceSection)
     run: RunSection = Field(default_factory=RunSection)
+    commission: CommissionSection = Field(default_factory=CommissionSection)
 
     def samples_per_control(self) -> int:
         return max(1, round(self.control.period_s * self.timing.sample_rate_hz))

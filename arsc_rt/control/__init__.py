@@ -6,7 +6,15 @@ numpy arrays.  See ``ARSC_NOTES.md`` for the notation.
 
 from .arsc import AdaptiveServo, ControlStep, GainRequest
 from .charpoly import charpoly, charpoly_batch, charpoly_jacobian, charpoly_minors, poly_from_roots
-from .checks import AssumptionReport, assumption_report, jury_stable, transmission_zeros
+from .checks import (
+    AssumptionReport,
+    assumption_report,
+    compensator_radius,
+    jury_stable,
+    process_gain_mask,
+    robust_radius,
+    transmission_zeros,
+)
 from .controller import ServoController
 from .errors import (
     ControlError,
@@ -17,7 +25,16 @@ from .errors import (
     NonFiniteError,
     PoleError,
 )
-from .learning import FitResult, excitation_signal, fit_initial, regression_matrix
+from .learning import (
+    FitResult,
+    StructureChoice,
+    excitation_signal,
+    fit_initial,
+    fit_records,
+    regression_matrix,
+    residual_whiteness,
+    select_structure,
+)
 from .model import ModelStructure, Regressor
 from .policy import AcceptancePolicy, Verdict
 from .realization import output_matrix, realize, split_theta, theta_from_matrices
@@ -36,11 +53,18 @@ __all__ = [
     "AcceptancePolicy",
     "AdaptiveServo",
     "AssumptionReport",
+    "compensator_radius",
+    "process_gain_mask",
+    "robust_radius",
     "ClosedLoop",
     "ControlError",
     "ControlStep",
     "DimensionError",
     "FitResult",
+    "StructureChoice",
+    "fit_records",
+    "residual_whiteness",
+    "select_structure",
     "GainRejectedError",
     "GainRequest",
     "GainStructure",

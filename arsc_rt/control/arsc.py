@@ -334,6 +334,10 @@ class AdaptiveServo:
             verdict = Verdict(False, "stale: desired poles changed since the request")
         else:
             verdict = self.policy.judge(result)
+            if verdict.accepted and self.policy.checks_loop:
+                # Against the estimate as it stands now: is this gain set safe for the plant we
+                # now believe in (a stable compensator, a margin for the process gain)?
+                verdict = self.policy.judge_loop(self.closed_loop, self.estimator.theta, result.gains)
         if verdict.accepted and self.controller.set_gains(result.gains):
             self._warm = result.gains if not result.gains.flags.writeable else _frozen(result.gains)
             self.n_accepted += 1

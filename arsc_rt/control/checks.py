@@ -24,7 +24,15 @@ from .servo import InternalModel
 from .solver import unit_perturbation_jacobian
 from .structure import ClosedLoop
 
-__all__ = ["AssumptionReport", "assumption_report", "jury_stable", "transmission_zeros"]
+__all__ = [
+    "AssumptionReport",
+    "assumption_report",
+    "compensator_radius",
+    "jury_stable",
+    "process_gain_mask",
+    "robust_radius",
+    "transmission_zeros",
+]
 
 
 def jury_stable(coeffs: Any) -> bool:
@@ -240,3 +248,52 @@ def assumption_report(
         generic_gain_rank=generic,
         problems=problems,
     )
+
+
+def process_gain_mask(structure: ModelStructure, output: int) -> np.ndarray:
+    """Parameters of ``output``'s row that multiply another output or an input (shape (n_params,)).
+
+    For a cutting force these are the ones the depth of cut and the material scale together:
+    everything but the force's own autoregressive coefficients.
+    """
+    mask = np.ones(structure.n_params, dtype=bool)
+    for lag in range(structure.n):
+        mask[lag * structure.n_outputs + output] = False
+    return mask
+
+
+def compensator_radius(closed_loop: ClosedLoop, gain_vector: Any) -> float:
+    """Spectral radius of the stabilizing compensator's own matrix G0 (0 if it has no states).
+
+    Above 1 the compensator is unstable by itself: once the drive saturates, the loop is
+    open and the compensator's state runs away, which a saturating drive turns into a
+    limit cycle.
+    """
+    if closed_loop.gains.s == 0:
+        return 0.0
+    G0 = closed_loop.gains.matrices(gain_vector)["G0"]
+    return float(np.abs(np.linalg.eigvals(G0)).max())
+
+
+def robust_radius(closed_loop: ClosedLoop, theta: Any, gain_vector: Any, *, gain_range: float,
+                  output: int | None = None) -> float:
+    """Largest closed-loop spectral radius when the true process gain is off by ±``gain_range``.
+
+    The gains designed for Θ are kept; the plant's regulated row has its process-gain
+    parameters (:func:`process_gain_mask`) scaled by ``1 − gain_range`` and ``1 + gain_range``.
+    Below 1: the loop survives that much model error until the estimator catches up.
+    """
+    st = closed_loop.structure
+    th = np.array(theta, dtype=float)
+    row = st.regulated[0] if output is None else output
+    mask = process_gain_mask(st, row)
+    worst = 0.0
+    for scale in (1.0 - gain_range, 1.0 + gain_range):
+        t = th.copy()
+        t[row, mask] *= scale
+        A = closed_loop.assemble_theta(t, gain_vector)
+        rho = float(np.abs(np.linalg.eigvals(A)).max())
+        if not np.isfinite(rho):
+            return float("inf")
+        worst = max(worst, rho)
+    return worst

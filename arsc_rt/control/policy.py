@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -50,15 +51,46 @@ class AcceptancePolicy:
         Largest absolute gain.
     max_spectral_radius : float, default 0.999
         Largest spectral radius of the designed closed loop.
+    max_compensator_radius : float, default inf
+        Largest spectral radius of the compensator's own matrix G0 (checked by
+        :meth:`judge_loop`): an unstable compensator runs away whenever the drive saturates.
+    robust_gain_margin : float, default 0
+        The loop must stay stable (radius < 1) with the true process gain this fraction
+        above or below the estimate (checked by :meth:`judge_loop`; 0 = not checked).
     """
 
     max_residual: float = 1e-6
     max_condition: float = 1e8
     max_gain: float = 1e4
     max_spectral_radius: float = 0.999
+    max_compensator_radius: float = math.inf
+    robust_gain_margin: float = 0.0
+
+    @property
+    def checks_loop(self) -> bool:
+        """True if :meth:`judge_loop` has anything to check."""
+        return math.isfinite(self.max_compensator_radius) or self.robust_gain_margin > 0.0
+
+    def judge_loop(self, closed_loop: Any, theta: Any, gains: Any) -> Verdict:
+        """The checks that need the model: compensator stability and robust margin."""
+        from .checks import compensator_radius, robust_radius
+
+        if math.isfinite(self.max_compensator_radius):
+            rc = compensator_radius(closed_loop, gains)
+            if not rc <= self.max_compensator_radius:
+                return Verdict(False, f"compensator unstable: spectral radius of G0 {rc:.4g} > "
+                                      f"{self.max_compensator_radius:.4g}")
+        if self.robust_gain_margin > 0.0:
+            rr = robust_radius(closed_loop, theta, gains, gain_range=self.robust_gain_margin)
+            if not rr < 1.0:
+                return Verdict(False, f"no robust margin: a ±{self.robust_gain_margin:.0%} process-gain error "
+                                      f"gives closed-loop radius {rr:.4g} >= 1")
+        return _OK
 
     def __post_init__(self) -> None:
-        for name in ("max_residual", "max_condition", "max_gain", "max_spectral_radius"):
+        if not (0.0 <= self.robust_gain_margin < 1.0):
+            raise InvalidParameterError(f"robust_gain_margin must be in [0, 1); got {self.robust_gain_margin!r}")
+        for name in ("max_residual", "max_condition", "max_gain", "max_spectral_radius", "max_compensator_radius"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or math.isnan(value):
                 raise InvalidParameterError(f"{name} must be a positive number; got {value!r}")

@@ -70,6 +70,8 @@ def policy(cfg: JobConfig) -> AcceptancePolicy:
         max_condition=a.max_condition,
         max_gain=a.max_gain,
         max_spectral_radius=a.max_spectral_radius,
+        max_compensator_radius=a.max_compensator_radius,
+        robust_gain_margin=a.robust_gain_margin,
     )
 
 

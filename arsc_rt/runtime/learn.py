@@ -1,13 +1,32 @@
-"""The test-and-learning stage (the seeds' offline preparation, 000 Fig. 5–6, 001 Fig. 5–6).
+"""The learning cut: commissioning a job from measurements alone (the seeds' test-and-learning stage).
 
-An open-loop multilevel excitation drives the configured backend through the same sampler
-and measurement chain as the closed loop; the per-period record is fitted by batch least
-squares (:func:`arsc_rt.control.fit_initial`) and written as a YAML snippet for ``model``.
+A learning cut drives the configured backend open loop through the same sampler and
+measurement chain as the closed loop:
+
+1. **probe** — from a low drive voltage the command rises slowly until the force reaches
+   half the set point (or the drive its entry feed); a short hold then measures the force per
+   volt of this cut;
+2. **excitation** — a bounded multilevel PRBS around the voltage that gives the set-point
+   force, its amplitude chosen from the probe so that the force stays under
+   ``commission.force_fraction`` × the hard force limit (and, on line, shrunk at once if a
+   measured force comes close to it).
+
+With ``commission.depths_mm`` the cut is run once per depth (on the simulated bench each is a
+constant-depth cut; on a machine the operator sets each one up); without it, one cut runs on
+the job's own path. The records are fitted by batch least squares in the ARMA structure the
+design will use, with n, m, d chosen by hold-out validation error
+(:func:`arsc_rt.control.select_structure`). The report gives R², residual whiteness and the
+standard errors of the parameters.
+
+The adaptation direction of the force row (which parameters move when the depth or the
+material changes) is the difference of the models fitted at the first and last depth; from a
+single cut it is the process-gain direction (every force-row parameter that multiplies the
+feed or the drive input, scaled together).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -15,80 +34,285 @@ import numpy as np
 import yaml
 
 from arsc_rt.config.schema import JobConfig
-from arsc_rt.control import FitResult, excitation_signal, fit_initial
+from arsc_rt.control import FitResult, ModelStructure, fit_records, process_gain_mask, select_structure
 from arsc_rt.runtime import build
 from arsc_rt.runtime.engine import Job
+
+#: Candidate (n, m, d) structures the learning stage chooses from.
+CANDIDATES: tuple[tuple[int, int, int], ...] = ((1, 0, 1), (1, 1, 1), (2, 0, 1), (2, 1, 1), (1, 0, 2))
+
+
+class LearningError(RuntimeError):
+    """A learning cut could not be completed (a fault, or a record too short to fit)."""
+
+
+@dataclass
+class CutRecord:
+    """One learning cut: the per-period record and what the excitation did."""
+
+    depth_mm: float | None
+    y: np.ndarray
+    u: np.ndarray
+    center_v: float
+    amplitude_v: float
+    peak_force_n: float
+    shrinks: int = 0
 
 
 @dataclass
 class LearnResult:
-    fit: FitResult
-    y: np.ndarray
-    u: np.ndarray
-    steps: int
+    structure: ModelStructure
+    choice_reason: str
+    validation: dict[tuple[int, int, int], float]
+    theta0: np.ndarray
+    directions: list[Any]
+    fits: list[FitResult]
+    cuts: list[CutRecord]
+    direction_source: str
+    notes: list[str] = field(default_factory=list)
+    force_scale: float = 1.0
 
-    def snippet(self, cfg: JobConfig) -> dict[str, Any]:
-        theta = [[round(float(v), 6) for v in row] for row in self.fit.theta]
-        out: dict[str, Any] = {"model": {"theta0": theta}}
-        if cfg.model.adapt is not None:
-            out["model"]["adapt"] = cfg.model.adapt
-        out["fit_quality"] = {
-            "r2": [round(float(v), 6) for v in self.fit.r2],
-            "rms_error": [float(f"{v:.6g}") for v in self.fit.rms_error],
-            "condition": float(f"{self.fit.condition:.6g}"),
-            "samples": int(self.fit.n_samples),
+    # Kept for callers of the former single-record interface.
+    @property
+    def fit(self) -> FitResult:
+        return self.fits[0]
+
+    @property
+    def y(self) -> np.ndarray:
+        return self.cuts[0].y
+
+    @property
+    def u(self) -> np.ndarray:
+        return self.cuts[0].u
+
+    @property
+    def steps(self) -> int:
+        return sum(len(c.y) for c in self.cuts)
+
+    def model_block(self, cfg: JobConfig) -> dict[str, Any]:
+        """The ``model:`` section a job file can take as it is."""
+        st = self.structure
+        return {
+            "n": st.n,
+            "m": st.m,
+            "d": st.d,
+            "computational_delay": st.comp_delay,
+            "inputs": st.n_inputs,
+            "regulated": list(st.regulated),
+            "theta0": [[_r(v) for v in row] for row in self.theta0],
+            "adapt": None,
+            "known": None,
+            "directions": [None if d is None else [[_r(v) for v in row] for row in d] for d in self.directions],
         }
+
+    def commission_block(self) -> dict[str, Any]:
+        """What the design takes from the learning besides the model: noise level, per-cut fits."""
+        reg = self.structure.regulated[0]
+        out: dict[str, Any] = {"noise_n": _r(self.fits[0].rms_error[reg] * self.force_scale)}
+        if len(self.fits) >= 2:
+            depths = [c.depth_mm for c in self.cuts]
+            deep = max(range(len(depths)), key=lambda i: abs(depths[i] - depths[0]))
+            out["learned_thetas"] = [[[_r(v) for v in row] for row in self.fits[i].theta] for i in (0, deep)]
+        else:
+            out["learned_thetas"] = None
         return out
 
+    def report(self) -> dict[str, Any]:
+        """Fit quality and the reasons behind each choice, JSON/YAML-ready."""
+        cuts = []
+        for cut, fit in zip(self.cuts, self.fits, strict=True):
+            cuts.append({
+                "depth_mm": cut.depth_mm,
+                "periods": int(len(cut.y)),
+                "excitation_center_v": _r(cut.center_v),
+                "excitation_amplitude_v": _r(cut.amplitude_v),
+                "peak_force_n": _r(cut.peak_force_n),
+                "amplitude_reductions": cut.shrinks,
+                "r2": [_r(v) for v in fit.r2],
+                "rms_error": [_r(v) for v in fit.rms_error],
+                "residual_whiteness": [_r(v) for v in fit.whiteness],
+                "whiteness_bound_5pct": _r(1.96 / np.sqrt(max(fit.n_samples, 1))),
+                "theta": [[_r(v) for v in row] for row in fit.theta],
+                "std_errors": [[_r(v) for v in row] for row in fit.std_errors],
+                "condition": _r(fit.condition),
+            })
+        return {
+            "structure": {"n": self.structure.n, "m": self.structure.m, "d": self.structure.d,
+                          "why": self.choice_reason,
+                          "holdout_error": {f"n={k[0]},m={k[1]},d={k[2]}": _r(v) for k, v in self.validation.items()}},
+            "direction": self.direction_source,
+            "cuts": cuts,
+            "notes": list(self.notes),
+        }
 
-def run_learning(
-    cfg: JobConfig,
-    *,
-    steps: int = 200,
-    levels_v: tuple[float, ...] = (2.0, 3.0, 4.0, 5.0, 6.0),
-    hold: int = 3,
-    seed: int = 7,
-) -> LearnResult:
-    """Excite the plant open loop for ``steps`` control periods and fit θ.
+    def snippet(self, cfg: JobConfig) -> dict[str, Any]:
+        """A job fragment: the ``model:`` block and what the design needs under ``commission:``."""
+        return {"model": self.model_block(cfg), "commission": self.commission_block()}
 
-    Parameters marked in ``model.known`` keep their ``theta0`` value; all others are fitted.
-    """
-    job = Job(cfg, None, None, law="pi")
-    u_seq = excitation_signal(steps, seed, levels_v, hold, n_inputs=cfg.model.inputs)
+
+def _r(v: float) -> float:
+    v = float(v)
+    return float(f"{v:.6g}") if np.isfinite(v) else v
+
+
+def _cut_config(cfg: JobConfig, depth_mm: float | None) -> JobConfig:
+    """The job as run for one learning cut (a constant depth on the simulated bench)."""
+    b = cfg.backend
+    if depth_mm is None or b.sim is None or b.name != "sim":
+        return cfg
+    # A test piece long enough for the whole cut at the fastest excitation feed.
+    length = max(cfg.job.path_length_mm, 1.0e5)
+    sim = b.sim.model_copy(update={"depth_profile": [(0.0, float(depth_mm)), (float(length), float(depth_mm))],
+                                   "faults": []})
+    job = cfg.job.model_copy(update={"path_length_mm": length})
+    return cfg.model_copy(update={"backend": b.model_copy(update={"sim": sim}), "job": job})
+
+
+def learning_depths(cfg: JobConfig) -> list[float | None]:
+    """The depths of the learning cuts: ``commission.depths_mm``, else one cut on the job's path."""
+    depths = cfg.commission.depths_mm
+    return [None] if not depths else [float(d) for d in depths]
+
+
+def run_cut(cfg: JobConfig, depth_mm: float | None, *, steps: int, seed: int) -> CutRecord:
+    """Run one learning cut (probe, then bounded PRBS) and return its per-period record."""
+    ccfg = _cut_config(cfg, depth_mm)
+    job = Job(ccfg, None, None, law="pi")
+    act, safety = ccfg.actuator, ccfg.safety
+    reg = ccfg.model.regulated[0]
+    scales = np.array([o.scale for o in ccfg.measurement.outputs])
+    sp = abs(ccfg.setpoint.value) or scales[reg]
+    f_cap = ccfg.commission.force_fraction * safety.hard_force_limit_n
+    f_goal = min(sp, 0.8 * f_cap)
+    v_lo, v_hi = max(act.min_v, 0.0), act.max_v
+    if act.feed_per_volt_mm_min > 0:
+        v_hi = min(v_hi, ccfg.limits.feed_max_mm_min / act.feed_per_volt_mm_min)
+    v_entry = min(max(safety.idle_feed_mm_min / act.feed_per_volt_mm_min, v_lo), v_hi) \
+        if act.feed_per_volt_mm_min > 0 else 0.5 * (v_lo + v_hi)
+    rng = np.random.default_rng(seed)
+    y_rec: list[np.ndarray] = []
+    u_rec: list[float] = []
+    phase, v = "ramp", v_lo + 0.05 * (v_hi - v_lo)
+    ramp_step = 0.02 * (v_hi - v_lo)
+    hold_left, hold_f = 6, []
+    center = amp = 0.0
+    level_left = 0
+    shrinks = 0
+    peak = 0.0
+    k = 0
     job.configure()
     job.activate()
-    y_rec: list[list[float]] = []
-    u_rec: list[float] = []
-    scales = np.array([o.scale for o in cfg.measurement.outputs])
-    k = 0
     try:
         while k < steps:
             b = job.sampler.tick()
             if b is None:
                 continue
             if b.fault is not None:
-                raise RuntimeError(f"learning stopped by a fault: {b.fault}")
-            y_rec.append((np.asarray(b.outputs) / scales).tolist())
-            u_rec.append(b.command_v[0] / cfg.actuator.scale_v)
-            job.slot.post(b.index + 1, (float(u_seq[k, 0]),))
+                raise LearningError(f"learning cut stopped by a fault: {b.fault}")
+            y = np.asarray(b.outputs, dtype=float)
+            f = float(y[reg])
+            peak = max(peak, f) if np.isfinite(f) else peak
+            y_rec.append(y / scales)
+            u_rec.append(b.command_v[0] / act.scale_v)
+            if phase == "ramp":
+                if f >= 0.5 * f_goal or v >= v_hi or (v >= v_entry and f >= 0.25 * f_goal):
+                    phase = "hold"
+                else:
+                    v = min(v + ramp_step, v_hi)
+            elif phase == "hold":
+                hold_f.append(f)
+                hold_left -= 1
+                if hold_left <= 0:
+                    f_mean = float(np.mean(hold_f[-3:]))
+                    per_volt = f_mean / v if v > 0 and f_mean > 0 else 0.0
+                    if per_volt > 0:
+                        center = min(max(f_goal / per_volt, v_lo), v_hi)
+                        room = max(f_cap / per_volt - center, 0.0)
+                        amp = min(0.5 * center, room / 1.5, center - v_lo)
+                    else:  # no force yet (e.g. an air cut): excite around the entry feed
+                        center, amp = v, 0.5 * v
+                    center = min(center, v_hi - amp)
+                    phase = "prbs"
+            if phase == "prbs":
+                if f > f_cap:
+                    # Too close to the hard limit: shrink the excitation around a lower centre.
+                    center, amp, shrinks = center * 0.7, amp * 0.7, shrinks + 1
+                    level_left = 0
+                if level_left <= 0:
+                    v = center + amp * float(rng.choice([-1.0, -1.0 / 3.0, 1.0 / 3.0, 1.0]))
+                    level_left = int(rng.integers(1, 5))
+                level_left -= 1
+            job.slot.post(b.index + 1, (float(min(max(v, v_lo), v_hi)),))
             k += 1
             if job.done() is not None:
                 break
     finally:
         job.shutdown("learning_done")
-    # Drop the start-up periods before the first excitation command acted.
-    y = np.asarray(y_rec[2:])
-    u = np.asarray(u_rec[2:]).reshape(-1, 1)
-    theta0 = np.asarray(cfg.model.theta0, dtype=float)
-    mask = np.ones_like(theta0, dtype=bool)
-    if cfg.model.known is not None:
-        mask = ~np.asarray(cfg.model.known, dtype=bool)
-    fit = fit_initial(build.model_structure(cfg), y, u, adapt_mask=mask, theta_fixed=theta0)
-    return LearnResult(fit, y, u, len(y))
+    # Drop the start-up periods before the first command acted.
+    y_arr, u_arr = np.asarray(y_rec[2:]), np.asarray(u_rec[2:]).reshape(-1, 1)
+    if len(y_arr) < 30:
+        raise LearningError(f"learning cut recorded only {len(y_arr)} periods; expected at least 30")
+    return CutRecord(depth_mm, y_arr, u_arr, center, amp, peak, shrinks)
+
+
+def process_gain_direction(structure: ModelStructure, theta_row: np.ndarray, output: int) -> np.ndarray:
+    """Every parameter of ``output``'s row except its own autoregressive ones, scaled together."""
+    return np.where(process_gain_mask(structure, output), np.asarray(theta_row, dtype=float), 0.0)
+
+
+def run_learning(cfg: JobConfig, *, steps: int | None = None, seed: int | None = None,
+                 candidates: tuple[tuple[int, int, int], ...] = CANDIDATES) -> LearnResult:
+    """Run the learning cut(s) of ``cfg`` and fit the model the design will use."""
+    steps = int(steps or cfg.commission.steps)
+    seed = int(cfg.commission.seed if seed is None else seed)
+    cuts = [run_cut(cfg, d, steps=steps, seed=seed + 101 * i) for i, d in enumerate(learning_depths(cfg))]
+    base = build.model_structure(cfg)
+    records = [(c.y, c.u) for c in cuts]
+    choice = select_structure(base, records, candidates)
+    st = ModelStructure(n_outputs=base.n_outputs, n_inputs=base.n_inputs, n=choice.n, m=choice.m, d=choice.d,
+                        comp_delay=base.comp_delay, regulated=base.regulated)
+    fits = [fit_records(st, [r]) for r in records]
+    reg = base.regulated[0]
+    theta0 = fits[0].theta.copy()
+    notes: list[str] = []
+    if len(cuts) >= 2:
+        # The rows not regulated are held at the average over the cuts.
+        for i in range(st.n_outputs):
+            if i != reg:
+                theta0[i] = np.mean([f.theta[i] for f in fits], axis=0)
+        deep = int(np.argmax([c.depth_mm for c in cuts]))
+        shallow = 0 if deep != 0 else int(np.argmin([c.depth_mm for c in cuts]))
+        direction = (fits[deep].theta[reg] - fits[shallow].theta[reg])
+        # Normalized so that weight 1 moves the model from the first depth to the deepest one.
+        if deep == 0:
+            direction = -direction
+        source = (f"force row: θ({cuts[deep].depth_mm:g} mm) − θ({cuts[shallow].depth_mm:g} mm), fitted from the "
+                  f"two learning cuts; other rows held at their average over the cuts")
+    else:
+        direction = process_gain_direction(st, theta0[reg], reg)
+        source = ("force row: the process-gain direction (every force-row parameter multiplying the feed or the "
+                  "drive input, scaled together), from a single learning cut")
+    directions: list[Any] = [None] * st.n_outputs
+    directions[reg] = [direction.tolist()]
+    for cut, fit in zip(cuts, fits, strict=True):
+        white_bound = 1.96 / np.sqrt(max(fit.n_samples, 1))
+        if fit.whiteness[reg] > 2 * white_bound:
+            notes.append(f"cut at {cut.depth_mm} mm: force residual not white ({fit.whiteness[reg]:.3g} > "
+                         f"{2 * white_bound:.3g}); unmodelled dynamics or a time-varying cut")
+        if fit.r2[reg] < 0.9:
+            notes.append(f"cut at {cut.depth_mm} mm: force R² {fit.r2[reg]:.3f} < 0.9; the fit explains little")
+    return LearnResult(st, choice.reason, choice.validation, theta0, directions, fits, cuts, source, notes,
+                       force_scale=float(cfg.measurement.outputs[reg].scale))
 
 
 def write_snippet(result: LearnResult, cfg: JobConfig, path: str | Path | None) -> str:
-    text = yaml.safe_dump(result.snippet(cfg), sort_keys=False, default_flow_style=None)
+    """The fragment as YAML, the fit report above it as comments; written atomically to ``path``."""
+    report = yaml.safe_dump({"fit_quality": result.report()}, sort_keys=False, default_flow_style=None,
+                            allow_unicode=True, width=110)
+    head = "".join(f"# {line}\n" for line in report.splitlines())
+    text = head + yaml.safe_dump(result.snippet(cfg), sort_keys=False, default_flow_style=None, allow_unicode=True)
     if path is not None:
-        Path(path).write_text(text, encoding="utf-8")
+        tmp = Path(f"{path}.tmp")
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(path)
     return text

@@ -1,0 +1,443 @@
+"""Automatic robust design of the fixed entries of the servo structure, from a learned model.
+
+The on-line controller re-places the closed-loop poles for every new estimate, so the poles
+are whatever the user asks for; what the design chooses are the *fixed* entries of the gain
+structure (000 eq. 10–11: the compensator's G0, G1, G2 and Kε entries that are not solved
+for), and where the requested poles cannot be met robustly, the pole radius. These entries
+set the compensator's own dynamics, the loop's zeros, its noise gain and its behaviour when
+the drive saturates.
+
+A candidate set of fixed entries is **feasible** when, over the declared process-gain range
+(the learned model moved along its adaptation direction, depth range × material factor):
+
+1. every pole placement is well posed (the acceptance policy's rank, condition, residual
+   and gain bounds);
+2. the compensator is stable with margin (:func:`~arsc_rt.control.checks.compensator_radius`
+   ≤ ``max_compensator_radius``);
+3. the loop stays stable when the true process gain is off by the declared parameter
+   uncertainty (:func:`~arsc_rt.control.checks.robust_radius` < 1), and when every other
+   parameter is off by that much (random sign patterns);
+4. a simulation of the learned model with the drive's saturation, noise at the learned level
+   and the process gain moving over its range shows no limit cycle (saturated ≤ 2 % of the
+   regulated time) and a bounded noise gain.
+
+Among feasible candidates the one with the smallest simulated tracking cost wins.
+Everything is deterministic (seeded).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+from collections.abc import Sequence
+
+import numpy as np
+
+from .checks import compensator_radius, robust_radius
+from .controller import ServoController
+from .model import ModelStructure, Regressor
+from .policy import AcceptancePolicy
+from .servo import InternalModel
+from .solver import desired_coefficients, place_poles_theta
+from .structure import ClosedLoop, GainStructure
+
+__all__ = ["DesignSpec", "Candidate", "DesignResult", "SEEDS_FIXED", "FIXED_NAMES", "gain_structure_for",
+           "robust_design", "pad_poles"]
+
+#: The fixed entries of the 000 eq. 10–11 structure, in order.
+FIXED_NAMES = ("G0[0][1]", "G0[1][1]", "G1[0][1]", "G2[0][0]", "Ke[0][0]", "Ke[0][1]")
+#: 000 eq. 32: γ02 = 0.5, γ03 = 0.1, γ12 = γ21 = γ41 = γ42 = 1.
+SEEDS_FIXED = (0.5, 0.1, 1.0, 1.0, 1.0, 1.0)
+_RANGES = np.array([[-2.0, 2.0], [-0.8, 0.8], [-4.0, 4.0], [-2.0, 2.0], [-3.0, 3.0], [-3.0, 3.0]])
+
+
+def gain_structure_for(fixed: Sequence[float]) -> dict[str, list[list[Any]]]:
+    """The gain structure (config form) of 000 eq. 10–11 with these fixed entries."""
+    a, b, c, e, p, q = (float(v) for v in fixed)
+    return {
+        "G0": [["g01", a], [0.0, b]],
+        "G1": [["g11", c], [0.0, "g13"]],
+        "G2": [[e], ["g22"]],
+        "Ky": [["g31", "g32"]],
+        "Ke": [[p, q]],
+        "Kn": [["k"]],
+    }
+
+
+def _gain_structure(fixed: Sequence[float]) -> GainStructure:
+    g = gain_structure_for(fixed)
+    return GainStructure(g["G0"], g["G1"], g["G2"], g["Ky"], g["Ke"], g["Kn"])
+
+
+def pad_poles(poles: Sequence[complex], M: int) -> list[complex]:
+    """The non-zero poles of ``poles``, with poles at z = 0 filling up to ``M`` (the fixed modes)."""
+    nz = [complex(p) for p in poles if abs(p) > 0.0]
+    if len(nz) > M:
+        raise ValueError(f"{len(nz)} non-zero poles for a closed loop of order {M}")
+    return [0j] * (M - len(nz)) + nz
+
+
+@dataclass(frozen=True)
+class DesignSpec:
+    """What the design needs: the learned model, the declared ranges and the job's limits.
+
+    ``theta0`` is the model at the job's starting condition and ``direction`` the regulated
+    row's adaptation direction: the model at process-gain weight λ is ``θ0 + λ·direction``
+    on that row, λ in ``lam_range``. Signals are nondimensional (outputs over their scales,
+    the input over the actuator scale), ``y_ref`` is the set point.
+    """
+
+    structure: ModelStructure
+    internal_model: InternalModel
+    theta0: np.ndarray
+    direction: np.ndarray
+    lam_range: tuple[float, float]
+    poles: tuple[complex, ...]
+    u_min: float
+    u_max: float
+    y_ref: float
+    u_entry: float
+    noise_sd: float
+    period_s: float
+    parameter_uncertainty: float = 0.25
+    max_compensator_radius: float = 0.95
+    policy: AcceptancePolicy = field(default_factory=AcceptancePolicy)
+    seed: int = 0
+    #: λ at which the process gain is twice the starting one (the depth step the design rides).
+    lam_double: float = 1.0
+    #: Forgetting factor of each output's estimator (as configured for the job).
+    forgetting: tuple[float, ...] = (0.9, 1.0)
+    #: The plant family the simulation checks run on: the full models fitted at λ = 0 and λ = 1
+    #: (e.g. the two learning cuts), interpolated and extrapolated linearly in λ. None = the
+    #: design model itself (``theta0`` moved along ``direction``).
+    plant_thetas: tuple[np.ndarray, np.ndarray] | None = None
+
+    def plant_at(self, lam: float) -> np.ndarray:
+        if self.plant_thetas is None:
+            return self.theta_at(lam)
+        a, b = self.plant_thetas
+        return np.asarray(a, dtype=float) + lam * (np.asarray(b, dtype=float) - np.asarray(a, dtype=float))
+
+    def theta_at(self, lam: float) -> np.ndarray:
+        th = np.array(self.theta0, dtype=float)
+        th[self.structure.regulated[0]] += lam * np.asarray(self.direction, dtype=float)
+        return th
+
+
+@dataclass
+class Candidate:
+    fixed: tuple[float, ...]
+    poles: tuple[complex, ...]
+    feasible: bool = False
+    reason: str = ""
+    compensator_radius: float = math.inf
+    robust_radius: float = math.inf
+    other_radius: float = math.inf
+    max_gain: float = math.inf
+    cost: float = math.inf
+    sim: dict[str, float] = field(default_factory=dict)
+    gains: list[np.ndarray] = field(default_factory=list)
+    lams: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    entry_ramp_s: float = 0.0
+    per_scenario: dict[str, dict[str, float]] = field(default_factory=dict)
+
+
+@dataclass
+class DesignResult:
+    best: Candidate
+    seeds: Candidate
+    requested_poles: tuple[complex, ...]
+    pole_scale: float
+    evaluated: int
+    notes: list[str]
+
+    @property
+    def feasible(self) -> bool:
+        return self.best.feasible
+
+
+def _lam_grid(spec: DesignSpec, n: int = 4) -> np.ndarray:
+    lo, hi = spec.lam_range
+    return np.unique(np.concatenate([np.linspace(lo, hi, n), [0.0]]))
+
+
+def _linear_checks(spec: DesignSpec, cand: Candidate) -> None:
+    """Checks 1–3 of the module docstring; fills the candidate's radii, gains and reason."""
+    try:
+        cl = ClosedLoop(spec.structure, spec.internal_model, _gain_structure(cand.fixed))
+    except Exception as err:  # noqa: BLE001 - a malformed candidate is just infeasible
+        cand.reason = f"structure: {err}"
+        return
+    desired = desired_coefficients(list(cand.poles))
+    if desired.size != cl.M + 1:
+        cand.reason = f"{desired.size - 1} poles for M = {cl.M}"
+        return
+    lams = _lam_grid(spec)
+    warm = None
+    gains: list[np.ndarray] = []
+    comp = rob = other = big = 0.0
+    rng = np.random.default_rng(spec.seed)
+    u = spec.parameter_uncertainty
+    for lam in lams:
+        th = spec.theta_at(lam)
+        res = place_poles_theta(cl, th, desired, warm)
+        verdict = spec.policy.judge(res)
+        if not verdict.accepted:
+            cand.reason = f"placement at λ = {lam:.3g}: {verdict.reason}"
+            return
+        k = np.array(res.gains)
+        warm = k
+        gains.append(k)
+        big = max(big, float(np.abs(k).max()))
+        comp = max(comp, compensator_radius(cl, k))
+        rob = max(rob, robust_radius(cl, th, k, gain_range=u))
+        for _ in range(2):
+            signs = rng.choice([-1.0, 1.0], size=th.shape)
+            A = cl.assemble_theta(th * (1.0 + u * signs), k)
+            other = max(other, float(np.abs(np.linalg.eigvals(A)).max()))
+    cand.gains, cand.lams = gains, lams
+    cand.compensator_radius, cand.robust_radius, cand.other_radius, cand.max_gain = comp, rob, other, big
+    if comp > spec.max_compensator_radius:
+        cand.reason = (f"compensator unstable or without margin: spectral radius of G0 {comp:.3g} > "
+                       f"{spec.max_compensator_radius:.3g}")
+    elif rob >= 1.0:
+        cand.reason = f"no robust margin: a ±{u:.0%} process-gain error gives closed-loop radius {rob:.3g} ≥ 1"
+    else:
+        cand.reason = "ok"
+
+
+def _interp_gains(cand: Candidate, lam: float) -> np.ndarray:
+    lams = cand.lams
+    G = np.asarray(cand.gains)
+    if lam <= lams[0]:
+        return G[0]
+    if lam >= lams[-1]:
+        return G[-1]
+    j = int(np.searchsorted(lams, lam)) - 1
+    w = (lam - lams[j]) / (lams[j + 1] - lams[j])
+    return (1 - w) * G[j] + w * G[j + 1]
+
+
+def _steady_output(spec: DesignSpec, th: np.ndarray, u: float) -> np.ndarray:
+    """Steady state of the ARMA model for a constant input."""
+    st = spec.structure
+    a = st.n_outputs
+    A = sum(th[:, k * a : (k + 1) * a] for k in range(st.n))
+    B = th[:, st.n * a :].sum(axis=1)
+    return np.linalg.solve(np.eye(a) - A, B * u)
+
+
+def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, entry_ramp_s: float,
+                    noise_seed: int) -> dict[str, float]:
+    """The learned model in closed loop with the on-line ARSC of this design.
+
+    The plant is the learned model at ``lam_path[t]`` (the process gain moving over its
+    range), with the drive's limits and force noise at the learned level. The controller is
+    the very :class:`~arsc_rt.control.AdaptiveServo` the runtime uses: RLS along the adaptation
+    direction, gains re-placed every period and judged by the acceptance policy. The run
+    starts as the job does, with the reference ramped over ``entry_ramp_s``.
+    """
+    from .arsc import AdaptiveServo
+    from .errors import GainRejectedError
+
+    st = spec.structure
+    reg = st.regulated[0]
+    th = spec.plant_at(float(lam_path[0]))
+    # The loop takes over as the force builds up at entry: from the entry feed, or from the
+    # feed that gives a third of the set point if the entry feed would give more.
+    y = _steady_output(spec, th, spec.u_entry)
+    u0 = spec.u_entry * min(1.0, spec.y_ref / (3.0 * y[reg])) if y[reg] > 0 else spec.u_entry
+    y = _steady_output(spec, th, u0)
+    dirs: list[Any] = [None] * st.n_outputs
+    dirs[reg] = [np.asarray(spec.direction, dtype=float)]
+    try:
+        servo = AdaptiveServo(st, spec.internal_model, _gain_structure(cand.fixed), spec.theta0, list(cand.poles),
+                              u_min=spec.u_min, u_max=spec.u_max, y_ref=spec.y_ref, policy=spec.policy,
+                              forgetting=list(spec.forgetting), adapt_directions=dirs)
+    except GainRejectedError:
+        return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf}
+    regr = Regressor(st)
+    for _ in range(st.history_ticks + 1):
+        regr.push(y, [u0])
+        servo.regressor.push(y, [u0])
+    servo.bumpless_start(y, [u0])
+    rng = np.random.default_rng(noise_seed)
+    # Where the drive cannot reach the set point, the scenario regulates at 85 % of its reach.
+    reach = min(float(_steady_output(spec, spec.plant_at(float(lam)), spec.u_max)[reg]) for lam in
+                (lam_path.min(), lam_path.max()))
+    ref = min(spec.y_ref, 0.85 * reach) if reach > 0 else spec.y_ref
+    ramp_steps = entry_ramp_s / spec.period_s
+    y0 = float(y[reg])
+    T = len(lam_path)
+    err = np.empty(T)
+    sat = np.zeros(T, dtype=bool)
+    u_seq = np.empty(T)
+    peak = 0.0
+    ua = u0
+    span = spec.u_max - spec.u_min
+    for t in range(T):
+        r = ref if t >= ramp_steps else y0 + (ref - y0) * t / max(ramp_steps, 1e-9)
+        servo.input_applied([ua])
+        u = float(servo.control_step(y, [r]).u[0])
+        servo.update_gains()
+        # At the upper limit with the force still below the set point the set point is simply out
+        # of the drive's reach; every other saturated period counts.
+        sat[t] = u <= spec.u_min + 1e-9 * span or (u >= spec.u_max - 1e-9 * span and y[reg] >= 0.98 * r)
+        u_seq[t] = u
+        regr.push(y, [ua])
+        ua = u
+        th = spec.plant_at(float(lam_path[min(t + 1, T - 1)]))
+        y = th @ regr.phi()
+        y[reg] += spec.noise_sd * float(rng.standard_normal())
+        if not np.all(np.isfinite(y)) or abs(y[reg]) > 1e3:
+            return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf}
+        err[t] = (float(y[reg]) - ref) / ref
+        peak = max(peak, float(y[reg]) / ref)
+    settle = min(int(round(10.0 / spec.period_s)), T // 2)
+    tail = err[settle:]
+    du = np.diff(u_seq[settle:])
+    return {
+        "rms": float(np.sqrt(np.mean(tail ** 2))),
+        "max": float(np.max(np.abs(tail))),
+        "peak": peak,
+        "sat": float(np.mean(sat[settle:])),
+        "sat_all": float(np.mean(sat)),
+        "u_noise": float(np.std(du) / math.sqrt(2) / span) if du.size else 0.0,
+        "rejected": float(servo.n_rejected),
+    }
+
+
+def _scenarios(spec: DesignSpec, T: int = 150) -> list[np.ndarray]:
+    lo, hi = spec.lam_range
+    t = np.linspace(0.0, 1.0, T)
+    tri = np.where(t < 0.5, 2 * t, 2 - 2 * t)
+    step = np.where((t > 0.35) & (t < 0.7), min(hi, spec.lam_double), 0.0)
+    return [tri * min(hi, 1.0), step, np.full(T, hi), np.full(T, lo)]
+
+
+def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenarios: Sequence[int] = (0, 1, 2, 3),
+                previous: dict[str, dict[str, float]] | None = None) -> None:
+    """Scenario 0 is the job (entry at the learned start, the process gain ramping up and back),
+    1 a doubling of the process gain, 2 and 3 the ends of the declared range held."""
+    per: dict[str, dict[str, float]] = dict(previous or {})
+    paths = _scenarios(spec)
+    for i in scenarios:
+        per[str(i)] = simulate_design(spec, cand, paths[i], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17 * i)
+    job, step = per["0"], per["1"]
+    ends = [per["2"], per["3"]]
+    cand.sim = {"rms": job["rms"], "max": job["max"], "entry_peak": job["peak"], "u_noise": job["u_noise"],
+                "step_rms": step["rms"], "step_peak": step["peak"],
+                "range_rms": max(e["rms"] for e in ends),
+                "sat": max([job["sat"]] + [e["sat"] for e in ends]), "step_sat": step["sat"],
+                "rejected": sum(m.get("rejected", 0.0) for m in per.values())}
+    cand.entry_ramp_s = entry_ramp_s
+    cand.per_scenario = per
+    w = cand.sim
+    if not all(math.isfinite(m["rms"]) for m in per.values()):
+        cand.feasible, cand.reason = False, "the simulated loop on the learned model diverges"
+        return
+    if w["sat"] > 0.02 or w["step_sat"] > 0.15:
+        cand.feasible = False
+        cand.reason = (f"limit cycle under saturation: the drive is saturated {max(w['sat'], w['step_sat']):.0%} of "
+                       f"the regulated time in a simulation of the learned model")
+        return
+    if w["u_noise"] > 0.05:
+        cand.feasible = False
+        cand.reason = f"noise gain too high: the measurement noise moves the drive by {w['u_noise']:.1%} of its range"
+        return
+    cand.feasible = True
+    cand.reason = "ok"
+    cand.cost = (w["rms"] + 0.25 * w["max"] + 2.0 * max(0.0, w["entry_peak"] - 1.05) + 0.5 * w["step_rms"]
+                 + 0.5 * w["range_rms"] + 0.5 * w["u_noise"] + 0.05 * max(0.0, cand.robust_radius - 0.8)
+                 + 0.05 * max(0.0, cand.other_radius - 1.0) + 0.01 * w["rejected"])
+
+
+def _evaluate(spec: DesignSpec, fixed: Sequence[float], poles: Sequence[complex], *, simulate: bool = True,
+              entry_ramp_s: float = 2.0) -> Candidate:
+    cand = Candidate(tuple(float(v) for v in fixed), tuple(poles))
+    _linear_checks(spec, cand)
+    if cand.reason != "ok" or not simulate:
+        return cand
+    _sim_checks(spec, cand, entry_ramp_s)
+    return cand
+
+
+def _choose_ramp(spec: DesignSpec, cand: Candidate, ramps: Sequence[float] = (0.0, 2.0, 4.0, 6.0)) -> Candidate:
+    """The shortest soft entry that keeps the simulated entry peak within 5 % of the set point."""
+    best = cand
+    for ramp in ramps:
+        if ramp == cand.entry_ramp_s:
+            trial = cand
+        else:
+            trial = Candidate(cand.fixed, cand.poles, compensator_radius=cand.compensator_radius,
+                              robust_radius=cand.robust_radius, other_radius=cand.other_radius,
+                              max_gain=cand.max_gain, gains=cand.gains, lams=cand.lams)
+            _sim_checks(spec, trial, ramp, scenarios=(0,), previous=cand.per_scenario)
+        if trial.feasible and trial.sim["entry_peak"] <= 1.05:
+            return trial
+        if trial.feasible and trial.sim["entry_peak"] < best.sim["entry_peak"] - 0.01:
+            best = trial
+    return best
+
+
+def _search(spec: DesignSpec, poles: Sequence[complex], n_random: int, n_sim: int) -> tuple[Candidate, int]:
+    rng = np.random.default_rng(spec.seed + 1)
+    starts = [np.array(SEEDS_FIXED)]
+    starts += [lo + (hi - lo) * rng.random(len(FIXED_NAMES)) for _ in range(n_random)
+               for lo, hi in [(_RANGES[:, 0], _RANGES[:, 1])]]
+    linear = [_evaluate(spec, f, poles, simulate=False) for f in starts]
+    ok = [c for c in linear if c.reason == "ok"]
+    evaluated = len(linear)
+    if not ok:
+        # Report the most nearly feasible: the smallest compensator radius.
+        return min(linear, key=lambda c: (c.compensator_radius, c.robust_radius)), evaluated
+    ok.sort(key=lambda c: (max(c.robust_radius, 0.5) + 0.5 * max(c.compensator_radius, 0.5)
+                           + 0.2 * max(c.other_radius - 1.0, 0.0)))
+    sims = [_evaluate(spec, c.fixed, poles) for c in ok[:n_sim]]
+    evaluated += len(sims)
+    feasible = [c for c in sims if c.feasible]
+    if not feasible:
+        return min(sims, key=lambda c: c.sim.get("sat", 1.0)), evaluated
+    best = min(feasible, key=lambda c: c.cost)
+    # Local refinement around the best.
+    scale = 0.1 * (_RANGES[:, 1] - _RANGES[:, 0])
+    for _ in range(1):
+        trials = [np.array(best.fixed) + scale * rng.standard_normal(len(FIXED_NAMES)) for _ in range(4)]
+        for f in trials:
+            c = _evaluate(spec, f, poles)
+            evaluated += 1
+            if c.feasible and c.cost < best.cost:
+                best = c
+        scale = scale * 0.5
+    return _choose_ramp(spec, best), evaluated
+
+
+def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
+                  pole_scales: Sequence[float] = (1.0, 1.15, 1.3, 1.5, 1.75, 2.0)) -> DesignResult:
+    """Search the fixed entries (and, if needed, the pole radius) for a robust design."""
+    notes: list[str] = []
+    requested = tuple(spec.poles)
+    seeds = _evaluate(spec, SEEDS_FIXED, requested)
+    if not seeds.feasible:
+        notes.append(f"the seeds' fixed gains (000 eq. 32) at the requested poles: {seeds.reason}")
+    evaluated = 1
+    best: Candidate | None = None
+    for scale in pole_scales:
+        poles = tuple(p * scale if abs(p) * scale < 0.9 else p / abs(p) * 0.9 for p in requested)
+        cand, n = _search(spec, poles, n_random, n_sim)
+        evaluated += n
+        if cand.feasible:
+            best = cand
+            if scale != 1.0:
+                notes.append(f"no robust design at the requested poles; the nearest feasible design scales the "
+                             f"pole radii by {scale:g}")
+            break
+        if best is None:
+            best = cand
+        if scale == pole_scales[0]:
+            notes.append(f"no robust design at the requested poles: {cand.reason}")
+    assert best is not None
+    used = pole_scales[0] if best.poles == requested else (abs(best.poles[-1]) / abs(requested[-1]) if abs(requested[-1]) else 1.0)
+    return DesignResult(best=best, seeds=seeds, requested_poles=requested, pole_scale=float(used),
+                        evaluated=evaluated, notes=notes)
