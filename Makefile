@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 OUT ?= runs/default
 JOB ?= configs/end_milling_al2024.yaml
 
-.PHONY: run test bench check clean
+.PHONY: run test bench check clean presets
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -32,3 +32,7 @@ check: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
+
+## Regenerate the cutting preset from measurements: learning cuts + automatic robust design.
+presets: $(STAMP)
+	$(BIN)/arsc-rt tune configs/sources/end_milling_al2024.yaml --out configs/end_milling_al2024.yaml

@@ -48,15 +48,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("design", help="offline preparation: assumption checks, initial gains, closed-loop poles")
     _add_job(p)
     p.add_argument("--json", action="store_true", help="print the design as JSON")
+    p.add_argument("--auto", action="store_true",
+                   help="automatic robust design of the fixed gains (and, if needed, the poles) from the job's model")
+    p.add_argument("--model", default=None, help="with --auto: a fragment written by `arsc-rt learn --out` to use")
+    p.add_argument("--out", default=None, help="with --auto: write the designed job YAML to this file")
 
-    p = sub.add_parser("learn", help="test-and-learning stage: open-loop excitation and a fit of theta0")
+    p = sub.add_parser("learn", help="learning cut(s): bounded excitation at the entry feed, a fit of the model")
     _add_job(p)
-    p.add_argument("--steps", type=int, default=300, help="control periods of excitation")
-    p.add_argument("--levels-v", type=float, nargs="+", default=[2.0, 3.0, 4.0, 5.0, 6.0],
-                   help="drive voltage levels of the excitation")
-    p.add_argument("--hold", type=int, default=3, help="periods each level is held")
-    p.add_argument("--seed", type=int, default=7, help="seed of the excitation sequence")
-    p.add_argument("--out", default=None, help="write the YAML snippet to this file")
+    p.add_argument("--steps", type=int, default=None, help="control periods of excitation per cut (commission.steps)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the excitation sequence (commission.seed)")
+    p.add_argument("--out", default=None, help="write the model fragment (YAML) to this file")
+
+    p = sub.add_parser("tune", help="commission a job: learning cut(s), then the automatic robust design of every pole case")
+    _add_job(p)
+    p.add_argument("--out", required=True, help="write the commissioned job YAML to this file")
+    p.add_argument("--case", type=int, action="append", default=None,
+                   help="design only this pole case (repeatable; default: every case)")
+    p.add_argument("--json", action="store_true", help="print the learning and design reports as JSON")
 
     p = sub.add_parser("compare", help="ARSC against the baselines on the simulated bench: one table")
     _add_job(p)
@@ -199,20 +207,53 @@ def cmd_design(args: argparse.Namespace) -> int:
     from arsc_rt.config import load_job
     from arsc_rt.design import design, format_design
 
-    cfg, _ = load_job(args.job, args.overrides)
-    rep = design(cfg)
-    print(json.dumps(rep, indent=2) if args.json else format_design(rep))
-    return EXIT_OK if rep["verdict"]["accepted"] else EXIT_FAULT
+    if not args.auto:
+        if args.model or args.out:
+            raise ConfigError("--model and --out: got them without --auto; expected `arsc-rt design JOB --auto ...`")
+        cfg, _ = load_job(args.job, args.overrides)
+        rep = design(cfg)
+        print(json.dumps(rep, indent=2) if args.json else format_design(rep))
+        return EXIT_OK if rep["verdict"]["accepted"] else EXIT_FAULT
+    from arsc_rt.commission import auto_job
+
+    rep, text = auto_job(args.job, args.overrides, model_fragment=args.model)
+    if args.out:
+        from arsc_rt.commission import write_atomic
+
+        write_atomic(args.out, text)
+    print(json.dumps(rep, indent=2, default=str) if args.json else rep["text"])
+    return EXIT_OK if rep["accepted"] else EXIT_FAULT
 
 
 def cmd_learn(args: argparse.Namespace) -> int:
     from arsc_rt.config import load_job
-    from arsc_rt.runtime.learn import run_learning, write_snippet
+    from arsc_rt.runtime.learn import LearningError, run_learning, write_snippet
 
     cfg, _ = load_job(args.job, args.overrides)
-    result = run_learning(cfg, steps=args.steps, levels_v=tuple(args.levels_v), hold=args.hold, seed=args.seed)
+    try:
+        result = run_learning(cfg, steps=args.steps, seed=args.seed)
+    except LearningError as err:
+        print(f"arsc-rt: learning cut failed: {err}", file=sys.stderr)
+        return EXIT_FAULT
     print(write_snippet(result, cfg, args.out), end="")
     return EXIT_OK
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    import json
+
+    from arsc_rt.commission import tune_job, write_atomic
+    from arsc_rt.runtime.learn import LearningError
+
+    try:
+        rep, text = tune_job(args.job, args.overrides, cases=args.case)
+    except LearningError as err:
+        print(f"arsc-rt: learning cut failed: {err}", file=sys.stderr)
+        return EXIT_FAULT
+    write_atomic(args.out, text)
+    print(json.dumps(rep, indent=2, default=str) if args.json else rep["text"])
+    print(f"{'commissioned job':>24}: {args.out}")
+    return EXIT_OK if rep["accepted"] else EXIT_FAULT
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -247,6 +288,7 @@ COMMANDS = {
     "run": cmd_run,
     "design": cmd_design,
     "learn": cmd_learn,
+    "tune": cmd_tune,
     "compare": cmd_compare,
     "report": cmd_report,
     "daq-sim": cmd_daq_sim,

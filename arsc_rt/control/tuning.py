@@ -151,6 +151,7 @@ class DesignResult:
     pole_scale: float
     evaluated: int
     notes: list[str]
+    angle_scale: float = 1.0
 
     @property
     def feasible(self) -> bool:
@@ -413,9 +414,26 @@ def _search(spec: DesignSpec, poles: Sequence[complex], n_random: int, n_sim: in
     return _choose_ramp(spec, best), evaluated
 
 
+def _moved(poles: Sequence[complex], r_scale: float, a_scale: float) -> tuple[complex, ...]:
+    out = []
+    for p in poles:
+        if abs(p) == 0.0:
+            out.append(0j)
+            continue
+        r = min(abs(p) * r_scale, 0.9)
+        out.append(complex(np.round(r * np.exp(1j * np.angle(p) * a_scale), 12)))
+    return tuple(out)
+
+
+#: The moves tried, in order, when the requested poles have no robust design: the pole radius
+#: scaled up (a slower loop) and the angle of complex poles scaled down (more damping).
+POLE_MOVES: tuple[tuple[float, float], ...] = (
+    (1.0, 1.0), (1.2, 1.0), (1.0, 0.7), (1.2, 0.7), (1.5, 0.7), (1.2, 0.4), (1.5, 0.4), (1.5, 0.0), (2.0, 0.0))
+
+
 def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
-                  pole_scales: Sequence[float] = (1.0, 1.15, 1.3, 1.5, 1.75, 2.0)) -> DesignResult:
-    """Search the fixed entries (and, if needed, the pole radius) for a robust design."""
+                  moves: Sequence[tuple[float, float]] = POLE_MOVES) -> DesignResult:
+    """Search the fixed entries (and, if needed, the pole radius and angle) for a robust design."""
     notes: list[str] = []
     requested = tuple(spec.poles)
     seeds = _evaluate(spec, SEEDS_FIXED, requested)
@@ -423,21 +441,23 @@ def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
         notes.append(f"the seeds' fixed gains (000 eq. 32) at the requested poles: {seeds.reason}")
     evaluated = 1
     best: Candidate | None = None
-    for scale in pole_scales:
-        poles = tuple(p * scale if abs(p) * scale < 0.9 else p / abs(p) * 0.9 for p in requested)
+    used = (1.0, 1.0)
+    has_complex = any(abs(p.imag) > 1e-12 for p in requested)
+    for r_scale, a_scale in moves:
+        if a_scale != 1.0 and not has_complex:
+            continue
+        poles = _moved(requested, r_scale, a_scale)
         cand, n = _search(spec, poles, n_random, n_sim)
         evaluated += n
-        if cand.feasible:
-            best = cand
-            if scale != 1.0:
-                notes.append(f"no robust design at the requested poles; the nearest feasible design scales the "
-                             f"pole radii by {scale:g}")
-            break
         if best is None:
             best = cand
-        if scale == pole_scales[0]:
-            notes.append(f"no robust design at the requested poles: {cand.reason}")
+            notes.append(f"no robust design at the requested poles: {cand.reason}" if not cand.feasible else "")
+        if cand.feasible:
+            best, used = cand, (r_scale, a_scale)
+            if (r_scale, a_scale) != (1.0, 1.0):
+                notes.append(f"the nearest feasible design moves the poles: radii × {r_scale:g}, angles × {a_scale:g}")
+            break
     assert best is not None
-    used = pole_scales[0] if best.poles == requested else (abs(best.poles[-1]) / abs(requested[-1]) if abs(requested[-1]) else 1.0)
-    return DesignResult(best=best, seeds=seeds, requested_poles=requested, pole_scale=float(used),
-                        evaluated=evaluated, notes=notes)
+    notes = [n for n in notes if n]
+    return DesignResult(best=best, seeds=seeds, requested_poles=requested, pole_scale=float(used[0]),
+                        evaluated=evaluated, notes=notes, angle_scale=float(used[1]))
