@@ -97,7 +97,8 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def _print_summary(summary: dict) -> None:
-    keys = ["job", "law", "pole_case", "error_max_pct", "error_rms_pct", "machining_time_s",
+    keys = ["job", "law", "pole_case", "error_max_pct", "error_rms_pct", "error_rms_all_pct", "entry_peak_pct",
+            "saturated_fraction", "machining_time_s",
             "gain_updates_accepted", "gain_updates_rejected", "final_state", "realtime_factor"]
     for key in keys:
         if key in summary:

@@ -26,7 +26,11 @@ def design(cfg: JobConfig) -> dict[str, Any]:
     desired = desired_coefficients(poles)
     warm = [cfg.control.initial_gains.get(n, 0.0) for n in cl.free_names]
     result = place_poles_theta(cl, theta, desired, warm)
-    verdict = build.policy(cfg).judge(result)
+    policy = build.policy(cfg)
+    verdict = policy.judge(result)
+    if verdict.accepted and policy.checks_loop:
+        # The same loop checks as the on-line acceptance: a stable compensator, a robust margin.
+        verdict = policy.judge_loop(cl, theta, result.gains)
     closed = np.linalg.eigvals(cl.assemble_theta(theta, result.gains))
     return {
         "job": cfg.job.name,

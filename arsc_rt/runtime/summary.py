@@ -47,6 +47,65 @@ def error_stats(job: "Job") -> dict[str, Any]:
     }
 
 
+def closed_loop_stats(job: "Job") -> dict[str, Any]:
+    """Figures over the WHOLE closed loop (entry included), and why any of them is NaN.
+
+    - ``error_max_all_pct`` / ``error_rms_all_pct``: the error from the first closed-loop
+      period to the end, in % of the set point (or amplitude);
+    - ``entry_peak_n`` / ``entry_peak_pct``: the largest regulated output within ``settle_s``
+      of entering closed loop, in its unit and in % of the set point;
+    - ``saturated_fraction``: the fraction of closed-loop periods whose command sat at a
+      limit of the drive (min_v or max_v);
+    - ``notes``: one sentence per NaN figure saying why.
+    """
+    cfg = job.cfg
+    start = job.estimator.closed_loop_start_s
+    scale = build.error_scale(cfg)
+    notes: list[str] = []
+    nan = math.nan
+    out: dict[str, Any] = {"error_max_all_pct": nan, "error_rms_all_pct": nan, "entry_peak_n": nan,
+                           "entry_peak_pct": nan, "saturated_fraction": nan}
+    if start is None:
+        notes.append("no closed-loop period: every closed-loop figure is NaN")
+        out["notes"] = notes
+        return out
+    rows = job.rows
+    if job.finished_reason == "path_finished" and rows:
+        rows = rows[:-1]
+    loop = [r for r in rows if r.t_s >= start and r.mode in CLOSED_LOOP_MODES]
+    errs = [(r.output - r.reference) / scale * 100.0 for r in loop if r.output == r.output]
+    if errs:
+        e = np.asarray(errs)
+        out["error_max_all_pct"] = float(np.max(np.abs(e)))
+        out["error_rms_all_pct"] = float(np.sqrt(np.mean(e * e)))
+    else:
+        notes.append("error_max_all_pct, error_rms_all_pct: no closed-loop period with a finite output")
+    entry = [r.output for r in loop if r.t_s < start + cfg.run.settle_s and r.output == r.output]
+    if entry:
+        peak = float(max(entry))
+        out["entry_peak_n"] = peak
+        sp = abs(cfg.setpoint.value)
+        if sp > 0 and cfg.setpoint.kind == "constant":
+            out["entry_peak_pct"] = peak / sp * 100.0
+        else:
+            notes.append("entry_peak_pct: the set point is not a non-zero constant")
+    else:
+        notes.append("entry_peak_n, entry_peak_pct: no finite output within settle_s of entering closed loop")
+    if loop:
+        lo, hi = cfg.actuator.min_v, cfg.actuator.max_v
+        tol = 1e-9 * max(hi - lo, 1.0)
+        sat = sum(1 for r in loop if r.u == r.u and (r.u <= lo + tol or r.u >= hi - tol))
+        out["saturated_fraction"] = sat / len(loop)
+    else:
+        notes.append("saturated_fraction: no closed-loop period")
+    t_end = rows[-1].t_s if rows else start
+    if t_end < start + cfg.run.settle_s:
+        notes.append(f"error_max_pct, error_rms_pct: the closed loop lasted {t_end - start:.3g} s, shorter than "
+                     f"run.settle_s = {cfg.run.settle_s:g} s")
+    out["notes"] = notes
+    return out
+
+
 def summarize(job: "Job", extra: Mapping[str, Any]) -> dict[str, Any]:
     cfg = job.cfg
     rows = job.rows
@@ -61,6 +120,7 @@ def summarize(job: "Job", extra: Mapping[str, Any]) -> dict[str, Any]:
         "backend": cfg.backend.name,
         "pole_case": cfg.control.pole_case if cfg.control.poles is None else None,
         **error_stats(job),
+        **closed_loop_stats(job),
         "machining_time_s": job.t_end_s,
         "finished_reason": job.finished_reason,
         "final_state": job.lifecycle.state.value,
@@ -87,6 +147,10 @@ def summarize(job: "Job", extra: Mapping[str, Any]) -> dict[str, Any]:
         "state_history": job.lifecycle.history,
         "backend_stats": job.backend.stats(),
     }
+    if math.isnan(summary["error_max_pct"]) and not any(n.startswith("error_max_pct") for n in summary["notes"]):
+        summary["notes"].append(
+            f"error_max_pct, error_rms_pct: no closed-loop period after settle_s = {cfg.run.settle_s:g} s "
+            f"(the run ended: {job.finished_reason})")
     if isinstance(job.law, build.ArscLaw):
         summary["initial_design"] = job.law.initial_design_reason
     summary.update(job.estimator.stats.summary("estimator"))

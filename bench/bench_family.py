@@ -1,0 +1,95 @@
+"""A family of plants, each commissioned from a fresh learning cut: ARSC against the oracle.
+
+For every member: ``arsc-rt tune`` (learning cuts on that plant, automatic robust design of
+pole case 1), then the job with ARSC and with the frozen-time oracle (same structure and
+poles, the true model). Prints one table; the acceptance columns are FINALIZED, the drive
+saturated ≤ 5 % of closed-loop time (unless the oracle saturates too) and rms ≤ 2× the
+oracle's. Run: ``.venv/bin/python bench/bench_family.py [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import structlog
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+SOURCE = ROOT / "configs" / "sources" / "end_milling_al2024.yaml"
+
+#: (label, --set overrides). Depths declared for the learning cuts are the part's programmed ones.
+MEMBERS: list[tuple[str, list[str]]] = [
+    ("nominal (seed job)", []),
+    ("coefficient 0.5x", ["sim.cutting.coefficient=0.125"]),
+    ("coefficient 3x", ["sim.cutting.coefficient=0.75"]),
+    ("servo + cutting time constants 2x", ["sim.servo.time_constant_s=0.5", "sim.cutting.time_constant_s=0.4"]),
+    ("Tv 0.4 s, Tf 0.35 s (the chattering plant)", ["sim.servo.time_constant_s=0.4", "sim.cutting.time_constant_s=0.35"]),
+    ("spindle 150 rpm", ["job.spindle_rpm=150"]),
+    ("spindle 600 rpm", ["job.spindle_rpm=600"]),
+    ("noise 5 %", ["sim.noise_pct=5"]),
+    ("depth 2x steps 0.4/0.8 mm", ["sim.depth_profile=[[0,0.4],[300,0.4],[300.5,0.8],[700,0.8],[700.5,0.4],[1000,0.4]]",
+                                   "commission.depths_mm=[0.4,0.8]"]),
+    ("depth 0.1 -> 2 -> 0.1 mm", ["sim.depth_profile=[[0,0.1],[500,2.0],[1000,0.1]]", "commission.depths_mm=[0.1,2.0]"]),
+    ("set point 250 N", ["setpoint.value=250"]),
+    ("set point 100 N", ["setpoint.value=100"]),
+    ("coefficient 2x, Tv 2x, 450 rpm, noise 3 %", ["sim.cutting.coefficient=0.5", "sim.servo.time_constant_s=0.5",
+                                                   "job.spindle_rpm=450", "sim.noise_pct=3"]),
+]
+
+
+def row(label: str, overrides: list[str], seed: int = 1) -> dict:
+    from arsc_rt.commission import commission_and_run
+
+    t0 = time.perf_counter()
+    res = commission_and_run(SOURCE, [*overrides, f"sim.seed={seed}"], case=1)
+    a, o = res["arsc"], res["oracle"]
+    sat_ok = a["saturated_fraction"] <= 0.05 or o["saturated_fraction"] > 0.05
+    rms_ok = a["error_rms_pct"] <= 2.0 * o["error_rms_pct"]
+    return {
+        "label": label, "seed": seed, "arsc": a, "oracle": o, "design": res["design"],
+        "ok": a["final_state"] == "FINALIZED" and sat_ok and rms_ok, "wall_s": time.perf_counter() - t0,
+    }
+
+
+def fmt(r: dict) -> str:
+    a, o = r["arsc"], r["oracle"]
+
+    def cell(s: dict) -> str:
+        state = "FIN" if s["final_state"] == "FINALIZED" else "FAULT"
+        return (f"{s['error_max_pct']:6.1f} {s['error_rms_pct']:5.2f} {s['entry_peak_pct']:6.1f} "
+                f"{s['saturated_fraction'] * 100:5.1f} {state:>5}")
+
+    moved = r["design"]["pole_scale"], r["design"]["angle_scale"]
+    note = "" if moved == (1.0, 1.0) else f" poles x{moved[0]:g}"
+    return (f"{r['label'][:44]:<44} {r['seed']:>2} | {cell(a)} | {cell(o)} | "
+            f"{a['error_rms_pct'] / o['error_rms_pct']:5.2f} {'PASS' if r['ok'] else 'FAIL'}{note}")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--quick", action="store_true", help="the first 8 members only")
+    p.add_argument("--seeds", type=int, nargs="+", default=[1])
+    args = p.parse_args()
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL))
+    members = MEMBERS[:8] if args.quick else MEMBERS
+    head = "max %  rms % entry%  sat%  state"
+    print(f"{'member (pole case 1)':<44} sd | {'ARSC commissioned by learn':^33} | {'frozen-time oracle':^33} | ratio")
+    print(f"{'':<44}    | {head} | {head} |  rms")
+    passed = 0
+    total = 0
+    for label, ov in members:
+        for seed in args.seeds:
+            r = row(label, ov, seed)
+            total += 1
+            passed += r["ok"]
+            print(fmt(r), flush=True)
+    print(f"{passed}/{total} members meet FINALIZED, saturation <= 5 % (or oracle saturates too), rms <= 2x oracle")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
