@@ -355,7 +355,7 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
 
 
 def _evaluate(spec: DesignSpec, fixed: Sequence[float], poles: Sequence[complex], *, simulate: bool = True,
-              entry_ramp_s: float = 2.0) -> Candidate:
+              entry_ramp_s: float = 4.0) -> Candidate:
     cand = Candidate(tuple(float(v) for v in fixed), tuple(poles))
     _linear_checks(spec, cand)
     if cand.reason != "ok" or not simulate:
@@ -364,7 +364,7 @@ def _evaluate(spec: DesignSpec, fixed: Sequence[float], poles: Sequence[complex]
     return cand
 
 
-def _choose_ramp(spec: DesignSpec, cand: Candidate, ramps: Sequence[float] = (0.0, 2.0, 4.0, 6.0)) -> Candidate:
+def _choose_ramp(spec: DesignSpec, cand: Candidate, ramps: Sequence[float] = (0.0, 2.0, 4.0, 6.0, 8.0)) -> Candidate:
     """The shortest soft entry that keeps the simulated entry peak within 5 % of the set point."""
     best = cand
     for ramp in ramps:
@@ -414,6 +414,10 @@ def _search(spec: DesignSpec, poles: Sequence[complex], n_random: int, n_sim: in
     return _choose_ramp(spec, best), evaluated
 
 
+def _badness(c: Candidate) -> float:
+    return c.sim.get("sat", 1.0) + c.sim.get("step_sat", 1.0) + c.sim.get("rms", 1.0)
+
+
 def _moved(poles: Sequence[complex], r_scale: float, a_scale: float) -> tuple[complex, ...]:
     out = []
     for p in poles:
@@ -428,7 +432,8 @@ def _moved(poles: Sequence[complex], r_scale: float, a_scale: float) -> tuple[co
 #: The moves tried, in order, when the requested poles have no robust design: the pole radius
 #: scaled up (a slower loop) and the angle of complex poles scaled down (more damping).
 POLE_MOVES: tuple[tuple[float, float], ...] = (
-    (1.0, 1.0), (1.2, 1.0), (1.0, 0.7), (1.2, 0.7), (1.5, 0.7), (1.2, 0.4), (1.5, 0.4), (1.5, 0.0), (2.0, 0.0))
+    (1.0, 1.0), (1.2, 1.0), (1.0, 0.7), (1.2, 0.7), (1.5, 0.7), (1.5, 1.0), (1.2, 0.4), (1.5, 0.4), (2.0, 0.4),
+    (2.0, 1.0), (2.5, 0.4), (2.5, 1.0), (3.0, 0.4), (3.0, 1.0))
 
 
 def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
@@ -447,11 +452,13 @@ def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
         if a_scale != 1.0 and not has_complex:
             continue
         poles = _moved(requested, r_scale, a_scale)
-        cand, n = _search(spec, poles, n_random, n_sim)
+        cand, n = _search(spec, poles, n_random if best is None else max(n_random // 2, 10), n_sim)
         evaluated += n
         if best is None:
             best = cand
             notes.append(f"no robust design at the requested poles: {cand.reason}" if not cand.feasible else "")
+        elif not cand.feasible and cand.sim and (not best.sim or _badness(cand) < _badness(best)):
+            best, used = cand, (r_scale, a_scale)  # the least bad so far, if nothing is feasible
         if cand.feasible:
             best, used = cand, (r_scale, a_scale)
             if (r_scale, a_scale) != (1.0, 1.0):
