@@ -174,6 +174,11 @@ control:
     max_condition: 1.0e+08   # Largest condition number of the linear system, > 0. default: 1.0e+08
     max_gain: 1.0e+04        # Largest absolute value of any free gain, > 0. default: 1.0e+04
     max_spectral_radius: 0.999  # Largest closed-loop pole magnitude, > 0. default: 0.999
+    max_compensator_radius: 1.0  # Largest spectral radius of the compensator's own G0, > 0: above 1
+                             # it is unstable by itself and a saturated drive makes it a limit
+                             # cycle. default: 1.0
+    robust_gain_margin: 0.25 # The loop must stay stable with the true process gain this fraction
+                             # above or below the estimate, in [0, 1); 0 = not checked. default: 0.25
   gain_update_every: 1       # Solve for new gains after every this many estimator updates, >= 1. default: 1
   manual_steps: 0            # Control steps of open-loop (manual_v) input before switching to
                              # automatic, >= 0. default: 0
@@ -335,3 +340,27 @@ run:
                              # default: 10.0
   max_time_s: 600.0          # Upper bound of simulated time (guards against a job that never ends),
                              # s, > 0. default: 600.0
+
+# ------------------------------------------------------------------------ commission
+commission:                  # The learning cut and the automatic robust design (`arsc-rt learn`,
+                             # `arsc-rt design --auto`, `arsc-rt tune`).
+  depths_mm: null            # Depths of cut of the learning cuts, mm, each > 0. On the simulated
+                             # bench each is a constant-depth cut; on a machine the operator sets each
+                             # one up. Two or more give the adaptation direction from data; null = one
+                             # cut on the job's own path. default: null
+  depth_range_mm: null       # Declared [min, max] depth of the job, mm, for the robust design.
+                             # default: null (the learning depths)
+  material_factor: 1.5       # The process gain may be this factor above or below the learned one,
+                             # in [1, 10]. default: 1.5
+  parameter_uncertainty: 0.25  # Relative error of the other parameters the design must tolerate,
+                             # in [0, 1). default: 0.25
+  steps: 180                 # Control periods of excitation per learning cut, 40..5000. default: 180
+  seed: 7                    # Seed of the excitation sequence. default: 7
+  force_fraction: 0.75       # The excitation keeps the force under this fraction of
+                             # safety.hard_force_limit_n, in (0, 1). default: 0.75
+  noise_n: null              # Force noise per control period (N rms) the design assumes; `learn`
+                             # writes the learning cut's residual here. null = 1 % of the set point.
+                             # default: null
+  learned_thetas: null       # The models fitted to the first and the deepest learning cut (written
+                             # by `learn`): the plant family the design's simulations run on.
+                             # default: null

@@ -14,26 +14,47 @@ def test_design_json_reports_gains_coefficients_residual_and_verdict(cli):
     assert proc.returncode == 0, proc.stderr
     rep = json.loads(proc.stdout)
     assert set(rep["free_gains"]) == {"g01", "g11", "g13", "g22", "g31", "g32", "k"}
-    assert len(rep["desired_coefficients"]) == len(rep["achieved_coefficients"]) == 8
+    # The learned structure (n = 1, m = 1): M = 9, three poles at z = 0 for its fixed modes.
+    assert len(rep["desired_coefficients"]) == len(rep["achieved_coefficients"]) == 10
     assert rep["residual"] < 1e-9 and rep["verdict"]["accepted"] is True
-    assert rep["fixed_modes_at_origin"] == 1
-    assert len(rep["closed_loop_poles"]) == 7
+    assert rep["fixed_modes_at_origin"] >= 1
+    assert len(rep["closed_loop_poles"]) == 9
     # The seeds' CASE 2 at the eq. 29 estimates is structurally singular: refused, exit 3.
     proc = cli("design", "configs/end_milling_al2024_seeds.yaml", "--json", "--set", "control.pole_case=2")
     assert proc.returncode == 3
     assert json.loads(proc.stdout)["verdict"]["accepted"] is False
 
 
-def test_learn_writes_a_model_snippet_with_fit_quality(cli, tmp_path):
-    out = tmp_path / "theta.yaml"
-    proc = cli("learn", str(CUTTING), "--steps", "150", "--out", str(out),
-               "--set", "backend.sim.depth_profile=[[0,0.2],[100000,0.2]]", "--set", "job.path_length_mm=100000")
+def test_learn_writes_a_model_fragment_with_the_fit_report(cli, tmp_path):
+    out = tmp_path / "model.yaml"
+    proc = cli("learn", str(CUTTING), "--steps", "150", "--out", str(out), "--set", "commission.depths_mm=[0.2]")
     assert proc.returncode == 0, proc.stderr
-    snippet = yaml.safe_load(out.read_text())
-    theta = snippet["model"]["theta0"]
-    assert len(theta) == 2 and len(theta[0]) == 3
-    assert theta[0][2] == 0.0  # θ01 is known to be zero and stays fixed
-    assert min(snippet["fit_quality"]["r2"]) > 0.9
+    text = out.read_text()
+    fragment = yaml.safe_load(text)
+    model = fragment["model"]
+    assert (model["n"], model["m"], model["d"]) == (1, 1, 1)
+    assert len(model["theta0"]) == 2 and len(model["theta0"][0]) == 4
+    assert model["directions"][0] is not None and model["directions"][1] is None
+    assert fragment["commission"]["noise_n"] > 0
+    # The report is in comments above the fragment: R², whiteness, standard errors, why this structure.
+    report = yaml.safe_load("\n".join(line[2:] for line in text.splitlines() if line.startswith("# ")))
+    cut = report["fit_quality"]["cuts"][0]
+    assert min(cut["r2"]) > 0.99 and cut["residual_whiteness"] and cut["std_errors"]
+    assert "hold-out" in report["fit_quality"]["structure"]["why"]
+    # A job with the fragment: `design --auto --model` designs it and writes a runnable job.
+    job = tmp_path / "job.yaml"
+    proc = cli("design", str(CUTTING), "--auto", "--model", str(out), "--out", str(job), timeout=300)
+    assert proc.returncode in (0, 3), proc.stderr
+    assert "automatic robust design" in proc.stdout
+    proc = cli("check", str(job))
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_learn_stops_on_a_fault_with_one_line(cli):
+    proc = cli("learn", str(CUTTING), "--steps", "60", "--set", "safety.hard_force_limit_n=20",
+               "--set", "commission.depths_mm=[1.0]")
+    assert proc.returncode == 3
+    assert "learning cut failed" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_compare_prints_one_table(cli):
@@ -41,7 +62,8 @@ def test_compare_prints_one_table(cli):
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert lines[1].split()[:3] == ["controller", "err", "max"]
-    assert sum(1 for line in lines if "FINALIZED" in line or "FAULT" in line) == 5
+    assert sum(1 for line in lines if "FINALIZED" in line or "FAULT" in line) == 6
+    assert any(line.startswith("ARSC, commissioned by learn") for line in lines)
 
 
 def test_report_redraws_figures(cli, tmp_path):

@@ -244,4 +244,4 @@ def test_a_bad_pole_case_setting_is_named(tmp_path: Path) -> None:
 def test_every_pole_case_of_the_cutting_preset_checks(case: int) -> None:
     cfg, _ = load_job(REPO / "configs" / "end_milling_al2024.yaml", [f"control.pole_case={case}"])
     assert cfg.control.pole_case == case
-    assert cfg.model.m == (1 if case == 3 else 0)
+    assert cfg.model.m == 1  # the structure learned from the learning cuts (n = 1, m = 1)

@@ -59,24 +59,6 @@ def test_lifted_model_refuses_a_window_with_memory():
         lifted_model(sim, job, sample_period_s=0.0025, samples_per_control=60, depth_mm=0.5, window="revolution")
 
 
-def test_the_case3_preset_holds_the_lifted_model_and_its_depth_line():
-    """The numbers in control.pole_cases[3].set are the bench's, not tuned by hand."""
-    cfg, _ = load(CUTTING, "control.pole_case=3")
-    sim, job = cfg.backend.sim.model_dump(), cfg.job.model_dump()
-
-    def theta(depth: float) -> np.ndarray:
-        return lifted_theta(sim, job, sample_period_s=1.0 / cfg.timing.sample_rate_hz,
-                            samples_per_control=cfg.samples_per_control(), depth_mm=depth,
-                            force_scale_n=cfg.measurement.outputs[0].scale,
-                            feed_scale_mm_min=cfg.measurement.outputs[1].scale, u_scale_v=cfg.actuator.scale_v)
-
-    start = min(p[1] for p in sim["depth_profile"])
-    deepest = max(p[1] for p in sim["depth_profile"])
-    np.testing.assert_allclose(cfg.model.theta0, theta(start), atol=1e-6)
-    assert cfg.model.directions is not None and cfg.model.directions[1] is None
-    np.testing.assert_allclose(cfg.model.directions[0][0], (theta(deepest) - theta(start))[0], atol=1e-6)
-
-
 def test_the_robot_preset_direction_is_the_arm_extension_line():
     import math
 

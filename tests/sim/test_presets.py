@@ -38,24 +38,25 @@ def test_case3_meets_the_claim_with_other_noise_seeds(seed):
     assert s["error_rms_pct"] <= 3.0, s["error_rms_pct"]
 
 
-def test_case3_with_the_seeds_fixed_gains_is_unstable_but_safe():
-    """CASE 3 with the file's own design (eq. 32 fixed gains, n = 1, m = 0): reported, not hidden.
+def test_case3_with_the_seeds_fixed_gains_is_refused_but_safe():
+    """CASE 3 with the seeds' structure (eq. 32 fixed gains, n = 1, m = 0): refused, and safe.
 
-    Its compensator is itself unstable (γ01 ≈ −1.6), so the saturated drive locks into an
-    oscillation; the run must still finish the path with finite signals and u within 0..10 V.
-    This is why the preset's CASE 3 carries a design of its own.
+    Its compensator is itself unstable (γ01 ≈ −1.6 at these poles), which a saturated drive
+    turns into a limit cycle; the acceptance policy refuses every such gain set, so the job
+    runs on the fallback law instead, with finite signals and u within 0..10 V.
     """
-    from arsc_rt.config import validate
-
-    _, raw = load(CUTTING)
-    raw["control"]["pole_cases"][3] = [{"r": 0.0}, {"r": 0.2, "deg": 68.8, "times": 3}]
-    raw["control"]["pole_case"] = 3
-    s = Job(validate(raw), raw, None).run_virtual()
+    src = CUTTING.parent / "sources" / "end_milling_al2024.yaml"
+    truth_free = [
+        "model.theta0=[[0.47, 0.16, 0.0], [-0.45, 0.55, 0.45]]",  # roughly the seeds' eq. 29 plant
+        "control.pole_case=3",
+    ]
+    cfg, raw = load(src, *truth_free)
+    job = Job(cfg, raw, None)
+    s = job.run_virtual()
     assert s["all_finite"]
     assert 0.0 <= s["u_min_v"] and s["u_max_v"] <= 10.0
-    assert s["error_max_pct"] > 10.0
-    gains = Job(validate(raw), raw, None).law.gains()
-    assert gains[0] < -1.0  # γ01: the compensator's own pole outside the unit circle
+    assert "compensator unstable" in s["initial_design"]
+    assert s["final_state"] == "FINALIZED"
 
 
 def test_machining_time_is_35_pct_shorter_than_the_conservative_feed():
@@ -140,7 +141,8 @@ def test_compare_table_lists_every_controller():
 
     cfg, _ = load(CUTTING, "run.duration_s=20")
     rows, params = compare(cfg)
-    assert [r["controller"] for r in rows] == ["constant_feed", "pi", "fixed_servo", "arsc", "oracle"]
+    assert [r["controller"] for r in rows] == ["constant_feed", "pi", "fixed_servo", "arsc", "arsc_learned", "oracle"]
+    assert "ARSC, commissioned by learn" in format_table(cfg, rows, params)
     text = format_table(cfg, rows, params)
     assert "frozen-time oracle" in text and "err max %" in text
     oracle = rows[-1]

@@ -1,0 +1,197 @@
+"""Commissioning from measurements alone: learn → automatic design → simulate on the bench.
+
+Nothing here reads the simulator's own model except the last test of the module, which
+checks the learned model against it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+from arsc_rt.config import load_job, validate
+from arsc_rt.config.loader import apply_case_settings
+from arsc_rt.runtime.engine import Job
+from tests.conftest import CONFIGS, CUTTING
+
+SOURCE = CONFIGS / "sources" / "end_milling_al2024.yaml"
+
+
+@pytest.fixture(scope="module")
+def regenerated():
+    """`make presets` in memory: the preset as `arsc-rt tune` produces it from its source now."""
+    from arsc_rt.commission import tune_job
+
+    rep, text = tune_job(SOURCE)
+    return rep, yaml.safe_load(text)
+
+
+def _numbers(data):
+    """Every number of a config mapping, in a fixed order (for a tolerant comparison)."""
+    if isinstance(data, dict):
+        return [v for k in sorted(data, key=str) for v in _numbers(data[k])]
+    if isinstance(data, list):
+        return [v for item in data for v in _numbers(item)]
+    if isinstance(data, bool) or data is None or isinstance(data, str):
+        return []
+    return [float(data)]
+
+
+def test_the_preset_is_what_tune_makes_from_its_source(regenerated):
+    """Every number of the cutting preset comes from learning cuts + the automatic design."""
+    rep, new = regenerated
+    shipped = yaml.safe_load(CUTTING.read_text())
+    assert rep["accepted"], rep["text"]
+    for section in ("model", "control", "commission", "setpoint"):
+        a, b = _numbers(new[section]), _numbers(shipped[section])
+        assert len(a) == len(b), section
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9, err_msg=f"{section}: run `make presets`")
+    # The structure was chosen from data, with the reason given.
+    assert "hold-out" in rep["learning"]["structure"]["why"]
+    assert new["model"]["m"] == 1  # the averaged force and feed respond to the voltage held over a window
+
+
+@pytest.mark.parametrize("case", [1, 2, 3, 4])
+def test_learn_design_simulate_meets_the_seed_claim(regenerated, case):
+    """End to end: the regenerated job, each pole case, on the bench with 1 % noise."""
+    _, new = regenerated
+    cfg = validate(apply_case_settings(dict(new, control=dict(new["control"], pole_case=case))))
+    s = Job(cfg, None, None).run_virtual()
+    assert s["final_state"] == "FINALIZED" and s["finished_reason"] == "path_finished"
+    assert s["error_max_pct"] <= 10.0, s["error_max_pct"]
+    assert s["error_rms_pct"] <= 3.0, s["error_rms_pct"]
+    assert s["entry_peak_pct"] <= 115.0, s["entry_peak_pct"]
+    assert s["saturated_fraction"] <= 0.05, s["saturated_fraction"]
+    assert s["gain_updates_rejected"] == 0
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_the_shipped_preset_holds_with_other_noise(seed):
+    for case in (1, 3):
+        cfg, _ = load_job(CUTTING, [f"control.pole_case={case}", f"sim.seed={seed}"])
+        s = Job(cfg).run_virtual()
+        assert s["final_state"] == "FINALIZED"
+        assert s["error_max_pct"] <= 10.0 and s["error_rms_pct"] <= 3.0, (case, s["error_max_pct"], s["error_rms_pct"])
+        assert s["entry_peak_pct"] <= 115.0, (case, s["entry_peak_pct"])
+
+
+def test_case3_says_why_the_seeds_structure_fails_and_moves_the_poles(regenerated):
+    rep, new = regenerated
+    d = rep["designs"][3]
+    assert d["accepted"]
+    seeds = d["seeds_fixed_gains"]
+    assert not seeds["feasible"] and "compensator" in seeds["reason"]
+    assert any("nearest feasible" in n for n in d["notes"])
+    assert d["design"]["compensator_radius"] < 0.95
+    assert d["design"]["robust_radius"] < 1.0
+
+
+# ----------------------------------------------------------------- the chattering design
+CHATTER_PLANT = ["sim.servo.time_constant_s=0.4", "sim.cutting.time_constant_s=0.35"]
+
+
+@pytest.fixture(scope="module")
+def chattering_cfg():
+    """The issue's case: the seeds' structure (n = 1, m = 0, eq. 32) with θ0 learned on a slow plant."""
+    import json
+
+    from arsc_rt.runtime.learn import run_learning
+
+    cfg, _ = load_job(SOURCE, [*CHATTER_PLANT, "commission.depths_mm=[0.2]"])
+    learned = run_learning(cfg, candidates=((1, 0, 1),))
+    theta = np.round(learned.theta0, 6).tolist()
+    return [*CHATTER_PLANT, f"model.theta0={json.dumps(theta)}"]
+
+
+def test_design_refuses_the_chattering_design_with_the_reason(chattering_cfg, cli):
+    from arsc_rt.design import design
+
+    cfg, _ = load_job(SOURCE, chattering_cfg)
+    rep = design(cfg)
+    assert rep["free_gains"]["g01"] < -1.0  # the compensator's own pole outside the unit circle
+    assert rep["verdict"]["accepted"] is False
+    assert "compensator unstable" in rep["verdict"]["reason"]
+    proc = cli("design", str(SOURCE), *[a for o in chattering_cfg for a in ("--set", o)])
+    assert proc.returncode == 3 and "compensator unstable" in proc.stdout
+
+
+def test_online_acceptance_rejects_the_chattering_gains_and_keeps_the_loop_calm(chattering_cfg):
+    """Accepted (checks off), the loop locks into a 0 V / 10 V cycle; with the checks it never applies them."""
+    off, _ = load_job(SOURCE, [*chattering_cfg, "control.acceptance.max_compensator_radius=100",
+                               "control.acceptance.robust_gain_margin=0"])
+    bad = Job(off).run_virtual()
+    assert bad["saturated_fraction"] > 0.5 and bad["error_rms_pct"] > 20.0
+    cfg, _ = load_job(SOURCE, chattering_cfg)
+    job = Job(cfg)
+    s = job.run_virtual()
+    assert "compensator unstable" in s["initial_design"]
+    assert s["gain_updates_rejected"] > 0 and "compensator unstable" in s["last_gain_reject_reason"]
+    assert s["saturated_fraction"] < 0.05 and s["final_state"] == "FINALIZED"
+
+
+def test_the_acceptance_policy_keeps_the_last_good_gains():
+    """An unstable-compensator gain set offered on line is refused and the gains in use stay."""
+    from arsc_rt.control import AcceptancePolicy, compensator_radius
+    from arsc_rt.runtime import build
+
+    cfg, _ = load_job(CUTTING)
+    law = build.build_law(cfg, "arsc")
+    servo = law.servo
+    good = servo.gains.copy()
+    assert compensator_radius(servo.closed_loop, good) < 1.0
+    result = servo.solve(servo.request_gains())
+    names = list(result.names)
+    bad = np.array(result.gains, dtype=float)
+    bad[names.index("g01")] = -1.5
+    from dataclasses import replace
+
+    verdict = servo.offer_gains(replace(result, gains=bad))
+    assert not verdict.accepted and "compensator unstable" in verdict.reason
+    np.testing.assert_array_equal(servo.gains, good)
+    assert AcceptancePolicy(robust_gain_margin=0.25).checks_loop
+
+
+# ----------------------------------------------------------------- a family of plants
+FAMILY = [
+    ("coefficient 3x", ["sim.cutting.coefficient=0.75"]),
+    ("spindle 600 rpm, noise 3 %", ["job.spindle_rpm=600", "sim.noise_pct=3"]),
+    ("2x depth steps", ["sim.depth_profile=[[0,0.4],[300,0.4],[300.5,0.8],[700,0.8],[700.5,0.4],[1000,0.4]]",
+                        "commission.depths_mm=[0.4,0.8]"]),
+]
+
+
+@pytest.mark.parametrize("seed", [2, 5])
+@pytest.mark.parametrize("label,overrides", FAMILY, ids=[f[0] for f in FAMILY])
+def test_family_member_commissioned_from_a_fresh_learning_cut(label, overrides, seed):
+    from arsc_rt.commission import commission_and_run
+
+    res = commission_and_run(SOURCE, [*overrides, f"sim.seed={seed}"], case=1)
+    a, o = res["arsc"], res["oracle"]
+    assert a["final_state"] == "FINALIZED", (label, a["fault"])
+    assert a["saturated_fraction"] <= 0.05 or o["saturated_fraction"] > 0.05, (label, a["saturated_fraction"])
+    assert a["error_rms_pct"] <= 2.0 * o["error_rms_pct"], (label, a["error_rms_pct"], o["error_rms_pct"])
+    assert all(math.isfinite(v) for v in (a["error_max_pct"], a["entry_peak_pct"]))
+
+
+# ----------------------------------------------------------------- learned model vs the truth
+def test_the_learned_preset_model_is_the_bench_s_control_rate_model():
+    """The one place the simulator's model is read: the learned θ0 and direction against it."""
+    from arsc_rt.sim.truth import lifted_theta
+
+    cfg, _ = load_job(CUTTING)
+    sim, job = cfg.backend.sim.model_dump(), cfg.job.model_dump()
+
+    def theta(depth: float) -> np.ndarray:
+        return lifted_theta(sim, job, sample_period_s=1.0 / cfg.timing.sample_rate_hz,
+                            samples_per_control=cfg.samples_per_control(), depth_mm=depth,
+                            force_scale_n=cfg.measurement.outputs[0].scale,
+                            feed_scale_mm_min=cfg.measurement.outputs[1].scale, u_scale_v=cfg.actuator.scale_v)
+
+    np.testing.assert_allclose(cfg.model.theta0[0], theta(0.2)[0], atol=0.01)
+    np.testing.assert_allclose(cfg.model.directions[0][0], (theta(1.0) - theta(0.2))[0], atol=0.02)
+    # The feed row is held at its average over the two depths: between the two.
+    lo, hi = np.minimum(theta(0.2)[1], theta(1.0)[1]), np.maximum(theta(0.2)[1], theta(1.0)[1])
+    assert np.all(np.asarray(cfg.model.theta0[1]) >= lo - 0.02) and np.all(np.asarray(cfg.model.theta0[1]) <= hi + 0.02)
