@@ -48,7 +48,9 @@ def row(label: str, overrides: list[str], seed: int = 1) -> dict:
     res = commission_and_run(SOURCE, [*overrides, f"sim.seed={seed}"], case=1)
     a, o = res["arsc"], res["oracle"]
     sat_ok = a["saturated_fraction"] <= 0.05 or o["saturated_fraction"] > 0.05
-    rms_ok = a["error_rms_pct"] <= 2.0 * o["error_rms_pct"]
+    # An oracle that faults where ARSC finishes has no rms to compare with: ARSC did better.
+    rms_ok = a["error_rms_pct"] <= 2.0 * o["error_rms_pct"] or (
+        o["final_state"] == "FAULT" and a["final_state"] == "FINALIZED")
     return {
         "label": label, "seed": seed, "arsc": a, "oracle": o, "design": res["design"],
         "ok": a["final_state"] == "FINALIZED" and sat_ok and rms_ok, "wall_s": time.perf_counter() - t0,

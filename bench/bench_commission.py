@@ -1,0 +1,56 @@
+"""Wall time of commissioning one job: learning cuts → automatic robust design (≤ 10 s).
+
+Runs ``arsc-rt tune``'s pipeline in process for the seed job's pole case 1 (the default case of
+the preset), then for every pole case, and prints the wall times (best of ``--repeat``).
+Run: ``.venv/bin/python bench/bench_commission.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import structlog
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+SOURCE = ROOT / "configs" / "sources" / "end_milling_al2024.yaml"
+BUDGET_S = 10.0
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--repeat", type=int, default=2)
+    args = p.parse_args()
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL))
+    from arsc_rt.config import validate
+    from arsc_rt.config.loader import read_yaml
+    from arsc_rt.design import tune
+    from arsc_rt.runtime.learn import run_learning
+
+    raw = read_yaml(SOURCE)
+    cfg = validate(raw)
+    learn_s, one_s, all_s = [], [], []
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        run_learning(cfg)
+        learn_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        _, rep = tune(raw, cases=[1])
+        one_s.append(time.perf_counter() - t0)
+        assert rep["designs"][1]["accepted"], rep["designs"][1]["reason"]
+    t0 = time.perf_counter()
+    tune(raw)
+    all_s.append(time.perf_counter() - t0)
+    print(f"{'learning cuts (2 depths, 180 periods each)':<52} {min(learn_s):7.2f} s")
+    print(f"{'learn -> automatic design, pole case 1 (one job)':<52} {min(one_s):7.2f} s"
+          f"   budget {BUDGET_S:.0f} s: {'PASS' if min(one_s) <= BUDGET_S else 'FAIL'}")
+    print(f"{'learn -> automatic design, all four pole cases':<52} {min(all_s):7.2f} s")
+    return 0 if min(one_s) <= BUDGET_S else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
