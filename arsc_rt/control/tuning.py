@@ -230,14 +230,16 @@ def _steady_output(spec: DesignSpec, th: np.ndarray, u: float) -> np.ndarray:
 
 
 def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, entry_ramp_s: float,
-                    noise_seed: int) -> dict[str, float]:
+                    noise_seed: int, clamp: float | None = None) -> dict[str, float]:
     """The learned model in closed loop with the on-line ARSC of this design.
 
     The plant is the learned model at ``lam_path[t]`` (the process gain moving over its
     range), with the drive's limits and force noise at the learned level. The controller is
     the very :class:`~arsc_rt.control.AdaptiveServo` the runtime uses: RLS along the adaptation
     direction, gains re-placed every period and judged by the acceptance policy. The run
-    starts as the job does, with the reference ramped over ``entry_ramp_s``.
+    starts as the job does, with the reference ramped over ``entry_ramp_s``. With ``clamp`` a
+    supervisor caps the command there (a feed limit below the set point's need) and re-aligns the
+    controller with what it applied, as the runtime's supervisor does.
     """
     from .arsc import AdaptiveServo
     from .errors import GainRejectedError
@@ -257,7 +259,7 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
                               u_min=spec.u_min, u_max=spec.u_max, y_ref=spec.y_ref, policy=spec.policy,
                               forgetting=list(spec.forgetting), adapt_directions=dirs)
     except GainRejectedError:
-        return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf}
+        return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf, "floor": 1.0}
     regr = Regressor(st)
     for _ in range(st.history_ticks + 1):
         regr.push(y, [u0])
@@ -273,6 +275,7 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
     T = len(lam_path)
     err = np.empty(T)
     sat = np.zeros(T, dtype=bool)
+    floor = np.zeros(T, dtype=bool)
     u_seq = np.empty(T)
     peak = 0.0
     ua = u0
@@ -281,10 +284,14 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
         r = ref if t >= ramp_steps else y0 + (ref - y0) * t / max(ramp_steps, 1e-9)
         servo.input_applied([ua])
         u = float(servo.control_step(y, [r]).u[0])
+        if clamp is not None and u > clamp:
+            u = clamp
+            servo.bumpless_start(y, [u])
         servo.update_gains()
         # At the upper limit with the force still below the set point the set point is simply out
         # of the drive's reach; every other saturated period counts.
         sat[t] = u <= spec.u_min + 1e-9 * span or (u >= spec.u_max - 1e-9 * span and y[reg] >= 0.98 * r)
+        floor[t] = u <= spec.u_min + 1e-9 * span
         u_seq[t] = u
         regr.push(y, [ua])
         ua = u
@@ -292,7 +299,7 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
         y = th @ regr.phi()
         y[reg] += spec.noise_sd * float(rng.standard_normal())
         if not np.all(np.isfinite(y)) or abs(y[reg]) > 1e3:
-            return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf}
+            return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf, "floor": 1.0}
         err[t] = (float(y[reg]) - ref) / ref
         peak = max(peak, float(y[reg]) / ref)
     settle = min(int(round(10.0 / spec.period_s)), T // 2)
@@ -304,6 +311,7 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
         "peak": peak,
         "sat": float(np.mean(sat[settle:])),
         "sat_all": float(np.mean(sat)),
+        "floor": float(np.mean(floor[settle:])),
         "u_noise": float(np.std(du) / math.sqrt(2) / span) if du.size else 0.0,
         "rejected": float(servo.n_rejected),
     }
@@ -317,26 +325,40 @@ def _scenarios(spec: DesignSpec, T: int = 150) -> list[np.ndarray]:
     return [tri * min(hi, 1.0), step, np.full(T, hi), np.full(T, lo)]
 
 
-def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenarios: Sequence[int] = (0, 1, 2, 3),
+def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenarios: Sequence[int] = (0, 1, 2, 3, 4),
                 previous: dict[str, dict[str, float]] | None = None) -> None:
     """Scenario 0 is the job (entry at the learned start, the process gain ramping up and back),
-    1 a doubling of the process gain, 2 and 3 the ends of the declared range held."""
+    1 a doubling of the process gain, 2 and 3 the ends of the declared range held, 4 the job
+    behind a supervisor feed limit that keeps the set point out of reach."""
     per: dict[str, dict[str, float]] = dict(previous or {})
     paths = _scenarios(spec)
-    for i in scenarios:
+    for i in (k for k in scenarios if k < len(paths)):
         per[str(i)] = simulate_design(spec, cand, paths[i], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17 * i)
+    if "4" not in per and 4 in scenarios:
+        # A supervisor feed limit at 60 % of what the set point needs at the job's start: the
+        # set point is out of reach there, and the loop must sit at the limit, not cycle.
+        need = spec.u_entry * spec.y_ref / max(float(_steady_output(spec, spec.plant_at(0.0), spec.u_entry)[
+            spec.structure.regulated[0]]), 1e-9)
+        per["4"] = simulate_design(spec, cand, paths[0], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 71,
+                                   clamp=min(0.6 * need, spec.u_max))
     job, step = per["0"], per["1"]
     ends = [per["2"], per["3"]]
     cand.sim = {"rms": job["rms"], "max": job["max"], "entry_peak": job["peak"], "u_noise": job["u_noise"],
                 "step_rms": step["rms"], "step_peak": step["peak"],
                 "range_rms": max(e["rms"] for e in ends),
                 "sat": max([job["sat"]] + [e["sat"] for e in ends]), "step_sat": step["sat"],
+                "clamped_floor": per["4"]["floor"] if "4" in per else 0.0,
                 "rejected": sum(m.get("rejected", 0.0) for m in per.values())}
     cand.entry_ramp_s = entry_ramp_s
     cand.per_scenario = per
     w = cand.sim
     if not all(math.isfinite(m["rms"]) for m in per.values()):
         cand.feasible, cand.reason = False, "the simulated loop on the learned model diverges"
+        return
+    if w["clamped_floor"] > 0.02:
+        cand.feasible = False
+        cand.reason = (f"limit cycle behind a feed limit: the drive hits its lower limit {w['clamped_floor']:.0%} of the "
+                       f"regulated time when a supervisor caps the feed below the set point's need")
         return
     if w["sat"] > 0.02 or w["step_sat"] > 0.15:
         cand.feasible = False

@@ -105,6 +105,6 @@ def test_entry_ramp_leads_the_reference_from_the_entry_force_to_the_set_point():
     assert len(ramp) == 10
     assert all(b > a for a, b in zip(ramp, ramp[1:]))
     assert all(r.reference == 150.0 for r in auto if r.t_s >= first.t_s + 1.5 - 1e-9)
-    plain, _ = run("run.duration_s=8")
+    plain, _ = run("run.duration_s=8", "setpoint.entry_ramp_s=0")
     assert next(r for r in plain.rows if r.mode == "AUTO").reference == 150.0
     assert s["final_state"] == "FINALIZED"
