@@ -36,3 +36,6 @@ clean:
 ## Regenerate the cutting preset from measurements: learning cuts + automatic robust design.
 presets: $(STAMP)
 	$(BIN)/arsc-rt tune configs/sources/end_milling_al2024.yaml --out configs/end_milling_al2024.yaml
+	for f in configs/hil_serial.yaml configs/hil_can.yaml; do \
+	  $(BIN)/python -c "import sys; from arsc_rt.commission import sync_sections; sync_sections(*sys.argv[1:])" \
+	    configs/end_milling_al2024.yaml $$f || exit 1; done

@@ -138,3 +138,30 @@ def commission_and_run(path: str | Path, overrides: list[str] | None = None, *, 
     for law in laws:
         out[law] = Job(cfg, None, None, law=law).run_virtual()
     return out
+
+
+#: The sections a bench variant of a job (another backend) shares with the job itself.
+JOB_SECTIONS = ("setpoint", "measurement", "actuator", "limits", "model", "estimator", "control", "safety", "run",
+                "commission")
+
+
+def sync_sections(source: str | Path, target: str | Path) -> None:
+    """Give ``target`` (e.g. a HIL variant of a job) the commissioned sections of ``source``.
+
+    The target keeps its own header comment, job name, timing, backend and record sections.
+    """
+    src = read_yaml(source)
+    text = Path(target).read_text(encoding="utf-8")
+    head = []
+    for line in text.splitlines():
+        if line.startswith("#") or not line.strip():
+            head.append(line)
+        else:
+            break
+    dst = read_yaml(target)
+    for key in JOB_SECTIONS:
+        if key in src:
+            dst[key] = copy.deepcopy(src[key])
+    note = f"# Sections {', '.join(k for k in JOB_SECTIONS if k in src)}: copied from {source} by `make presets`."
+    body = "\n".join(line for line in head if line != note).rstrip("\n")
+    write_atomic(target, body + "\n" + note + "\n" + _dump({k: dst[k] for k in dst}))

@@ -21,10 +21,8 @@ SOURCE = ROOT / "configs" / "sources" / "end_milling_al2024.yaml"
 BUDGET_S = 10.0
 
 
-def main() -> int:
-    p = argparse.ArgumentParser()
-    p.add_argument("--repeat", type=int, default=2)
-    args = p.parse_args()
+def measure(repeat: int) -> tuple[float, float, float]:
+    """Best-of-``repeat`` wall times: learning cuts, learn → design of case 1, all four cases."""
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL))
     from arsc_rt.config import validate
     from arsc_rt.config.loader import read_yaml
@@ -34,7 +32,7 @@ def main() -> int:
     raw = read_yaml(SOURCE)
     cfg = validate(raw)
     learn_s, one_s, all_s = [], [], []
-    for _ in range(args.repeat):
+    for _ in range(repeat):
         t0 = time.perf_counter()
         run_learning(cfg)
         learn_s.append(time.perf_counter() - t0)
@@ -45,6 +43,26 @@ def main() -> int:
     t0 = time.perf_counter()
     tune(raw)
     all_s.append(time.perf_counter() - t0)
+    return min(learn_s), min(one_s), min(all_s)
+
+
+def run(quick: bool = False) -> list[dict]:
+    """For bench/run_all.py: the commissioning wall times (µs columns hold the wall time)."""
+    learn, one, every = measure(1 if quick else 2)
+    return [
+        {"name": "learning cuts", "median_us": learn * 1e6, "p99_us": learn * 1e6},
+        {"name": "learn -> design, one job", "median_us": one * 1e6, "p99_us": one * 1e6,
+         "budget_s": BUDGET_S, "ok": one <= BUDGET_S},
+        {"name": "learn -> design, 4 cases", "median_us": every * 1e6, "p99_us": every * 1e6},
+    ]
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--repeat", type=int, default=2)
+    args = p.parse_args()
+    learn, one, every = measure(args.repeat)
+    learn_s, one_s, all_s = [learn], [one], [every]
     print(f"{'learning cuts (2 depths, 180 periods each)':<52} {min(learn_s):7.2f} s")
     print(f"{'learn -> automatic design, pole case 1 (one job)':<52} {min(one_s):7.2f} s"
           f"   budget {BUDGET_S:.0f} s: {'PASS' if min(one_s) <= BUDGET_S else 'FAIL'}")

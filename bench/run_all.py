@@ -19,7 +19,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
-MODULES = ["bench_control", "bench_sim", "bench_pty_latency", "bench_sampler", "bench_hil"]
+MODULES = ["bench_control", "bench_sim", "bench_pty_latency", "bench_sampler", "bench_hil", "bench_commission"]
 
 
 def main() -> int:

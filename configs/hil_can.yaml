@@ -11,120 +11,170 @@
 #     arsc-rt run configs/hil_can.yaml --set backend.can.interface=socketcan \
 #         --set backend.can.channel=can0 --duration-s 20 --out runs/hil_can
 #     arsc-rt daq-sim configs/hil_can.yaml --can socketcan:can0        # on the DAQ side
-job:
-  name: end_milling_al2024_hil_can
-  material: Al2024
-  tool_diameter_mm: 9.525
-  flutes: 4
-  spindle_rpm: 300
-  path_length_mm: 1000
-
-setpoint: {kind: constant, value: 150.0}
-
+# Sections setpoint, measurement, actuator, limits, model, estimator, control, safety, run, commission: copied from configs/end_milling_al2024.yaml by `make presets`.
+job: {name: end_milling_al2024_hil_can, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300,
+  path_length_mm: 1000}
+setpoint: {kind: constant, value: 150.0, entry_ramp_s: 6.0}
 measurement:
   outputs:
-    - {kind: force_peak, channel: force_n, scale: 150.0}
-    - {kind: feed, channel: position_mm, scale: 900.0}
+  - {kind: force_peak, channel: force_n, scale: 150.0}
+  - {kind: feed, channel: position_mm, scale: 900.0}
   window: control_period
-
 actuator: {min_v: 0.0, max_v: 10.0, scale_v: 2.0, rate_v_per_s: 0.0, feed_per_volt_mm_min: 450.0}
 limits: {feed_min_mm_min: 0.0, feed_max_mm_min: 5000.0}
-
 model:
   n: 1
-  m: 0
+  m: 1
   d: 1
   computational_delay: 1
   inputs: 1
   regulated: [0]
-  # rows: [-A1[i,0], -A1[i,1], B0[i]] for i = force, feed (nondimensional)
   theta0:
-    - [0.4724, 0.1583, 0.0]
-    - [-0.4512, 0.5488, 0.4512]
-  adapt:
-    - [false, true, false]
-    - [false, false, false]
-  known:             # θ01 = 0: the force does not respond to the drive voltage within one period
-    - [false, false, true]
-    - [false, false, false]
-
-estimator: {dead_zone: 0.0, reset_period: 0, k0: 1.0, forgetting: [0.9, 1.0]}
-
+  - [0.444137, 0.118954, 0.0125964, 0.024221]
+  - [-0.267597, 0.433341, 0.244861, 0.181918]
+  adapt: null
+  known: null
+  directions:
+  - - [-0.108796, 0.423557, 0.0511301, 0.0939801]
+  - null
+estimator:
+  dead_zone: 0.0
+  reset_period: 0
+  k0: 1.0
+  forgetting: [0.9, 1.0]
 control:
   period_s: 0.15
   pole_case: 1
   pole_cases:
-    # One pole at 0: with B0 of rank 1 < α and d_total = 2, z = 0 is a fixed mode (ARSC_NOTES §5).
-    1: [{r: 0.0}, {r: 0.21, times: 6}]
-    2: [{r: 0.0}, {r: 0.3, times: 6}]
-    # CASE 3 carries its own design, the same as in configs/end_milling_al2024.yaml (see there).
-    3:
-      poles: [{r: 0.0, times: 3}, {r: 0.2, deg: 68.8, times: 3}]
+    1:
+      poles:
+      - {r: 0.0, times: 3}
+      - {r: 0.252, times: 6}
       set:
-        model.m: 1
-        model.theta0: [[0.444363, 0.117779, 0.012749, 0.024875], [-0.281506, 0.508784, 0.249409, 0.193412]]
-        model.adapt: [[false, false, false, false], [false, false, false, false]]
-        model.known: null
-        model.directions: [[[-0.106855, 0.421286, 0.049768, 0.094477]], null]
-        control.structure.G0: [[g01, 1.3875], [0.0, -0.89]]
-        control.structure.G1: [[g11, 3.8568], [0.0, g13]]
-        control.structure.G2: [[1.7877], [g22]]
-        control.structure.Ke: [[1.0017, -2.2592]]
-        setpoint.entry_ramp_s: 3.0
-    4: [{r: 0.0}, {r: 0.3, deg: 51.8, times: 3}]
-  structure:         # 000 eq. 10-11 with the fixed gains of eq. 32
-    G0: [[g01, 0.5], [0.0, 0.1]]
-    G1: [[g11, 1.0], [0.0, g13]]
-    G2: [[1.0], [g22]]
-    Ky: [[g31, g32]]
-    Ke: [[1.0, 1.0]]
-    Kn: [[k]]
-  acceptance: {max_residual: 1.0e-6, max_condition: 1.0e8, max_gain: 1.0e4, max_spectral_radius: 0.999}
+        control.structure.G0: &id001
+        - [g01, 0.5]
+        - [0.0, 0.1]
+        control.structure.G1: &id002
+        - [g11, 1.0]
+        - [0.0, g13]
+        control.structure.G2: &id003
+        - [1.0]
+        - [g22]
+        control.structure.Ky: &id004
+        - [g31, g32]
+        control.structure.Ke: &id005
+        - [1.0, 1.0]
+        control.structure.Kn: &id006
+        - [k]
+        setpoint.entry_ramp_s: 6.0
+    2:
+      poles:
+      - {r: 0.0, times: 3}
+      - {r: 0.3, times: 6}
+      set:
+        control.structure.G0:
+        - [g01, -1.201544]
+        - [0.0, -0.020328]
+        control.structure.G1:
+        - [g11, -1.875233]
+        - [0.0, g13]
+        control.structure.G2:
+        - [1.477273]
+        - [g22]
+        control.structure.Ky:
+        - [g31, g32]
+        control.structure.Ke:
+        - [-0.464109, -1.793931]
+        control.structure.Kn:
+        - [k]
+        setpoint.entry_ramp_s: 4.0
+    3:
+      poles:
+      - {r: 0.0, times: 3}
+      - {r: 0.24, deg: 48.16, times: 3}
+      set:
+        control.structure.G0:
+        - [g01, 1.337578]
+        - [0.0, -0.233313]
+        control.structure.G1:
+        - [g11, -1.810576]
+        - [0.0, g13]
+        control.structure.G2:
+        - [-1.487878]
+        - [g22]
+        control.structure.Ky:
+        - [g31, g32]
+        control.structure.Ke:
+        - [-2.092256, 2.675829]
+        control.structure.Kn:
+        - [k]
+        setpoint.entry_ramp_s: 6.0
+    4:
+      poles:
+      - {r: 0.0, times: 3}
+      - {r: 0.3, deg: 51.8, times: 3}
+      set:
+        control.structure.G0:
+        - [g01, 1.984565]
+        - [0.0, -0.410855]
+        control.structure.G1:
+        - [g11, -1.94506]
+        - [0.0, g13]
+        control.structure.G2:
+        - [-1.70724]
+        - [g22]
+        control.structure.Ky:
+        - [g31, g32]
+        control.structure.Ke:
+        - [-1.453181, 1.578771]
+        control.structure.Kn:
+        - [k]
+        setpoint.entry_ramp_s: 8.0
+  structure:
+    G0: *id001
+    G1: *id002
+    G2: *id003
+    Ky: *id004
+    Ke: *id005
+    Kn: *id006
+  acceptance: {max_residual: 1.0e-06, max_condition: 1.0e8, max_gain: 1.0e4, max_spectral_radius: 0.999, max_compensator_radius: 1.0,
+    robust_gain_margin: 0.25}
   gain_update_every: 1
-
-# The sampler is a thread: python-can's virtual bus exists only inside one process, so the
-# daemon's sampler must share the process (and the bus) with the emulator.
-timing: {sample_rate_hz: 400, estimator_budget_s: 0.140, gain_budget_s: 0.050, sampler: thread}
-
-safety:
-  hard_force_limit_n: 300.0
-  stale_samples: 8
-  idle_feed_mm_min: 600.0
-  air_cut_force_n: 10.0
-  engaged_force_n: 40.0
-  breakage_drop_pct: 70.0
-
+timing: {sample_rate_hz: 400, estimator_budget_s: 0.14, gain_budget_s: 0.05, sampler: thread}
+safety: {hard_force_limit_n: 300.0, stale_samples: 8, idle_feed_mm_min: 600.0, air_cut_force_n: 10.0, engaged_force_n: 40.0,
+  breakage_drop_pct: 70.0}
 backend:
   name: can
   can:
-    interface: virtual         # python-can interface: virtual (in-process test bus) | socketcan | pcan ...
-    channel: arsc_hil          # the virtual channel name shared by the daemon and the emulator
-    bitrate: 500000            # one 8-byte sample frame per 2.5 ms is ~55 kbit/s, about 11 % of the bus
-    timeout_s: 0.05            # no sample frame for this long = the DAQ or the bus is gone: HalError, feed hold
+    interface: virtual
+    channel: arsc_hil
+    bitrate: 500000
+    timeout_s: 0.05
     channels: [force_n, position_mm]
-    # The frames of configs/hil_can.dbc. Instead of the map, the DBC itself can be decoded with
-    # cantools (signals and command must then be left out; a relative path is taken from the
-    # working directory, so give an absolute one under systemd):
-    # dbc_file: configs/hil_can.dbc
-    # command_signal: command_v
     signals:
-      # DAQ_Sample, 0x100 (256): two int32, little-endian, 0.001 N and 0.001 mm per count
-      force_n: {arbitration_id: 0x100, start_byte: 0, length: 4, signed: true, scale: 0.001}
-      position_mm: {arbitration_id: 0x100, start_byte: 4, length: 4, signed: true, scale: 0.001}
-    # Drive_Command, 0x200 (512): int16, 0.001 V per count (+-32.767 V)
-    command: {arbitration_id: 0x200, start_byte: 0, length: 2, signed: true, scale: 0.001}
-    # Physical range of both channels (force in N, position in mm): wider than anything the
-    # bench produces (hard_force_limit_n 300, path 1000 mm), narrow enough to reject junk.
+      force_n: {arbitration_id: 256, start_byte: 0, length: 4, signed: true, scale: 0.001}
+      position_mm: {arbitration_id: 256, start_byte: 4, length: 4, signed: true, scale: 0.001}
+    command: {arbitration_id: 512, start_byte: 0, length: 2, signed: true, scale: 0.001}
     value_range: [-5000.0, 5000.0]
-  # The plant the DAQ emulator (CanDaqSim / arsc-rt daq-sim) runs; the daemon itself ignores it.
-  # The same bench as configs/end_milling_al2024.yaml.
   sim:
     plant: cutting
-    depth_profile: [[0, 0.2], [500, 1.0], [1000, 0.2]]
+    depth_profile:
+    - [0, 0.2]
+    - [500, 1.0]
+    - [1000, 0.2]
     noise_pct: 1.0
     seed: 1
     servo: {time_constant_s: 0.25, gain: 450.0, force_reaction_v_per_n: 0.013333333}
-    cutting: {time_constant_s: 0.20, coefficient: 0.25}
-
+    cutting: {time_constant_s: 0.2, coefficient: 0.25}
 record: {dir: runs, flush_rows: 20, raw_samples: false, figures: true}
 run: {settle_s: 10.0}
+commission:
+  depths_mm: [0.2, 1.0]
+  material_factor: 1.5
+  parameter_uncertainty: 0.25
+  noise_n: 0.993805
+  learned_thetas:
+  - - [0.444137, 0.118954, 0.0125964, 0.024221]
+    - [-0.278672, 0.507417, 0.249653, 0.193612]
+  - - [0.335341, 0.542511, 0.0637265, 0.118201]
+    - [-0.256522, 0.359264, 0.240068, 0.170224]

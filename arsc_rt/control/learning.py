@@ -126,15 +126,7 @@ def fit_initial(
     -------
     FitResult
     """
-    Phi, Y = regression_matrix(structure, y_record, u_record)
-    a, p = structure.n_outputs, structure.n_params
-    mask = np.ones((a, p), dtype=bool) if adapt_mask is None else np.asarray(adapt_mask, dtype=bool)
-    if mask.shape != (a, p):
-        raise DimensionError(f"adapt_mask has shape {mask.shape}; expected (α, n_params)=({a}, {p})")
-    fixed = np.zeros((a, p)) if theta_fixed is None else structure.check_theta(theta_fixed, "theta_fixed")
-    if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(Y))):
-        raise InvalidParameterError("excitation record contains NaN or inf")
-    return _solve(Phi, Y, mask, fixed)
+    return fit_records(structure, [(y_record, u_record)], adapt_mask, theta_fixed)
 
 
 def _solve(Phi: np.ndarray, Y: np.ndarray, mask: np.ndarray, fixed: np.ndarray,

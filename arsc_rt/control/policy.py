@@ -3,8 +3,12 @@
 A gain set goes to the controller only if the solve was well posed and the
 result is safe: finite and bounded gains, full expected rank, a moderate
 Jacobian condition number, a small coefficient residual and a stable designed
-closed loop.  Otherwise the controller keeps its last good gains (ARSC_NOTES §5
-pitfalls: 000 CASE 2 would otherwise apply 1e11-sized gains).
+closed loop.  With the model at hand (:meth:`AcceptancePolicy.judge_loop`) it must
+also have a stable compensator (an unstable one runs away whenever the drive
+saturates: a 0 V / full-scale limit cycle) and keep the loop stable under a
+declared process-gain error.  Otherwise the controller keeps its last good gains
+(000 CASE 2 would otherwise apply 1e11-sized gains at the structurally singular
+point γ01 = γ02 + γ03).
 """
 
 from __future__ import annotations
