@@ -259,7 +259,8 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
                               u_min=spec.u_min, u_max=spec.u_max, y_ref=spec.y_ref, policy=spec.policy,
                               forgetting=list(spec.forgetting), adapt_directions=dirs)
     except GainRejectedError:
-        return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf, "floor": 1.0}
+        return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf, "floor": 1.0,
+                "rms_all": math.inf}
     regr = Regressor(st)
     for _ in range(st.history_ticks + 1):
         regr.push(y, [u0])
@@ -299,14 +300,18 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
         y = th @ regr.phi()
         y[reg] += spec.noise_sd * float(rng.standard_normal())
         if not np.all(np.isfinite(y)) or abs(y[reg]) > 1e3:
-            return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf, "floor": 1.0}
+            return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf, "floor": 1.0,
+                "rms_all": math.inf}
         err[t] = (float(y[reg]) - ref) / ref
         peak = max(peak, float(y[reg]) / ref)
     settle = min(int(round(10.0 / spec.period_s)), T // 2)
     tail = err[settle:]
     du = np.diff(u_seq[settle:])
+    ramp_end = min(int(math.ceil(ramp_steps)), T - 1)
+    loop = err[ramp_end:]
     return {
         "rms": float(np.sqrt(np.mean(tail ** 2))),
+        "rms_all": float(np.sqrt(np.mean(loop ** 2))),
         "max": float(np.max(np.abs(tail))),
         "peak": peak,
         "sat": float(np.mean(sat[settle:])),
@@ -344,6 +349,7 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
     job, step = per["0"], per["1"]
     ends = [per["2"], per["3"]]
     cand.sim = {"rms": job["rms"], "max": job["max"], "entry_peak": job["peak"], "u_noise": job["u_noise"],
+                "rms_after_entry": job.get("rms_all", math.inf),
                 "step_rms": step["rms"], "step_peak": step["peak"],
                 "range_rms": max(e["rms"] for e in ends),
                 "sat": max([job["sat"]] + [e["sat"] for e in ends]), "step_sat": step["sat"],
@@ -372,6 +378,7 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
     cand.feasible = True
     cand.reason = "ok"
     cand.cost = (w["rms"] + 0.25 * w["max"] + 2.0 * max(0.0, w["entry_peak"] - 1.05) + 0.5 * w["step_rms"]
+                 + 0.5 * w["rms_after_entry"]
                  + 0.5 * w["range_rms"] + 0.5 * w["u_noise"] + 0.05 * max(0.0, cand.robust_radius - 0.8)
                  + 0.05 * max(0.0, cand.other_radius - 1.0) + 0.01 * w["rejected"])
 
