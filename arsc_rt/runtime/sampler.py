@@ -23,7 +23,7 @@ import structlog
 from arsc_rt.runtime.clock import Clock
 from arsc_rt.runtime.measure import MeasurementChain
 from arsc_rt.runtime.ring import RingBuffer
-from arsc_rt.runtime.supervisor import STALL_K, SampleGuard
+from arsc_rt.runtime.supervisor import QUIET_K, SampleGuard
 from arsc_rt.runtime.tasks import RateLimitedLog
 from hal.base import Backend, HalError, Sample
 
@@ -194,14 +194,14 @@ class Sampler:
             self._seen_post, self.quiet_run = posted, 0
         else:
             self.quiet_run += 1
-            if self.quiet_run > STALL_K:
-                # Nothing posted for more than STALL_K periods (late commands still count as
+            if self.quiet_run > QUIET_K:
+                # Nothing posted for more than QUIET_K periods (late commands still count as
                 # posted): the estimator, or with a sampler process the whole parent, has
                 # stopped. Never hold the feed on.
                 control_s = self.spc * self.backend.sample_period_s
                 self._fault("task_stalled", task="estimator", detail="no command from the estimator",
                             stalled_s=round(self.quiet_run * control_s, 3),
-                            budget_s=round(STALL_K * control_s, 3), quiet_periods=self.quiet_run)
+                            budget_s=round(QUIET_K * control_s, 3), quiet_periods=self.quiet_run)
                 return Boundary(self.boundary_index, sample.t_s, [], 0, self.fault, self.command)
         if command is None:
             if self.boundary_index > 1:

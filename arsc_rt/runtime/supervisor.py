@@ -17,10 +17,14 @@ import structlog
 
 log = structlog.get_logger("arsc_rt.supervisor")
 
-#: A task is stalled when its cycle has not completed within STALL_K × its deadline: the
-#: runner's supervision (on the wall clock) and the sampler's own count of control periods
-#: without a new command both use it.
+#: A task is stalled when its cycle has not completed within STALL_K × its deadline (the
+#: runner's supervision, on the wall clock).
 STALL_K = 4
+#: The sampler's own backstop, for when the runner cannot check (its process stopped, its
+#: estimator thread never scheduled): more than QUIET_K control periods with no command
+#: posted is a stall. Longer than STALL_K: meanwhile every sample is still checked against
+#: the hard force limit, and a loaded host must not trip it on its own.
+QUIET_K = 2 * STALL_K
 
 
 class State(enum.Enum):

@@ -199,7 +199,8 @@ class GainTask:
         outcome = self._execute(job)
         if self.virtual_cost_s is not None:
             cost = float(self.virtual_cost_s(job))
-            if cost > self.stats.budget_s:
+            if cost > self.stats.budget_s and outcome.exec_s <= self.stats.budget_s:
+                # (A solve whose real time was over budget is counted already.)
                 self.stats.overruns += 1
                 self.stats.overrun_log.hit(virtual_cost_us=round(cost * 1e6, 1),
                                            budget_us=round(self.stats.budget_s * 1e6, 1))

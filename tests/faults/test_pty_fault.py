@@ -44,14 +44,14 @@ def test_a_stopped_parent_makes_the_sampler_process_hold_the_feed_on_its_own(tmp
     """SIGSTOP of the daemon's main process (process mode): nobody computes commands any more.
 
     The sampler process counts the control periods without a new command and, past
-    ``STALL_K`` of them, writes the feed hold itself: checked on the wire while the parent
+    ``QUIET_K`` of them, writes the feed hold itself: checked on the wire while the parent
     is still stopped.
     """
     import os
     import signal
     import time
 
-    from arsc_rt.runtime.supervisor import STALL_K
+    from arsc_rt.runtime.supervisor import QUIET_K
 
     cfg, _ = load_job(HIL_SERIAL)
     period_s = cfg.control.period_s
@@ -63,7 +63,7 @@ def test_a_stopped_parent_makes_the_sampler_process_hold_the_feed_on_its_own(tmp
             before_v = daq.command_v
             os.kill(d.proc.pid, signal.SIGSTOP)
             try:
-                time.sleep((STALL_K + 2) * period_s + 0.3)
+                time.sleep((QUIET_K + 2) * period_s + 0.3)
                 during_v = daq.command_v
             finally:
                 os.kill(d.proc.pid, signal.SIGCONT)
@@ -71,7 +71,7 @@ def test_a_stopped_parent_makes_the_sampler_process_hold_the_feed_on_its_own(tmp
     assert d.returncode == 3, d.other[-10:]
     (fault,) = d.named("fault")
     assert fault["reason"] == "task_stalled" and fault["task"] == "estimator", fault
-    assert fault["quiet_periods"] == STALL_K + 1
+    assert fault["quiet_periods"] == QUIET_K + 1
     safe_v = d.summary["safe_command_v"][0]
     assert before_v > safe_v + 0.5
     assert during_v == pytest.approx(safe_v, abs=1e-3)

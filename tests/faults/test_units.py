@@ -5,7 +5,7 @@
   opened leaves nothing behind.
 - The virtual clock: a task that raises is a fault there too.
 - The sampler's own stall check: commands that come late are held, no command at all for
-  more than STALL_K periods is a stall with feed hold.
+  more than QUIET_K periods is a stall with feed hold.
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ def _boundaries(job, n, post):
 
 
 def test_a_lagging_estimator_is_held_but_a_silent_one_is_a_stall():
-    from arsc_rt.runtime.supervisor import STALL_K
+    from arsc_rt.runtime.supervisor import QUIET_K
 
     cfg, raw = load(CUTTING, "timing.sampler=thread")
     lagging = Job(cfg, raw, None)
@@ -133,5 +133,5 @@ def test_a_lagging_estimator_is_held_but_a_silent_one_is_a_stall():
     silent.slot.post(2, (1.0,))
     seen = _boundaries(silent, 20, lambda j: None)
     assert seen[-1].fault == "task_stalled" and silent.fault_fields["task"] == "estimator"
-    assert silent.fault_fields["quiet_periods"] == STALL_K + 1
+    assert silent.fault_fields["quiet_periods"] == QUIET_K + 1
     assert silent.backend.last_command == silent.backend.safe_command()

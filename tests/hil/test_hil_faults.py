@@ -300,7 +300,7 @@ def test_can_bad_input_is_counted_and_rejected_while_regulating(tmp_path: Path) 
     measured = figures(summary)
     injected = {f"injected_{k}": v for k, v in run.daq.injected.items()}
     report("CAN bad input 10 s", measured, reference, **injected)
-    assert summary["final_state"] == "FINALIZED" and summary["finished_reason"] == "duration"
+    assert summary["final_state"] == "FINALIZED" and summary["finished_reason"] == "duration", summary["fault"]
     assert not run.named("fault")
     stats = summary["backend_stats"]
     # Out-of-range values (saturated at the signal's limit) are rejected and counted.
