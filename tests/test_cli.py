@@ -51,8 +51,9 @@ def test_learn_writes_a_model_fragment_with_the_fit_report(cli, tmp_path):
 
 
 def test_learn_stops_on_a_fault_with_one_line(cli):
-    proc = cli("learn", str(CUTTING), "--steps", "60", "--set", "safety.hard_force_limit_n=20",
-               "--set", "commission.depths_mm=[1.0]")
+    # A dead force sensor (NaN samples) half a second into the cut.
+    proc = cli("learn", str(CUTTING), "--steps", "60", "--set", "backend.sim.faults=[{kind: nan, at_s: 0.5}]",
+               "--set", "commission.depths_mm=[]")  # one cut on the job's own path, faults included
     assert proc.returncode == 3
     assert "learning cut failed" in proc.stderr and "Traceback" not in proc.stderr
 

@@ -87,8 +87,16 @@ def test_a_full_disk_mid_run_faults_with_feed_hold_and_still_leaves_a_summary(tm
 
 
 # -- reload -------------------------------------------------------------------------------------
+# The reference job shares one gain structure between its pole cases, so a pole-case change is a
+# live reload; in the commissioned preset every case carries its own design, which needs a restart.
+REFERENCE = ROOT / "configs" / "reference.yaml"
+POLE_CASE_1, POLE_CASE_2 = "pole_case: 1 ", "pole_case: 2 "
+SETPOINT = "value: 150.0 "
+
+
 def _job(tmp_path: Path) -> tuple[Path, str]:
-    text = CUTTING.read_text()
+    text = REFERENCE.read_text()
+    assert POLE_CASE_1 in text and SETPOINT in text
     job = tmp_path / "job.yaml"
     job.write_text(text)
     return job, text
@@ -98,7 +106,7 @@ def test_a_reload_that_fails_validation_is_refused_and_the_run_goes_on(tmp_path)
     job, text = _job(tmp_path)
     with Daemon(tmp_path / "run", job=job, sets=("timing.sampler=thread",), notify=False) as d:
         d.wait_event("mode_change", new="AUTO")
-        job.write_text(text.replace("value: 150.0}", "value: .nan}"))
+        job.write_text(text.replace(SETPOINT, "value: .nan  "))
         d.signal(signal.SIGHUP)
         refused = d.wait_event("reload_refused")
         n = len(d.named("state_change"))
@@ -116,7 +124,7 @@ def test_a_reload_that_fails_validation_is_refused_and_the_run_goes_on(tmp_path)
 
 def test_a_reload_that_changes_a_safety_value_is_refused_whole_with_the_reason(tmp_path):
     job, text = _job(tmp_path)
-    new = text.replace("  pole_case: 1\n", "  pole_case: 2\n")
+    new = text.replace(POLE_CASE_1, POLE_CASE_2)
     assert "hard_force_limit_n: 300.0" in new
     new = new.replace("hard_force_limit_n: 300.0", "hard_force_limit_n: 250.0")
     with Daemon(tmp_path / "run", job=job, sets=("timing.sampler=thread",), notify=False) as d:
@@ -124,7 +132,7 @@ def test_a_reload_that_changes_a_safety_value_is_refused_whole_with_the_reason(t
         job.write_text(new)
         d.signal(signal.SIGHUP)
         refused = d.wait_event("reload_refused")
-        job.write_text(text.replace("  pole_case: 1\n", "  pole_case: 2\n"))  # poles only: applied
+        job.write_text(text.replace(POLE_CASE_1, POLE_CASE_2))  # poles only: applied
         d.signal(signal.SIGHUP)
         applied = d.wait_event("reload")
         d.wait_event("poles_changed")

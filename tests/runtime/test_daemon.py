@@ -151,13 +151,16 @@ def test_sd_notify_ready_watchdog_status_and_stopping(tmp_path):
 
 
 def test_sighup_reloads_the_poles_without_a_missed_sample(tmp_path):
+    # The reference job: its pole cases share one gain structure, so a case change is a live reload
+    # (in the commissioned preset each case has its own design, and a restart).
     job_file = tmp_path / "job.yaml"
-    text = CUTTING.read_text()
+    text = (ROOT / "configs" / "reference.yaml").read_text()
+    assert "pole_case: 1 " in text
     job_file.write_text(text)
     proc = start_daemon(tmp_path / "run", "--duration-s", "60", job=job_file)
     try:
         wait_rows(tmp_path / "run" / "steps.csv", 20)
-        job_file.write_text(text.replace("  pole_case: 1\n", "  pole_case: 4\n"))
+        job_file.write_text(text.replace("pole_case: 1 ", "pole_case: 4 "))
         proc.send_signal(signal.SIGHUP)
         wait_rows(tmp_path / "run" / "steps.csv", 45)
     finally:

@@ -13,6 +13,7 @@ import pytest
 import yaml
 
 from arsc_rt.config import load_job, validate
+from arsc_rt.config.bounded import load_text
 from arsc_rt.config.loader import apply_case_settings
 from arsc_rt.runtime.engine import Job
 from tests.conftest import CONFIGS, CUTTING
@@ -26,7 +27,7 @@ def regenerated():
     from arsc_rt.commission import tune_job
 
     rep, text = tune_job(SOURCE)
-    return rep, yaml.safe_load(text)
+    return rep, load_text(text, "the regenerated preset")
 
 
 def _numbers(data):
@@ -43,7 +44,7 @@ def _numbers(data):
 def test_the_preset_is_what_tune_makes_from_its_source(regenerated):
     """Every number of the cutting preset comes from learning cuts + the automatic design."""
     rep, new = regenerated
-    shipped = yaml.safe_load(CUTTING.read_text())
+    shipped = load_text(CUTTING.read_text(), str(CUTTING))  # the job loader's own reading (1.0e8 is a number)
     assert rep["accepted"], rep["text"]
     for section in ("model", "control", "commission", "setpoint"):
         a, b = _numbers(new[section]), _numbers(shipped[section])
