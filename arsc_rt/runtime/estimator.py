@@ -167,6 +167,9 @@ class EstimatorTask:
         r = np.array([r_phys / self.y_scales[self.reg]])
         u_applied = np.array([applied_v / self.u_scale_v])
         u_prev_v = self.u_last_v
+        # The feed governor's ceiling is the law's upper input limit for this period.
+        ceiling_v = self.guard.governor(y_phys, u_prev_v)
+        self.law.cap(ceiling_v / self.u_scale_v)
 
         if not np.all(np.isfinite(y)):
             self.nonfinite_periods += 1

@@ -56,6 +56,14 @@ class Law:
         """The supervisor applied ``u_applied`` instead of the law's output: stop windup."""
         self.resume(y, u_applied)
 
+    def cap(self, u_max: float) -> None:
+        """The supervisor's command ceiling for this period (nondimensional; ``inf``: none).
+
+        A law with an input limit treats the ceiling as its own upper limit, with the same
+        anti-windup as at the drive's limit, so that a feed governor below the set point's
+        need gives a loop sitting at the ceiling, not a compensator re-aligned every period.
+        """
+
     def step(self, y: np.ndarray, r: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
         raise TypeError(f"{type(self).__name__} must implement step")
 
@@ -88,6 +96,7 @@ class PILaw(Law):
         self.kp, self.ki = float(kp), float(ki)
         self.output = int(output)
         self.u_min, self.u_max = float(u_min), float(u_max)
+        self._u_max_drive = self.u_max
         self.target = target
         self._u = 0.0
         self._e = 0.0
@@ -99,6 +108,9 @@ class PILaw(Law):
     def resume(self, y: np.ndarray, u_current: np.ndarray) -> None:
         self._u = float(u_current[0])
         self._e = float("nan")
+
+    def cap(self, u_max: float) -> None:
+        self.u_max = max(self.u_min, min(self._u_max_drive, float(u_max)))
 
     def step(self, y: np.ndarray, r: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
         e = self._error(y, r)
@@ -150,6 +162,12 @@ class ArscLaw(Law):
         self.consecutive_rejections = 0
         self.degraded = False
         self._using_fallback = not self.good
+        self._u_max_drive = self.servo.controller.u_max.copy()
+
+    def cap(self, u_max: float) -> None:
+        c = self.servo.controller
+        c.u_max = np.maximum(c.u_min, np.minimum(self._u_max_drive, float(u_max)))
+        self.fallback.cap(u_max)
 
     @property
     def using_fallback(self) -> bool:
@@ -232,6 +250,11 @@ class OracleLaw(Law):
         self._warm = np.zeros(len(self.gain_names))
         self.accepted = 0
         self.rejected = 0
+        self._u_max_drive = self.controller.u_max.copy()
+
+    def cap(self, u_max: float) -> None:
+        c = self.controller
+        c.u_max = np.maximum(c.u_min, np.minimum(self._u_max_drive, float(u_max)))
 
     def _place(self) -> None:
         result = place_poles_theta(self.closed_loop, self.true_theta(), self.desired, self._warm)

@@ -179,8 +179,28 @@ class PeriodGuard:
     def idle_command_v(self, idle_feed_mm_min: float) -> float:
         return min(max(idle_feed_mm_min / self.feed_per_volt_mm_min, self.u_min_v), self.u_max_v)
 
+    def governor(self, y_phys: list[float], u_prev_v: float) -> float:
+        """Update the feed governor from this period's measured feed; return the command ceiling.
+
+        The ceiling drops at once in proportion when the feed is over its maximum, and creeps
+        back up while it is below. It is computed before the law runs, so that the law can take
+        it as its own input limit (anti-windup as at the drive's limit) and :meth:`limit` then
+        rarely has to cut the law's command.
+        """
+        if self.feed_output is not None:
+            feed = y_phys[self.feed_output]
+            if feed == feed:
+                if feed > self.feed_max_mm_min:
+                    self.feed_ceiling_v = min(self.feed_ceiling_v, u_prev_v) * self.feed_max_mm_min / feed
+                else:
+                    gap_v = (self.feed_max_mm_min - feed) / self.feed_per_volt_mm_min
+                    self.feed_ceiling_v = min(self.u_max_v, self.feed_ceiling_v + 0.2 * gap_v)
+            return self.feed_ceiling_v
+        return math.inf
+
     def limit(self, u_v: float, u_prev_v: float, y_phys: list[float], bad_samples: int) -> float:
-        """Apply the rate limit, the feed limits and the actuator range to a new command."""
+        """Apply the rate limit, the feed limits (the ceiling of the last :meth:`governor` call)
+        and the actuator range to a new command."""
         u = u_v
         if self.rate_v_per_period > 0:
             lo, hi = u_prev_v - self.rate_v_per_period, u_prev_v + self.rate_v_per_period
@@ -188,16 +208,9 @@ class PeriodGuard:
                 self._count("rate")
                 u = min(max(u, lo), hi)
         if self.feed_output is not None:
-            feed = y_phys[self.feed_output]
-            if feed == feed:
-                # A feed governor: the command ceiling drops at once in proportion when the
-                # feed is over its maximum, and creeps back up while it is below.
-                if feed > self.feed_max_mm_min:
-                    self.feed_ceiling_v = min(self.feed_ceiling_v, u_prev_v) * self.feed_max_mm_min / feed
-                else:
-                    gap_v = (self.feed_max_mm_min - feed) / self.feed_per_volt_mm_min
-                    self.feed_ceiling_v = min(self.u_max_v, self.feed_ceiling_v + 0.2 * gap_v)
-            if u > self.feed_ceiling_v:
+            if u >= self.feed_ceiling_v and self.feed_ceiling_v < self.u_max_v:
+                # The governor holds the command (a law that took the ceiling as its limit
+                # sits exactly on it; another one is cut down to it).
                 self._count("feed_max")
                 u = self.feed_ceiling_v
             floor_v = self.feed_min_mm_min / self.feed_per_volt_mm_min
