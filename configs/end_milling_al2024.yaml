@@ -17,7 +17,7 @@
 #    moves the poles of case 1: radii × 1.2, angles × 1 (no robust design at the requested poles: limit cycle under
 #    saturation: the drive is saturated 23% of the regulated time in a simulation of the learned model); case 3:
 #    radii × 1.2, angles × 0.7 (no robust design at the requested poles: limit cycle behind a feed limit: the drive
-#    hits its lower limit 90% of the regulated time when a supervisor caps the feed below the set point's need).
+#    hits its lower limit 2% of the regulated time when a supervisor caps the feed below the set point's need).
 # Learning: 0.2 mm: R² 0.9992/1.0000, whiteness 0.396 (5 % bound 0.148); 1.0 mm: R² 0.9993/0.9999, whiteness 0.33 (5
 #    % bound 0.148)
 job: {name: end_milling_al2024, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300, path_length_mm: 1000}
@@ -101,21 +101,21 @@ control:
       - {r: 0.24, deg: 48.16, times: 3}
       set:
         control.structure.G0:
-        - [g01, 1.337578]
-        - [0.0, -0.233313]
+        - [g01, 3.133192]
+        - [0.0, -0.270014]
         control.structure.G1:
-        - [g11, -1.810576]
+        - [g11, -2.856496]
         - [0.0, g13]
         control.structure.G2:
-        - [-1.487878]
+        - [-2.019095]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-2.092256, 2.675829]
+        - [-1.400994, 0.645933]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 6.0
+        setpoint.entry_ramp_s: 4.0
     4:
       poles:
       - {r: 0.0, times: 3}
@@ -144,8 +144,8 @@ control:
     Ky: *id004
     Ke: *id005
     Kn: *id006
-  acceptance: {max_residual: 1.0e-06, max_condition: 1.0e8, max_gain: 1.0e4, max_spectral_radius: 0.999, max_compensator_radius: 1.0,
-    robust_gain_margin: 0.25}
+  acceptance: {max_residual: 1.0e-06, max_condition: 100000000.0, max_gain: 10000.0, max_spectral_radius: 0.999,
+    max_compensator_radius: 1.0, robust_gain_margin: 0.25}
   gain_update_every: 1
 timing: {sample_rate_hz: 400, estimator_budget_s: 0.14, gain_budget_s: 0.05, sampler: process}
 safety: {hard_force_limit_n: 300.0, stale_samples: 8, idle_feed_mm_min: 600.0, air_cut_force_n: 10.0, engaged_force_n: 40.0,

@@ -94,21 +94,21 @@ control:
       - {r: 0.24, deg: 48.16, times: 3}
       set:
         control.structure.G0:
-        - [g01, 1.337578]
-        - [0.0, -0.233313]
+        - [g01, 3.133192]
+        - [0.0, -0.270014]
         control.structure.G1:
-        - [g11, -1.810576]
+        - [g11, -2.856496]
         - [0.0, g13]
         control.structure.G2:
-        - [-1.487878]
+        - [-2.019095]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-2.092256, 2.675829]
+        - [-1.400994, 0.645933]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 6.0
+        setpoint.entry_ramp_s: 4.0
     4:
       poles:
       - {r: 0.0, times: 3}
@@ -137,8 +137,8 @@ control:
     Ky: *id004
     Ke: *id005
     Kn: *id006
-  acceptance: {max_residual: 1.0e-06, max_condition: 1.0e8, max_gain: 1.0e4, max_spectral_radius: 0.999, max_compensator_radius: 1.0,
-    robust_gain_margin: 0.25}
+  acceptance: {max_residual: 1.0e-06, max_condition: 100000000.0, max_gain: 10000.0, max_spectral_radius: 0.999,
+    max_compensator_radius: 1.0, robust_gain_margin: 0.25}
   gain_update_every: 1
 timing: {sample_rate_hz: 400, estimator_budget_s: 0.14, gain_budget_s: 0.05, sampler: thread}
 safety: {hard_force_limit_n: 300.0, stale_samples: 8, idle_feed_mm_min: 600.0, air_cut_force_n: 10.0, engaged_force_n: 40.0,

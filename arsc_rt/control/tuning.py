@@ -238,8 +238,8 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
     the very :class:`~arsc_rt.control.AdaptiveServo` the runtime uses: RLS along the adaptation
     direction, gains re-placed every period and judged by the acceptance policy. The run
     starts as the job does, with the reference ramped over ``entry_ramp_s``. With ``clamp`` a
-    supervisor caps the command there (a feed limit below the set point's need) and re-aligns the
-    controller with what it applied, as the runtime's supervisor does.
+    supervisor caps the command there (a feed limit below the set point's need) and the controller
+    takes the cap as its upper input limit, as the runtime's feed governor does.
     """
     from .arsc import AdaptiveServo
     from .errors import GainRejectedError
@@ -266,6 +266,10 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
         regr.push(y, [u0])
         servo.regressor.push(y, [u0])
     servo.bumpless_start(y, [u0])
+    if clamp is not None:
+        # As in the runtime: the supervisor's ceiling is the controller's own upper input limit,
+        # with the anti-windup of the drive's limit.
+        servo.controller.u_max = max(spec.u_min, min(spec.u_max, clamp))
     rng = np.random.default_rng(noise_seed)
     # Where the drive cannot reach the set point, the scenario regulates at 85 % of its reach.
     reach = min(float(_steady_output(spec, spec.plant_at(float(lam)), spec.u_max)[reg]) for lam in
@@ -285,9 +289,6 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
         r = ref if t >= ramp_steps else y0 + (ref - y0) * t / max(ramp_steps, 1e-9)
         servo.input_applied([ua])
         u = float(servo.control_step(y, [r]).u[0])
-        if clamp is not None and u > clamp:
-            u = clamp
-            servo.bumpless_start(y, [u])
         servo.update_gains()
         # At the upper limit with the force still below the set point the set point is simply out
         # of the drive's reach; every other saturated period counts.
