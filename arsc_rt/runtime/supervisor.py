@@ -161,7 +161,17 @@ class PeriodGuard:
         self.feed_ceiling_v = min(self.u_max_v, self.feed_max_mm_min / self.feed_per_volt_mm_min)
 
     def breakage(self, y_phys: list[float]) -> bool:
-        """A sudden force drop while engaged: the tool has broken."""
+        """A sudden force drop while engaged: the tool has broken.
+
+        The force of the previous period must be at least ``engaged_force_n`` and this period's
+        force below ``1 − breakage_drop`` of it. During a soft entry this applies as it does at
+        the set point, but the force after a breakage decays with the cutting dynamics, over
+        more than one period: the drop is caught on the period whose predecessor is still
+        engaged, so a breakage is only recognised from a force a few times ``engaged_force_n``.
+        Below that, the force falls under ``air_cut_force_n`` without an alarm and the loop
+        takes it for an air cut: idle feed, controller frozen, never a faster feed, and the hard
+        force limit still guards every sample.
+        """
         if self.force_output is None:
             return False
         force = y_phys[self.force_output]

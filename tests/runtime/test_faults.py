@@ -129,3 +129,47 @@ def test_lifecycle_transitions_are_logged():
     changes = [(e["old"], e["new"]) for e in events if e["event"] == "state_change"]
     assert changes == [("UNCONFIGURED", "INACTIVE"), ("INACTIVE", "ACTIVE"), ("ACTIVE", "FINALIZED")]
     assert s["state_history"][-1][1] == "FINALIZED"
+
+
+def _soft_entry_rows():
+    """The fault-free soft entry of the preset: the closed-loop rows whose reference is still ramping."""
+    cfg, raw = load(CUTTING, "run.duration_s=8")
+    job = Job(cfg, raw, None)
+    job.run_virtual()
+    setpoint = cfg.setpoint.value
+    rows = [r for r in job.rows if r.mode == "AUTO" and r.reference < setpoint - 1e-9]
+    assert rows, "the preset has no soft entry"
+    return cfg, rows
+
+
+def test_tool_breakage_during_the_soft_entry_once_engaged_gives_feed_hold():
+    # Breakage detection does not wait for the end of the soft entry: a drop of breakage_drop_pct
+    # within one period from an engaged force is a breakage. The force decays over about two
+    # periods, so the period after the first drop must still be engaged: well over the level.
+    cfg, rows = _soft_entry_rows()
+    engaged = [r for r in rows if r.output >= 3.0 * cfg.safety.engaged_force_n]
+    assert engaged, "the soft entry never passes the engaged force"
+    at_s = engaged[0].t_s + 0.01
+    job, writes = spied_job(faults(f"{{kind: breakage, at_s: {at_s}, value: 0.05}}"), "run.duration_s=12")
+    s = job.run_virtual()
+    assert s["final_state"] == "FAULT" and s["fault"]["reason"] == "tool_breakage"
+    assert writes[-1][1] == 0.0
+    hold = next(r for r in job.rows if r.mode == "HOLD")
+    assert hold.reference < cfg.setpoint.value  # still inside the soft entry
+
+
+def test_tool_breakage_before_the_tool_is_engaged_is_an_air_cut_at_idle_feed():
+    # Below safety.engaged_force_n a force drop cannot be told from leaving the work piece: the
+    # loop goes to the air-cut mode (controller frozen, idle feed), never to a faster feed, and
+    # the hard force limit still guards every sample.
+    cfg, rows = _soft_entry_rows()
+    low = [r for r in rows if 2 * cfg.safety.air_cut_force_n <= r.output < cfg.safety.engaged_force_n]
+    assert low, "the soft entry starts above the engaged force"
+    at_s = low[0].t_s + 0.01
+    job, _ = spied_job(faults(f"{{kind: breakage, at_s: {at_s}, value: 0.05}}"), "run.duration_s=12")
+    s = job.run_virtual()
+    assert s["tool_breakage_events"] == 0 and s["final_state"] == "FINALIZED"
+    after = [r for r in job.rows if r.t_s > at_s + 2 * job.control_period_s]
+    idle_v = cfg.safety.idle_feed_mm_min / cfg.actuator.feed_per_volt_mm_min
+    assert all(r.mode == "AIRCUT" for r in after)
+    assert max(r.u for r in after) <= idle_v + 1e-9

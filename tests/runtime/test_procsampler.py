@@ -34,7 +34,10 @@ THREAD = "timing.sampler=thread"
 SHORT = "run.duration_s=1.575"
 SAFE = (0.0,)
 SPIKE = "backend.sim.faults=[{kind: spike, at_s: 0.5, value: 500}]"
-BREAKAGE = "backend.sim.faults=[{kind: breakage, at_s: 1.5, value: 0.05}]"
+#: A breakage once the tool is engaged (the force over ``safety.engaged_force_n``): 4 s is
+#: inside the preset's soft entry, where the force has passed the engaged level (checked below).
+BREAKAGE_AT_S = 4.0
+BREAKAGE = f"backend.sim.faults=[{{kind: breakage, at_s: {BREAKAGE_AT_S}, value: 0.05}}]"
 
 
 class Run:
@@ -184,6 +187,10 @@ def test_tool_breakage_in_the_parent_makes_the_child_hold(tmp_path: Path) -> Non
     cfg, raw = load(CUTTING, BREAKAGE, "run.duration_s=5")
     virtual = Job(cfg, raw)
     virtual.run_virtual()
+    # The test's premise: the tool was engaged when it broke (a drop below the engaged level is
+    # an air cut by design, see tests/runtime/test_faults.py).
+    before = [r.output for r in virtual.rows if r.t_s < BREAKAGE_AT_S]
+    assert before[-1] >= cfg.safety.engaged_force_n, before[-1]
     expected = step_table(virtual)
     np.testing.assert_array_equal(run.steps()[:len(expected)], expected)
     # The virtual run ends on the breakage step; in real time the child's hold boundary may
