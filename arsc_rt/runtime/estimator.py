@@ -167,8 +167,12 @@ class EstimatorTask:
         r = np.array([r_phys / self.y_scales[self.reg]])
         u_applied = np.array([applied_v / self.u_scale_v])
         u_prev_v = self.u_last_v
-        # The feed governor's ceiling is the law's upper input limit for this period.
+        # The feed governor's ceiling is the law's upper input limit for this period, and so is
+        # the last command on a window with bad samples (never faster on doubtful data): the law
+        # stops integrating against it as at the drive's limit, instead of being re-aligned.
         ceiling_v = self.guard.governor(y_phys, u_prev_v)
+        if b.bad_samples:
+            ceiling_v = min(ceiling_v, u_prev_v)
         self.law.cap(ceiling_v / self.u_scale_v)
 
         if not np.all(np.isfinite(y)):
