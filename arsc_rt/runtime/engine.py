@@ -42,7 +42,9 @@ BASE_COLUMNS = ["t_s", "step", "mode", "reference", "output", "feed_mm_min", "u"
 #: Config keys a reload (SIGHUP) applies to the running job, between two control steps.
 #: A change to any other key (the safety values, the actuator and feed limits, timing,
 #: backend, model) is refused: those are built into the running parts at start.
-RELOADABLE = ("control.pole_case", "control.poles", "setpoint.value", "setpoint.amplitude")
+#: The keys a reload may change. ``control.pole_cases`` may change too: what a case's ``set``
+#: applies lands on its own keys (the structure, the soft entry...), which are checked as such.
+RELOADABLE = ("control.pole_case", "control.poles", "control.pole_cases", "setpoint.value", "setpoint.amplitude")
 
 
 def _flatten(data: Any, prefix: str = "") -> dict[str, Any]:
@@ -275,7 +277,7 @@ class Job:
         if nonfinite:
             return False, {"reason": "non-finite value", "keys": nonfinite}
         changed = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
-        fixed = [k for k in changed if not any(k == r or k.startswith(r + "[") for r in RELOADABLE)]
+        fixed = [k for k in changed if not any(k == r or k.startswith((r + "[", r + ".")) for r in RELOADABLE)]
         if fixed:
             safety = safety_changes(self.cfg, new_cfg)
             return False, {"reason": "these keys take effect only at start; restart the job to change them",

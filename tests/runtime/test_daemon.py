@@ -12,6 +12,9 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+import yaml
+
 
 from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.realtime import RealtimeRunner
@@ -154,10 +157,18 @@ def test_sighup_reloads_the_poles_without_a_missed_sample(tmp_path):
     job_file = tmp_path / "job.yaml"
     text = CUTTING.read_text()
     job_file.write_text(text)
+    # New poles for the running pole case (radii × 1.2). Switching to another case is a reload
+    # too, but a commissioned case may bring its own fixed structure, which only takes effect
+    # at start (test_sighup_to_a_case_with_another_structure_is_refused).
+    doc = yaml.safe_load(text)
+    case = doc["control"]["pole_case"]
+    for pole in doc["control"]["pole_cases"][case]["poles"]:
+        pole["r"] = round(1.2 * pole["r"], 6)
+    new_text = yaml.safe_dump(doc, sort_keys=False)
     proc = start_daemon(tmp_path / "run", "--duration-s", "60", job=job_file)
     try:
         wait_rows(tmp_path / "run" / "steps.csv", 20)
-        job_file.write_text(text.replace("  pole_case: 1\n", "  pole_case: 4\n"))
+        job_file.write_text(new_text)
         proc.send_signal(signal.SIGHUP)
         wait_rows(tmp_path / "run" / "steps.csv", 45)
     finally:
@@ -174,6 +185,19 @@ def test_sighup_reloads_the_poles_without_a_missed_sample(tmp_path):
     j = changed[0]["step"]
     before, after = rows[j - 3], rows[j + 3]
     assert before["gain_k"] != after["gain_k"]  # the new poles gave new gains
+
+
+def test_sighup_to_a_case_with_another_structure_is_refused(tmp_path):
+    cfg, raw = load(CUTTING)
+    job = Job(cfg, raw, None)
+    cases = cfg.control.pole_cases
+    other = next((n for n in cases if n != cfg.control.pole_case
+                  and load(CUTTING, f"control.pole_case={n}")[0].control.structure != cfg.control.structure), None)
+    if other is None:
+        pytest.skip("every pole case of the preset shares the running structure")
+    new_cfg, _ = load(CUTTING, f"control.pole_case={other}")
+    applied, fields = job.reload(new_cfg)
+    assert not applied and any(k.startswith("control.structure") for k in fields["keys"])
 
 
 def test_virtual_and_real_time_runs_give_the_same_steps():
