@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 import threading
 import time
 from collections.abc import Iterator
@@ -102,12 +103,14 @@ def require_commands_in_time(*runs: Run) -> None:
 def _no_leftovers() -> Iterator[None]:
     """Every test reaps its sampler process and unlinks its shared ring buffer."""
     shm = Path("/dev/shm")
-    before = set(shm.glob("arsc_ring_*")) if shm.is_dir() else set()
+    # Only this test's segments count (the ring is named after the process that creates it):
+    # other processes on the machine, another test run among them, may own others.
+    mine = f"arsc_ring_{os.getpid()}_*"
+    before = set(shm.glob(mine)) if shm.is_dir() else set()
     yield
     assert multiprocessing.active_children() == []
     if shm.is_dir():
-        # Only this test's segments count: another process on the machine may own others.
-        assert not set(shm.glob("arsc_ring_*")) - before
+        assert not set(shm.glob(mine)) - before
 
 
 @pytest.fixture(scope="module")
