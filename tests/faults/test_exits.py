@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import CUTTING, ROOT
+from tests.conftest import CUTTING, ROOT, edited, scale_running_poles
 from tests.faults.harness import Daemon
 from tests.hil.test_hil_serial import HIL_CAN, HIL_SERIAL
 
@@ -98,7 +98,7 @@ def test_a_reload_that_fails_validation_is_refused_and_the_run_goes_on(tmp_path)
     job, text = _job(tmp_path)
     with Daemon(tmp_path / "run", job=job, sets=("timing.sampler=thread",), notify=False) as d:
         d.wait_event("mode_change", new="AUTO")
-        job.write_text(text.replace("value: 150.0}", "value: .nan}"))
+        job.write_text(edited(text, lambda doc: doc["setpoint"].update(value=float("nan"))))
         d.signal(signal.SIGHUP)
         refused = d.wait_event("reload_refused")
         n = len(d.named("state_change"))
@@ -116,15 +116,20 @@ def test_a_reload_that_fails_validation_is_refused_and_the_run_goes_on(tmp_path)
 
 def test_a_reload_that_changes_a_safety_value_is_refused_whole_with_the_reason(tmp_path):
     job, text = _job(tmp_path)
-    new = text.replace("  pole_case: 1\n", "  pole_case: 2\n")
-    assert "hard_force_limit_n: 300.0" in new
-    new = new.replace("hard_force_limit_n: 300.0", "hard_force_limit_n: 250.0")
+    poles_only = edited(text, scale_running_poles)
+
+    def poles_and_safety(doc: dict) -> None:
+        scale_running_poles(doc)
+        assert doc["safety"]["hard_force_limit_n"] == 300.0
+        doc["safety"]["hard_force_limit_n"] = 250.0
+
+    new = edited(text, poles_and_safety)
     with Daemon(tmp_path / "run", job=job, sets=("timing.sampler=thread",), notify=False) as d:
         d.wait_event("mode_change", new="AUTO")
         job.write_text(new)
         d.signal(signal.SIGHUP)
         refused = d.wait_event("reload_refused")
-        job.write_text(text.replace("  pole_case: 1\n", "  pole_case: 2\n"))  # poles only: applied
+        job.write_text(poles_only)  # poles only: applied
         d.signal(signal.SIGHUP)
         applied = d.wait_event("reload")
         d.wait_event("poles_changed")
@@ -132,7 +137,7 @@ def test_a_reload_that_changes_a_safety_value_is_refused_whole_with_the_reason(t
         d.finish()
     assert d.returncode == EXIT_OK, d.other[-10:]
     assert refused["keys"] == ["safety.hard_force_limit_n"] and refused["safety_keys"] == refused["keys"]
-    assert applied["keys"] == ["control.pole_case"]
+    assert applied["keys"] and all(k.startswith("control.pole_cases.") for k in applied["keys"])
     assert len(d.named("poles_changed")) == 1  # the refused reload changed nothing, the poles included
     assert d.summary["final_state"] == "FINALIZED"
 

@@ -13,13 +13,12 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 
 
 from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.realtime import RealtimeRunner
 from arsc_rt.service.record import read_steps
-from tests.conftest import CUTTING, ROOT, load
+from tests.conftest import CUTTING, ROOT, edited, load, scale_running_poles
 
 RUN = [sys.executable, "-m", "arsc_rt", "run"]
 
@@ -157,14 +156,10 @@ def test_sighup_reloads_the_poles_without_a_missed_sample(tmp_path):
     job_file = tmp_path / "job.yaml"
     text = CUTTING.read_text()
     job_file.write_text(text)
-    # New poles for the running pole case (radii × 1.2). Switching to another case is a reload
-    # too, but a commissioned case may bring its own fixed structure, which only takes effect
-    # at start (test_sighup_to_a_case_with_another_structure_is_refused).
-    doc = yaml.safe_load(text)
-    case = doc["control"]["pole_case"]
-    for pole in doc["control"]["pole_cases"][case]["poles"]:
-        pole["r"] = round(1.2 * pole["r"], 6)
-    new_text = yaml.safe_dump(doc, sort_keys=False)
+    # New poles for the running pole case. Switching to another case is a reload too, but a
+    # commissioned case may bring its own fixed structure, which only takes effect at start
+    # (test_sighup_to_a_case_with_another_structure_is_refused).
+    new_text = edited(text, scale_running_poles)
     proc = start_daemon(tmp_path / "run", "--duration-s", "60", job=job_file)
     try:
         wait_rows(tmp_path / "run" / "steps.csv", 20)
