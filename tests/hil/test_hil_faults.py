@@ -286,7 +286,7 @@ def test_serial_bad_input_is_counted_and_rejected_while_regulating(tmp_path: Pat
         run = run_daemon(daq.port, tmp_path / "run", FUZZ_DURATION_S, [f"run.settle_s={FUZZ_SETTLE_S}"],
                          port_key="backend.port")
         daq_stats = daq.stop()
-    assert run.returncode == EXIT_OK, run.stderr_other[-20:]
+    assert run.returncode == EXIT_OK, (run.named("fault"), run.stderr_other[-20:])
     assert not run.stderr_other, run.stderr_other[-20:]  # no traceback, nothing but log events
     summary, _ = assert_complete_record(run.out_dir)
     measured = figures(summary)
