@@ -12,11 +12,13 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+
 
 from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.realtime import RealtimeRunner
 from arsc_rt.service.record import read_steps
-from tests.conftest import CUTTING, ROOT, load
+from tests.conftest import CUTTING, ROOT, edited, load, scale_running_poles
 
 RUN = [sys.executable, "-m", "arsc_rt", "run"]
 
@@ -151,16 +153,17 @@ def test_sd_notify_ready_watchdog_status_and_stopping(tmp_path):
 
 
 def test_sighup_reloads_the_poles_without_a_missed_sample(tmp_path):
-    # The reference job: its pole cases share one gain structure, so a case change is a live reload
-    # (in the commissioned preset each case has its own design, and a restart).
     job_file = tmp_path / "job.yaml"
-    text = (ROOT / "configs" / "reference.yaml").read_text()
-    assert "pole_case: 1 " in text
+    text = CUTTING.read_text()
     job_file.write_text(text)
+    # New poles for the running pole case. Switching to another case is a reload too, but a
+    # commissioned case may bring its own fixed structure, which only takes effect at start
+    # (test_sighup_to_a_case_with_another_structure_is_refused).
+    new_text = edited(text, scale_running_poles)
     proc = start_daemon(tmp_path / "run", "--duration-s", "60", job=job_file)
     try:
         wait_rows(tmp_path / "run" / "steps.csv", 20)
-        job_file.write_text(text.replace("pole_case: 1 ", "pole_case: 4 "))
+        job_file.write_text(new_text)
         proc.send_signal(signal.SIGHUP)
         wait_rows(tmp_path / "run" / "steps.csv", 45)
     finally:
@@ -177,6 +180,19 @@ def test_sighup_reloads_the_poles_without_a_missed_sample(tmp_path):
     j = changed[0]["step"]
     before, after = rows[j - 3], rows[j + 3]
     assert before["gain_k"] != after["gain_k"]  # the new poles gave new gains
+
+
+def test_sighup_to_a_case_with_another_structure_is_refused(tmp_path):
+    cfg, raw = load(CUTTING)
+    job = Job(cfg, raw, None)
+    cases = cfg.control.pole_cases
+    other = next((n for n in cases if n != cfg.control.pole_case
+                  and load(CUTTING, f"control.pole_case={n}")[0].control.structure != cfg.control.structure), None)
+    if other is None:
+        pytest.skip("every pole case of the preset shares the running structure")
+    new_cfg, _ = load(CUTTING, f"control.pole_case={other}")
+    applied, fields = job.reload(new_cfg)
+    assert not applied and any(k.startswith("control.structure") for k in fields["keys"])
 
 
 def test_virtual_and_real_time_runs_give_the_same_steps():
