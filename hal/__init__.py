@@ -17,6 +17,7 @@ from hal.base import (
     HalConfigError,
     HalError,
     LifecycleState,
+    Operation,
     Sample,
 )
 
@@ -66,6 +67,7 @@ __all__ = [
     "HalConfigError",
     "HalError",
     "LifecycleState",
+    "Operation",
     "Sample",
     "backend_class",
     "create_backend",

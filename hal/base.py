@@ -12,6 +12,11 @@ A backend exposes named input ``channels`` (for example ``("force_n", "position_
 and takes a command vector of ``n_commands`` actuator values in physical units (volts).
 Its :meth:`Backend.safe_command` is the feed-hold command, which the supervisor writes
 on every fault.
+
+What the machine says about the running operation (control enabled by the program, a set
+point from the program, the tool in the spindle) reaches the runtime through
+:meth:`Backend.operation`, read after every sample; a backend that says nothing returns
+``None`` and the job's config rules.
 """
 
 from __future__ import annotations
@@ -89,6 +94,28 @@ class Sample:
         return all(math.isfinite(v) for v in self.values)
 
 
+@dataclass(frozen=True)
+class Operation:
+    """What the machine says about the current operation.
+
+    Attributes
+    ----------
+    enabled:
+        The program enables adaptive control. While False the law is paused (its
+        histories kept, bumpless re-entry) and :meth:`Backend.manual_command` is applied.
+    setpoint:
+        A set point from the program, in the regulated output's physical unit; it
+        replaces the job's reference while not ``None``.
+    tool:
+        The tool in the spindle (``None``: unknown). A change is announced to the
+        input task's ``on_tool_change`` subscribers.
+    """
+
+    enabled: bool = True
+    setpoint: float | None = None
+    tool: int | None = None
+
+
 class Backend(ABC):
     """Base class of every hardware backend.
 
@@ -105,6 +132,10 @@ class Backend(ABC):
     channels: tuple[str, ...] = ()
     #: Number of actuator commands taken by ``write``.
     n_commands: int = 1
+    #: True when the host ends the daemon with SIGTERM as a normal stop (a machine
+    #: controller's shutdown, say): SIGTERM of the process, or of a sampler process, is
+    #: then an orderly stop rather than a fault.
+    stopped_by_host_sigterm: bool = False
 
     def __init__(self, section: Mapping[str, Any], *, sample_period_s: float) -> None:
         if not sample_period_s > 0:
@@ -204,6 +235,14 @@ class Backend(ABC):
         if isinstance(safe, (int, float)):
             return (float(safe),) * self.n_commands
         return tuple(float(v) for v in safe)
+
+    def manual_command(self) -> tuple[float, ...]:
+        """The command applied while the operation is disabled (default: the safe command)."""
+        return self.safe_command()
+
+    def operation(self) -> Operation | None:
+        """The newest :class:`Operation` the machine reported; ``None``: it says nothing."""
+        return None
 
     def write_safe(self) -> None:
         """Write the feed-hold command; allowed in any non-finalized configured state."""

@@ -4,11 +4,16 @@ Per step, in this order:
 
 1. pick up a finished gain solve and offer it to the acceptance policy (the swap happens
    here, between two input computations);
-2. judge the period: fault → HOLD; tool breakage → FAULT; manual phase; air cut → idle
-   feed with the controller frozen (no integrator windup); otherwise automatic;
-3. compute the next input with the law, then the supervisor's limits (rate, feed,
+2. take what the machine says about the operation (:class:`hal.base.Operation`, with the
+   boundary): a tool change is announced to the ``on_tool_change`` subscribers, a set
+   point from the program replaces the job's reference;
+3. judge the period: fault → HOLD; tool breakage → FAULT; operation disabled by the
+   program → PAUSED (the backend's manual command, the law frozen, bumpless re-entry);
+   manual phase; air cut → idle feed with the controller frozen (no integrator windup);
+   otherwise automatic;
+4. compute the next input with the law, then the supervisor's limits (rate, feed,
    actuator range, never faster on a window with bad samples);
-4. post it for the NEXT boundary (computational delay 1), record the row, and hand a
+5. post it for the NEXT boundary (computational delay 1), record the row, and hand a
    gain request to the gain task.
 """
 
@@ -26,6 +31,7 @@ from arsc_rt.runtime.laws import ArscLaw, Law
 from arsc_rt.runtime.sampler import Boundary, CommandSlot
 from arsc_rt.runtime.supervisor import Mode, PeriodGuard
 from arsc_rt.runtime.tasks import ExecStats, GainJob, GainTask, Mailbox
+from hal.base import Operation
 
 log = structlog.get_logger("arsc_rt.estimator")
 
@@ -99,6 +105,33 @@ class EstimatorTask:
         #: A reload's new (poles, set point), handed over as one reference: applied whole,
         #: between two control steps.
         self._change = Mailbox()
+        #: Subscribers to tool changes reported by the backend's operation, called in order
+        #: from the input task with the new tool (``None``: unknown).
+        self.tool_change_hooks: list[Callable[[int | None], None]] = []
+        self.tool: int | None = None
+        self._program_setpoint: float | None = None
+
+    def on_tool_change(self, tool: int | None) -> None:
+        """The tool in the spindle changed: tell every subscriber (see ``tool_change_hooks``)."""
+        for hook in self.tool_change_hooks:
+            hook(tool)
+
+    def _take_operation(self, op: Operation | None, step: int) -> None:
+        if op is None:
+            return
+        if op.tool != self.tool:
+            log.info("tool_change", step=step, old=self.tool, new=op.tool)
+            self.tool = op.tool
+            self.on_tool_change(op.tool)
+        if op.setpoint != self._program_setpoint:
+            self._program_setpoint = op.setpoint
+            log.info("program_setpoint", step=step, value=op.setpoint)
+
+    def _reference_at(self, t: float, op: Operation | None) -> float:
+        """The reference at ``t``: the program's set point while it gives one, else the job's."""
+        if op is not None and op.setpoint is not None:
+            return float(op.setpoint)
+        return self.reference(t)
 
     def request_change(self, *, poles: list[complex] | None = None,
                        setpoint: Callable[[float], float] | None = None) -> None:
@@ -161,8 +194,10 @@ class EstimatorTask:
                 self.reference = setpoint
                 log.info("setpoint_changed", step=j, value=self.reference(t))
         self._offer(j)
+        op = b.operation
+        self._take_operation(op, j)
         y_phys = b.outputs
-        r_phys = self._ramped(t, self.reference(t))
+        r_phys = self._ramped(t, self._reference_at(t, op))
         y = np.asarray(y_phys, dtype=float) / self.y_scales
         r = np.array([r_phys / self.y_scales[self.reg]])
         u_applied = np.array([applied_v / self.u_scale_v])
@@ -188,6 +223,12 @@ class EstimatorTask:
             self.slot.post(j + 1, (self.safe_v,))
             self._row(b, t, r_phys, self.safe_v)
             return
+        elif op is not None and not op.enabled:
+            # The program disabled control: the backend's manual command, the law kept up to
+            # date but not driving (re-entry is bumpless, as after an air cut).
+            self._set_mode(Mode.PAUSED, t)
+            self.law.observe(y, u_applied)
+            u_v = b.manual_command[0] if b.manual_command else self.safe_v
         elif j <= self.manual_steps:
             self._set_mode(Mode.MANUAL, t)
             self.law.observe(y, u_applied)
@@ -197,7 +238,7 @@ class EstimatorTask:
             self.law.observe(y, u_applied)
             u_v = self.idle_v
         else:
-            if self.mode in (Mode.AIRCUT, Mode.MANUAL):
+            if self.mode in (Mode.AIRCUT, Mode.MANUAL, Mode.PAUSED):
                 self.law.resume(y, np.array([u_prev_v / self.u_scale_v]))
                 if self.closed_loop_start_s is None:
                     self.closed_loop_start_s = t
@@ -205,7 +246,7 @@ class EstimatorTask:
                     # Soft entry: the reference starts at the output measured now and reaches the
                     # set point in entry_ramp_s, so that the loop is not hit by a full set-point step.
                     self._ramp = (t, float(y_phys[self.reg]))
-                    r_phys = self._ramped(t, self.reference(t))
+                    r_phys = self._ramped(t, self._reference_at(t, op))
                     r = np.array([r_phys / self.y_scales[self.reg]])
             u_nd = self.law.step(y, r, u_applied)
             fallback = isinstance(self.law, ArscLaw) and self.law.using_fallback

@@ -71,8 +71,7 @@ from arsc_rt.runtime.clock import MonotonicClock
 from arsc_rt.runtime.engine import Job, sampler_channels, sampler_checks
 from arsc_rt.runtime.ring import RingBuffer
 from arsc_rt.runtime.sampler import Boundary, CommandSlot, JitterStats, Sampler, SamplerLoop
-from hal import backend_class, create_backend
-from hal.base import Backend, BackendUnavailable, HalConfigError, HalError, LifecycleState, Sample
+from hal.base import Backend, BackendUnavailable, HalConfigError, HalError, LifecycleState, Operation, Sample
 
 log = structlog.get_logger("arsc_rt.procsampler")
 
@@ -93,10 +92,29 @@ def check_supported(job: Job) -> None:
     if job.law_kind == "oracle":
         raise ConfigError("timing.sampler: got 'process' with the oracle law, which reads the simulated plant "
                           "in the parent; expected timing.sampler: thread")
-    if type(job.backend) is not backend_class(cfg.backend.name):
-        raise ConfigError(f"timing.sampler: got 'process' for a job whose backend was supplied by a factory "
-                          f"({type(job.backend).__name__}); the sampler process can only rebuild "
-                          f"backend.name {cfg.backend.name!r} from the config; expected timing.sampler: thread")
+    cls = type(job.backend)
+    if "<locals>" in cls.__qualname__:
+        raise ConfigError(f"timing.sampler: got 'process' for a job whose backend class {cls.__qualname__} is "
+                          f"defined inside a function; the sampler process rebuilds the backend from its "
+                          f"module-level class; expected timing.sampler: thread")
+
+
+def backend_class_path(backend: Backend) -> tuple[str, str]:
+    """Where the sampler process imports the job's backend class from: (module, class name)."""
+    cls = type(backend)
+    return cls.__module__, cls.__qualname__
+
+
+def _import_backend_class(path: tuple[str, str]) -> type[Backend]:
+    import importlib
+
+    module, qualname = path
+    obj: Any = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    if not (isinstance(obj, type) and issubclass(obj, Backend)):
+        raise BackendUnavailable(f"backend class {module}.{qualname} is not a hal.base.Backend")
+    return obj
 
 
 class SamplerProxy(Sampler):
@@ -190,11 +208,13 @@ class SamplerProcess:
 
     def __init__(self, job: Job, on_boundary: Callable[[Boundary], None], *,
                  on_start: Callable[[], None] | None = None,
+                 on_host_stop: Callable[[], None] | None = None,
                  start_timeout_s: float = 30.0, stop_timeout_s: float = 5.0) -> None:
         check_supported(job)
         self.job = job
         self.on_boundary = on_boundary
         self.on_start = on_start
+        self.on_host_stop = on_host_stop
         self.start_timeout_s = float(start_timeout_s)
         self.stop_timeout_s = float(stop_timeout_s)
         self.stop = _StopEvent(lambda: self.send(("stop",)))
@@ -223,7 +243,8 @@ class SamplerProcess:
         self._status = self._ctx.RawArray("d", 3)
         self._conn, child_conn = self._ctx.Pipe(duplex=True)
         self._process = self._ctx.Process(
-            target=child_main, args=(child_conn, job.cfg.model_dump(mode="json"), name, self._status),
+            target=child_main, args=(child_conn, job.cfg.model_dump(mode="json"), name, self._status,
+                                     backend_class_path(job.backend)),
             name="arsc-sampler", daemon=True,  # daemon: multiprocessing's atexit ends it if the parent dies
         )
         try:
@@ -362,10 +383,17 @@ class SamplerProcess:
                 self.job._fault("task_failed", {"task": "sampler", "error": last, "process": "sampler"})
         elif kind == "final":
             self._final(msg[1])
+        elif kind == "host_stop":
+            # The host stopped the sampler process with SIGTERM as a normal stop (its backend's
+            # ``stopped_by_host_sigterm``): stop the whole job in order, as a SIGTERM here does.
+            log.info("host_stop", signal=msg[1], process="sampler")
+            if self.on_host_stop is not None:
+                self.on_host_stop()
 
     def _boundary(self, index: int, t_s: float, outputs: list[float], bad: int, fault: str | None,
                   command_v: tuple[float, ...], truth: dict[str, float], finished: bool, late: int,
-                  fault_fields: dict[str, object] | None) -> None:
+                  fault_fields: dict[str, object] | None, operation: Operation | None,
+                  manual_command: tuple[float, ...]) -> None:
         sampler, backend = self.sampler, self.backend
         assert sampler is not None and backend is not None
         sampler.boundary_index = max(sampler.boundary_index, index)
@@ -379,7 +407,7 @@ class SamplerProcess:
             if fault_fields is not None:
                 self.job._fault(fault, fault_fields)
         self._mirror()
-        self.on_boundary(Boundary(index, t_s, outputs, bad, fault, command_v))
+        self.on_boundary(Boundary(index, t_s, outputs, bad, fault, command_v, operation, manual_command))
 
     def _final(self, report: dict[str, Any]) -> None:
         self.stats.late_us = array("d")
@@ -475,7 +503,8 @@ class _ChildSampler(Sampler):
 class _Child:
     """Everything of the sampler process: built from the config, driven by the parent's messages."""
 
-    def __init__(self, conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double]) -> None:
+    def __init__(self, conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double],
+                 backend_path: tuple[str, str]) -> None:
         self.conn = conn
         # One poll object for the life of the process: Connection.poll builds a selector per call.
         self._poller = select.poll()
@@ -484,9 +513,13 @@ class _Child:
         self.running = False
         self.pending_fault: dict[str, object] | None = None
         self.fault_command: tuple[float, ...] | None = None
+        self.host_stop_signal: str | None = None
+        self._host_stop_sent = False
         cfg = self.cfg = JobConfig.model_validate(cfg_data)
         period_s = 1.0 / cfg.timing.sample_rate_hz
-        self.backend = create_backend(cfg.backend.name, build.backend_section(cfg), sample_period_s=period_s)
+        # The very class the parent built (from the registry, an entry point or a job's factory),
+        # rebuilt from the job's backend section.
+        self.backend = _import_backend_class(backend_path)(build.backend_section(cfg), sample_period_s=period_s)
         channels = sampler_channels(cfg, self.backend)
         guard, chain = sampler_checks(cfg, channels)
         self.ring = RingBuffer(cfg.timing.ring_samples, len(channels), shm_name=ring_name, create=False)
@@ -498,6 +531,14 @@ class _Child:
             self.sampler, MonotonicClock(spin_s=cfg.timing.realtime.spin_us * 1e-6), period_s, self._send_boundary,
             busy=lambda: status[ESTIMATOR_BUSY] != 0.0 or status[GAIN_BUSY] != 0.0, on_start=self._realtime,
         )
+
+    def host_stop(self, signame: str) -> None:
+        """The host sent the termination signal as a normal stop: ask the parent for an orderly stop.
+
+        Only flags it (a signal handler must not write to the pipe a send may be using); the
+        next :meth:`_drain` sends it. Sampling goes on until the parent's stop arrives.
+        """
+        self.host_stop_signal = signame
 
     def terminated(self, signame: str) -> None:
         """The child was sent a termination signal: feed hold now, reported as a fault."""
@@ -560,6 +601,9 @@ class _Child:
     def _drain(self) -> None:
         """Take every message the parent sent since the last sample (one poll when there is none)."""
         conn, poll = self.conn, self._poller.poll
+        if self.host_stop_signal is not None and not self._host_stop_sent:
+            self._host_stop_sent = True
+            self.send(("host_stop", self.host_stop_signal))
         while not self.parent_lost and poll(0):
             try:
                 msg = conn.recv()
@@ -591,7 +635,8 @@ class _Child:
         finished = getattr(backend, "finished", None)
         fields, self.pending_fault = self.pending_fault, None
         self.send(("b", b.index, b.t_s, b.outputs, b.bad_samples, b.fault, b.command_v, truth,
-                   bool(finished()) if finished is not None else False, self.sampler.late_commands, fields))
+                   bool(finished()) if finished is not None else False, self.sampler.late_commands, fields,
+                   b.operation, b.manual_command))
 
     def _finish(self) -> None:
         backend, sampler, stats = self.backend, self.sampler, self.loop.stats
@@ -656,12 +701,13 @@ def _forward_logs(child: _Child) -> None:
     logging.getLogger().addHandler(_ForwardLogs(child))
 
 
-def child_main(conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double]) -> None:
+def child_main(conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double],
+               backend_path: tuple[str, str]) -> None:
     """Entry point of the sampler process (spawned; see the module docstring)."""
     # Ctrl-C reaches the whole process group: the parent drives the stop, the child follows.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        child = _Child(conn, cfg_data, ring_name, status)
+        child = _Child(conn, cfg_data, ring_name, status, backend_path)
     except BaseException as err:
         try:
             conn.send(("error", "build", type(err).__name__, str(err)))
@@ -671,6 +717,11 @@ def child_main(conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, st
     # A SIGTERM sent to the sampler process itself is a fault: the service stops through its
     # main process (KillMode=mixed), so a sampler killed alone leaves the job without a
     # sampler. Feed hold on the next sample, reported to the parent as the fault.
-    signal.signal(signal.SIGTERM, lambda *_: child.terminated("SIGTERM"))
+    # A backend whose host ends the daemon with SIGTERM as a normal stop (a machine controller
+    # shutting down its whole process group) makes that an orderly stop instead.
+    if child.backend.stopped_by_host_sigterm:
+        signal.signal(signal.SIGTERM, lambda *_: child.host_stop("SIGTERM"))
+    else:
+        signal.signal(signal.SIGTERM, lambda *_: child.terminated("SIGTERM"))
     _forward_logs(child)
     child.serve()

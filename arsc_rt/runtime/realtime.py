@@ -118,7 +118,8 @@ class RealtimeRunner:
         if self.mode == "process":
             # The relay thread is on the input path (boundary in, command out): estimator priority.
             self.process = self.loop = SamplerProcess(
-                job, self._queue.put, on_start=lambda: self._thread_rt("sampler relay", cfg.estimator_priority))
+                job, self._queue.put, on_start=lambda: self._thread_rt("sampler relay", cfg.estimator_priority),
+                on_host_stop=self.stop.set)
         else:
             self.loop = SamplerLoop(
                 job.sampler,

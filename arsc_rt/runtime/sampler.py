@@ -25,7 +25,7 @@ from arsc_rt.runtime.measure import MeasurementChain
 from arsc_rt.runtime.ring import RingBuffer
 from arsc_rt.runtime.supervisor import QUIET_K, SampleGuard
 from arsc_rt.runtime.tasks import RateLimitedLog
-from hal.base import Backend, HalError, Sample
+from hal.base import Backend, HalError, Operation, Sample
 
 log = structlog.get_logger("arsc_rt.sampler")
 
@@ -50,6 +50,10 @@ class Boundary:
     bad_samples: int
     fault: str | None
     command_v: tuple[float, ...]
+    #: The newest :class:`~hal.base.Operation` the backend reported (None: it says nothing).
+    operation: Operation | None = None
+    #: The backend's manual command, read while the operation is disabled (else empty).
+    manual_command: tuple[float, ...] = ()
 
 
 class CommandSlot:
@@ -109,6 +113,8 @@ class Sampler:
         self.late_log = RateLimitedLog("overrun", task="estimator", action="held previous command")
         self.last_tick_s = 0.0
         self._last_seq: int | None = None
+        #: The newest operation the backend reported, read after every sample.
+        self.operation: Operation | None = None
         #: ``take_passed_over()`` of a streaming backend (serial, CAN): the samples its last
         #: read took before the newest one it returned.
         self._passed_over: Callable[[], list[Sample]] | None = getattr(backend, "take_passed_over", None)
@@ -181,6 +187,7 @@ class Sampler:
         if fault is not None:
             return fault
         self._measure(sample)
+        self.operation = self.backend.operation()
         self.n += 1
         if self.n % self.spc:
             return None
@@ -214,8 +221,11 @@ class Sampler:
                 self._fault("backend_error", error=str(err), sample=self.n)
                 return Boundary(self.boundary_index, sample.t_s, [], 0, self.fault, self.command)
             self.command = command
+        op = self.operation
+        manual = self.backend.manual_command() if op is not None and not op.enabled else ()
         return Boundary(
-            self.boundary_index, sample.t_s, self.chain.take(), self.guard.end_period(), None, self.command
+            self.boundary_index, sample.t_s, self.chain.take(), self.guard.end_period(), None, self.command,
+            op, manual,
         )
 
     def _write_hold(self) -> Boundary:

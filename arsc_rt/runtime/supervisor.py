@@ -133,6 +133,7 @@ class Mode(enum.Enum):
     AUTO = "AUTO"        # the adaptive law
     FALLBACK = "FALLBACK"  # degraded: conservative fixed law
     HOLD = "HOLD"        # fault: feed hold
+    PAUSED = "PAUSED"    # the program disabled control: the backend's manual command, law frozen
 
 
 @dataclass
