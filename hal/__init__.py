@@ -1,15 +1,11 @@
-"""Hardware backends, selected by a config string like python-can's interfaces.
+"""Hardware backends: the contract (:mod:`hal.base`) and the drivers that implement it.
 
-``BACKENDS`` maps a backend name to ``(module, class)``; the module is imported only
-when that backend is created, so ``python-can`` and ``pyserial`` are needed only by the
-backends that use them.
+``hal`` depends on nothing of the application above it: the registry that selects a
+backend by its config name lives in :mod:`arsc_rt.backends`, and the simulated backends
+live with the simulator (:mod:`arsc_rt.sim.backend`).
 """
 
 from __future__ import annotations
-
-import importlib
-from collections.abc import Mapping
-from typing import Any
 
 from hal.base import (
     Backend,
@@ -19,49 +15,11 @@ from hal.base import (
     LifecycleState,
     Operation,
     Sample,
+    StreamingBackend,
+    parse_section,
 )
 
-BACKENDS: dict[str, tuple[str, str]] = {
-    "sim": ("hal.sim_bench", "SimBench"),
-    "robot_sim": ("hal.sim_bench", "RobotSim"),
-    "can": ("hal.can_bus", "CanBackend"),
-    "serial": ("hal.serial_daq", "SerialBackend"),
-}
-
-
-def backend_class(name: str) -> type[Backend]:
-    """Import and return the class of backend ``name``.
-
-    Raises
-    ------
-    BackendUnavailable
-        If the name is unknown or the backend's driver library is not installed.
-    """
-    try:
-        module_name, class_name = BACKENDS[name]
-    except KeyError:
-        known = ", ".join(sorted(BACKENDS))
-        raise BackendUnavailable(
-            f"backend.name: unknown backend {name!r}; expected one of {known}"
-        ) from None
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as err:
-        raise BackendUnavailable(
-            f"backend {name!r} is unavailable: cannot import {module_name} ({err})"
-        ) from err
-    return getattr(module, class_name)
-
-
-def create_backend(
-    name: str, section: Mapping[str, Any], *, sample_period_s: float
-) -> Backend:
-    """Create (but do not configure) backend ``name`` with its config ``section``."""
-    return backend_class(name)(section, sample_period_s=sample_period_s)
-
-
 __all__ = [
-    "BACKENDS",
     "Backend",
     "BackendUnavailable",
     "HalConfigError",
@@ -69,6 +27,6 @@ __all__ = [
     "LifecycleState",
     "Operation",
     "Sample",
-    "backend_class",
-    "create_backend",
+    "StreamingBackend",
+    "parse_section",
 ]

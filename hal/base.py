@@ -132,6 +132,9 @@ class Backend(ABC):
     channels: tuple[str, ...] = ()
     #: Number of actuator commands taken by ``write``.
     n_commands: int = 1
+    #: The key of the backend's own section under ``backend:`` in a job file (``None``: its
+    #: registry name). Two backends may share one (the simulated bench and robot: ``sim``).
+    config_key: str | None = None
     #: True when the host ends the daemon with SIGTERM as a normal stop (a machine
     #: controller's shutdown, say): SIGTERM of the process, or of a sampler process, is
     #: then an orderly stop rather than a fault.
@@ -235,6 +238,62 @@ class Backend(ABC):
         if isinstance(safe, (int, float)):
             return (float(safe),) * self.n_commands
         return tuple(float(v) for v in safe)
+
+    @classmethod
+    def config_model(cls) -> type[Any] | None:
+        """The pydantic model of the backend's own config section (``None``: a free mapping).
+
+        The job schema validates the section with it, so a bad key is named when the job is
+        loaded; the backend parses its section again with :func:`parse_section`.
+        """
+        return None
+
+    @classmethod
+    def section_for_job(cls, own: Mapping[str, Any], job: Mapping[str, Any]) -> dict[str, Any]:
+        """The section handed to the constructor, from the backend's own section and the whole job.
+
+        Both are plain mappings (``own`` as validated by :meth:`config_model`). A real
+        backend needs its own section only (the default); a simulated one also takes what
+        it simulates from the job.
+        """
+        return dict(own)
+
+    @classmethod
+    def section_channels(cls, own: Mapping[str, Any]) -> tuple[str, ...]:
+        """The input channels a backend built from section ``own`` provides (checked at load).
+
+        Default: the class's fixed ``channels``, else the section's ``channels`` list (a
+        network backend is told its channels by its section).
+        """
+        return tuple(cls.channels) or tuple(own.get("channels") or ())
+
+    @classmethod
+    def check_job(cls, own: Mapping[str, Any], job: Mapping[str, Any]) -> None:
+        """Cross-checks of the backend's section against the job; raise :class:`HalConfigError`."""
+        return None
+
+    #: Keys of the backend's own section that ``--set backend.KEY=…`` may abbreviate.
+    section_aliases: tuple[str, ...] = ()
+    #: ``configure()`` touches no hardware (a simulated backend): the pre-flight check of a
+    #: job configures it, so a section it cannot be built from is refused before the run.
+    offline_configure: bool = False
+
+    # -- optional capabilities (defaults: a plain hardware backend) -------------------
+    def take_passed_over(self) -> list[Sample]:
+        """Samples the last ``read()`` decoded before the one it returned, oldest first (none)."""
+        return []
+
+    def process_problem(self) -> str | None:
+        """Why this backend cannot be driven from a separate sampler process (None: it can)."""
+        return None
+
+    def finished(self) -> bool:
+        """True when the machine has finished the job's path (a simulated path's end)."""
+        return False
+
+    def truth(self) -> dict[str, float]:
+        """True plant values for records and tests; a real machine knows none."""
+        return {}
 
     def manual_command(self) -> tuple[float, ...]:
         """The command applied while the operation is disabled (default: the safe command)."""

@@ -43,14 +43,57 @@ import os
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import can
 import structlog
 
-from arsc_rt.config.schema import CanSection, SignalSpec
-from hal.base import parse_section as base_parse_section
+from pydantic import Field, field_validator
+
 from hal.base import BackendUnavailable, HalConfigError, HalError, Sample, StreamingBackend
+from hal.base import parse_section as base_parse_section
+from hal.config import FEED_STOP_V, PositiveFloat, Range, Strict
+
+
+# -------------------------------------------------------------- the backend's config section
+class SignalSpec(Strict):
+    """One field of a CAN frame: little-endian integer at a byte offset, value = raw*scale+offset."""
+
+    arbitration_id: Annotated[int, Field(ge=0, le=0x1FFFFFFF)]
+    start_byte: Annotated[int, Field(ge=0, le=63)] = 0
+    length: Literal[1, 2, 4] = 2
+    signed: bool = True
+    scale: float = 1.0
+    offset: float = 0.0
+
+
+class CanSection(Strict):
+    interface: str = "virtual"
+    channel: str = "arsc0"
+    bitrate: Annotated[int, Field(gt=0)] = 500000
+    dbc_file: str | None = None
+    timeout_s: PositiveFloat = 0.05
+    #: Signal map: channel name → field; ``command`` → the actuator frame.
+    signals: dict[str, SignalSpec] = Field(default_factory=dict)
+    command: SignalSpec | None = None
+    channels: list[str] = Field(default_factory=lambda: ["force_n", "position_mm"])
+    #: With ``dbc_file``: the DBC signal that carries the actuator command (its message is the command frame).
+    command_signal: str = "command_v"
+    #: Physical range of each channel (values outside are rejected and counted).
+    value_range: Range = (-1e6, 1e6)
+    #: The feed-hold command written on activate, deactivate and every fault, in volts. It
+    #: must be the command that stops the feed, 0 V (see FEED_STOP_V); any other value is refused.
+    safe_command_v: float = FEED_STOP_V
+
+    @field_validator("dbc_file")
+    @classmethod
+    def _dbc(cls, v: str | None) -> str | None:
+        import os
+
+        if v is not None and not os.path.isfile(v):
+            raise ValueError(f"DBC file {v!r} does not exist")
+        return v
+
 
 log = structlog.get_logger(__name__)
 
@@ -395,6 +438,17 @@ class CanBackend(StreamingBackend):
     """A DAQ (or drive controller) that publishes samples and takes the command on CAN."""
 
     n_commands = 1
+    section_aliases = ("channel", "interface")
+
+    @classmethod
+    def config_model(cls) -> type[CanSection]:
+        return CanSection
+
+    def process_problem(self) -> str | None:
+        if self.config.interface == "virtual":
+            return ("backend.can.interface 'virtual': python-can's virtual bus exists only inside one process, "
+                    "so the sampler process would see no frames")
+        return None
 
     def __init__(self, section: Mapping[str, Any], *, sample_period_s: float) -> None:
         super().__init__(section, sample_period_s=sample_period_s)

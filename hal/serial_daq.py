@@ -34,14 +34,16 @@ import os
 import select
 import time
 from collections.abc import Mapping
-from typing import Any
+from typing import Annotated, Any
 
 import serial
 import structlog
 
-from arsc_rt.config.schema import SerialSection
-from hal.base import parse_section as base_parse_section
+from pydantic import Field
+
 from hal.base import HalConfigError, HalError, Sample, StreamingBackend
+from hal.base import parse_section as base_parse_section
+from hal.config import FEED_STOP_V, NonNegFloat, PositiveFloat, Range, Strict
 from hal.protocol import (
     MAX_VALUES,
     SEQ_MODULO,
@@ -58,6 +60,20 @@ log = structlog.get_logger(__name__)
 _MAX_DRAIN_BYTES = 1 << 16
 
 
+class SerialSection(Strict):
+    port: str = "/dev/ttyUSB0"
+    baudrate: Annotated[int, Field(gt=0)] = 921600
+    timeout_s: PositiveFloat = 0.05
+    reconnect_attempts: Annotated[int, Field(ge=0)] = 3
+    reconnect_delay_s: NonNegFloat = 0.2
+    channels: list[str] = Field(default_factory=lambda: ["force_n", "position_mm"])
+    #: Physical range of each channel (values outside are rejected and counted).
+    value_range: Range = (-1e6, 1e6)
+    #: The feed-hold command written on activate, deactivate and every fault, in volts. It
+    #: must be the command that stops the feed, 0 V (see FEED_STOP_V); any other value is refused.
+    safe_command_v: float = FEED_STOP_V
+
+
 def parse_section(section: Mapping[str, Any]) -> SerialSection:
     """Validate a ``backend.serial`` mapping; errors name the key and the value."""
     return base_parse_section(SerialSection, section, "backend.serial")
@@ -67,6 +83,11 @@ class SerialBackend(StreamingBackend):
     """A DAQ streaming sample frames over a serial port and taking command frames."""
 
     n_commands = 1
+    section_aliases = ("port", "baudrate")
+
+    @classmethod
+    def config_model(cls) -> type[SerialSection]:
+        return SerialSection
 
     def __init__(self, section: Mapping[str, Any], *, sample_period_s: float) -> None:
         super().__init__(section, sample_period_s=sample_period_s)

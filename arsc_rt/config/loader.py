@@ -123,8 +123,6 @@ _FIELD_EXPECT = {
     ),
 }
 
-#: Which section backend.NAME needs (mirrors BackendSection).
-_BACKEND_SECTION = {"sim": "sim", "robot_sim": "sim", "can": "can", "serial": "serial"}
 
 
 def _value_at(section: Mapping[str, Any], loc: tuple[Any, ...], key: str) -> Any:
@@ -149,7 +147,9 @@ def _section_message(loc: tuple[Any, ...], section: Any, error: str, data: Any) 
     name = loc[-1] if loc else None
     if name == "backend" and "needs its own section" in error:
         backend = get("name")
-        own = _BACKEND_SECTION.get(str(backend), str(backend))
+        from arsc_rt.backends import section_key
+
+        own = section_key(str(backend))
         return f"{where}.{own}: missing; expected a {where}.{own} section for {where}.name {backend!r}"
     if name == "actuator" and "max_v" in error:
         return f"{where}.max_v: got {_short(get('max_v'))}; expected a number greater than {where}.min_v ({_short(get('min_v'))})"
@@ -253,18 +253,31 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     return path, value
 
 
-#: Short spellings accepted by ``--set``: the first matching prefix is expanded.
-ALIASES: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
-    (("sim",), ("backend", "sim")),
-    (("backend", "port"), ("backend", "serial", "port")),
-    (("backend", "baudrate"), ("backend", "serial", "baudrate")),
-    (("backend", "channel"), ("backend", "can", "channel")),
-    (("backend", "interface"), ("backend", "can", "interface")),
-)
+def _aliases() -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
+    """Short spellings accepted by ``--set``: the first matching prefix is expanded.
+
+    ``KEY.…`` is short for ``backend.KEY.…`` for every backend section key, and
+    ``backend.K`` for ``backend.SECTION.K`` for each key a backend declares in its
+    ``section_aliases``.
+    """
+    from arsc_rt.backends import backend_class, names
+    from hal.base import BackendUnavailable
+
+    out: list[tuple[tuple[str, ...], tuple[str, ...]]] = []
+    for name in names():
+        try:
+            cls = backend_class(name)
+        except BackendUnavailable:
+            continue
+        key = cls.config_key or name
+        if key not in JobConfig.model_fields and ((key,), ("backend", key)) not in out:
+            out.append(((key,), ("backend", key)))
+        out.extend((("backend", alias), ("backend", key, alias)) for alias in cls.section_aliases)
+    return out
 
 
 def _expand_alias(path: list[str]) -> list[str]:
-    for short, full in ALIASES:
+    for short, full in _aliases():
         if tuple(path[: len(short)]) == short:
             return [*full, *path[len(short):]]
     return path

@@ -76,12 +76,13 @@ def backend_checks(cfg: JobConfig) -> None:
 
     A network backend is only created: opening its port or bus is the run's business.
     """
+    from arsc_rt.backends import create_backend
     from arsc_rt.runtime import build
-    from hal import HalError, create_backend
+    from hal import HalError
 
     try:
         backend = create_backend(cfg.backend.name, build.backend_section(cfg), sample_period_s=1.0 / cfg.timing.sample_rate_hz)
-        if cfg.backend.name in ("sim", "robot_sim"):
+        if backend.offline_configure:
             try:
                 backend.configure()
             finally:

@@ -17,42 +17,15 @@ import math
 import re
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, Field, create_model, field_validator, model_validator
 
-PositiveFloat = Annotated[float, Field(gt=0)]
-NonNegFloat = Annotated[float, Field(ge=0)]
+from hal.config import FEED_STOP_V, NonNegFloat, Pair, PositiveFloat, Range, Strict
+
 GainEntry = Union[float, str]
-
-
-def _list_as_tuple(value: Any) -> Any:
-    """YAML has no tuples: a list stands for a fixed-length pair (still type-checked item by item)."""
-    return tuple(value) if isinstance(value, list) else value
-
-
-Pair = Annotated[tuple[float, float], BeforeValidator(_list_as_tuple)]
-
-
-def _ordered(pair: tuple[float, float]) -> tuple[float, float]:
-    if not pair[0] < pair[1]:
-        raise ValueError(f"low {pair[0]} is not below high {pair[1]}")
-    return pair
-
-
-#: A physical range [low, high] with low < high.
-Range = Annotated[Pair, AfterValidator(_ordered)]
-
-#: The command that stops the feed, in volts: the drive's feed is
-#: ``actuator.feed_per_volt_mm_min`` × command, so zero feed is a zero command. Feed hold
-#: (every fault, activate, deactivate) writes exactly this.
-FEED_STOP_V = 0.0
 
 #: What a job name may be: it names the run directory inside record.dir.
 JOB_NAME = re.compile(r"\w(?:[\w .+-]*[\w.+-])?")
 JOB_NAME_MAX = 100
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_default=True, strict=True, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------- job
@@ -320,12 +293,6 @@ class SafetySection(Strict):
 
 
 # -------------------------------------------------------------- backends
-class DepthPoint(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
-    x_mm: float
-    depth_mm: NonNegFloat
-
-
 class FaultSpec(Strict):
     kind: Literal["nan", "stale", "spike", "disconnect", "breakage"]
     at_s: NonNegFloat
@@ -390,73 +357,6 @@ class SimSection(Strict):
         return pts
 
 
-class SignalSpec(Strict):
-    """One field of a CAN frame: little-endian integer at a byte offset, value = raw*scale+offset."""
-
-    arbitration_id: Annotated[int, Field(ge=0, le=0x1FFFFFFF)]
-    start_byte: Annotated[int, Field(ge=0, le=63)] = 0
-    length: Literal[1, 2, 4] = 2
-    signed: bool = True
-    scale: float = 1.0
-    offset: float = 0.0
-
-
-class CanSection(Strict):
-    interface: str = "virtual"
-    channel: str = "arsc0"
-    bitrate: Annotated[int, Field(gt=0)] = 500000
-    dbc_file: str | None = None
-    timeout_s: PositiveFloat = 0.05
-    #: Signal map: channel name → field; ``command`` → the actuator frame.
-    signals: dict[str, SignalSpec] = Field(default_factory=dict)
-    command: SignalSpec | None = None
-    channels: list[str] = Field(default_factory=lambda: ["force_n", "position_mm"])
-    #: With ``dbc_file``: the DBC signal that carries the actuator command (its message is the command frame).
-    command_signal: str = "command_v"
-    #: Physical range of each channel (values outside are rejected and counted).
-    value_range: Range = (-1e6, 1e6)
-    #: The feed-hold command written on activate, deactivate and every fault, in volts. It
-    #: must be the command that stops the feed, 0 V (see FEED_STOP_V); any other value is refused.
-    safe_command_v: float = FEED_STOP_V
-
-    @field_validator("dbc_file")
-    @classmethod
-    def _dbc(cls, v: str | None) -> str | None:
-        import os
-
-        if v is not None and not os.path.isfile(v):
-            raise ValueError(f"DBC file {v!r} does not exist")
-        return v
-
-
-class SerialSection(Strict):
-    port: str = "/dev/ttyUSB0"
-    baudrate: Annotated[int, Field(gt=0)] = 921600
-    timeout_s: PositiveFloat = 0.05
-    reconnect_attempts: Annotated[int, Field(ge=0)] = 3
-    reconnect_delay_s: NonNegFloat = 0.2
-    channels: list[str] = Field(default_factory=lambda: ["force_n", "position_mm"])
-    #: Physical range of each channel (values outside are rejected and counted).
-    value_range: Range = (-1e6, 1e6)
-    #: The feed-hold command written on activate, deactivate and every fault, in volts. It
-    #: must be the command that stops the feed, 0 V (see FEED_STOP_V); any other value is refused.
-    safe_command_v: float = FEED_STOP_V
-
-
-class BackendSection(Strict):
-    name: Literal["sim", "robot_sim", "can", "serial"] = "sim"
-    sim: SimSection | None = None
-    can: CanSection | None = None
-    serial: SerialSection | None = None
-
-    @model_validator(mode="after")
-    def _has_section(self) -> "BackendSection":
-        own = {"sim": "sim", "robot_sim": "sim", "can": "can", "serial": "serial"}[self.name]
-        if getattr(self, own) is None:
-            raise ValueError(f"backend {self.name!r} needs its own section backend.{own}")
-        return self
-
-
 class RecordSection(Strict):
     dir: str = "runs"
     flush_rows: Annotated[int, Field(ge=1)] = 20
@@ -517,7 +417,9 @@ class JobConfig(Strict):
     control: ControlSection
     timing: TimingSection = Field(default_factory=TimingSection)
     safety: SafetySection = Field(default_factory=SafetySection)
-    backend: BackendSection = Field(default_factory=BackendSection)
+    #: The backend's name and its own section; the model is built from the backend registry
+    #: (see :func:`backend_section_model`).
+    backend: "BackendSection" = Field(default_factory=lambda: BackendSection())
     record: RecordSection = Field(default_factory=RecordSection)
     service: ServiceSection = Field(default_factory=ServiceSection)
     run: RunSection = Field(default_factory=RunSection)
@@ -531,5 +433,73 @@ class JobConfig(Strict):
     def samples_per_control(self) -> int:
         return max(1, round(self.control.period_s * self.timing.sample_rate_hz))
 
-    def model_dump_yaml_safe(self) -> dict[str, Any]:
-        return self.model_dump(mode="json")
+
+# -------------------------------------------------------------- backends
+class _BackendSectionBase(Strict):
+    """``backend:``: the backend's ``name`` and the sections of the registered backends.
+
+    Each registered backend (:mod:`arsc_rt.backends`) brings its own section model under its
+    section key; the selected backend's section must be present. Sections of other backends
+    may be present too (a hardware-in-the-loop job keeps the simulated plant its DAQ
+    simulator runs).
+    """
+
+    name: str = "sim"
+
+    @field_validator("name")
+    @classmethod
+    def _known(cls, name: str) -> str:
+        from arsc_rt.backends import names
+
+        known = names()
+        if name not in known:
+            raise ValueError(f"unknown backend {name!r}; expected one of {', '.join(known)}")
+        return name
+
+    @model_validator(mode="after")
+    def _has_section(self) -> "_BackendSectionBase":
+        key = self.section_key()
+        if getattr(self, key, None) is None:
+            raise ValueError(f"backend {self.name!r} needs its own section backend.{key}")
+        return self
+
+    def section_key(self) -> str:
+        """The key of the selected backend's own section."""
+        from arsc_rt.backends import section_key
+
+        return section_key(self.name)
+
+    def sections(self) -> dict[str, dict[str, Any]]:
+        """Every backend section present, by key, as plain mappings."""
+        out: dict[str, dict[str, Any]] = {}
+        for key in type(self).model_fields:
+            value = getattr(self, key)
+            if key != "name" and value is not None:
+                out[key] = value.model_dump(mode="python") if isinstance(value, BaseModel) else dict(value)
+        return out
+
+    def own_section(self) -> dict[str, Any]:
+        """The selected backend's own section, as a plain mapping."""
+        own = getattr(self, self.section_key(), None)
+        if isinstance(own, BaseModel):
+            return own.model_dump(mode="python")
+        return dict(own or {})
+
+
+def backend_section_model() -> type[_BackendSectionBase]:
+    """The ``backend:`` model: a name plus one optional section per registered backend."""
+    from arsc_rt.backends import section_models
+
+    fields: dict[str, Any] = {
+        key: ((model if model is not None else dict[str, Any]) | None, None)
+        for key, model in section_models().items()
+    }
+    return create_model("BackendSection", __base__=_BackendSectionBase, **fields)
+
+
+BackendSection = backend_section_model()
+JobConfig.model_rebuild()
+
+# Backend section models, where they were before the backends owned them.
+from hal.can_bus import CanSection, SignalSpec  # noqa: E402
+from hal.serial_daq import SerialSection  # noqa: E402

@@ -11,8 +11,19 @@ import math
 from arsc_rt.config.schema import FEED_STOP_V, JobConfig, PoleCase
 from arsc_rt.errors import ConfigError
 
-#: Channels each backend provides (for the network backends: as configured).
-_SIM_CHANNELS = {"sim": ("force_n", "position_mm"), "robot_sim": ("angle_rad",)}
+
+def backend_channels(cfg: JobConfig) -> tuple[str, ...]:
+    """The selected backend's input channels, after its own cross-checks against the job."""
+    from arsc_rt.backends import backend_class
+    from hal.base import HalError
+
+    try:
+        cls = backend_class(cfg.backend.name)
+        own = cfg.backend.own_section()
+        cls.check_job(own, cfg.model_dump(mode="python"))
+        return cls.section_channels(own)
+    except HalError as err:
+        raise ConfigError(str(err).splitlines()[0]) from None
 
 
 def internal_model_order(cfg: JobConfig) -> int:
@@ -205,19 +216,7 @@ def check_semantics(cfg: JobConfig) -> None:
         )
 
     name = cfg.backend.name
-    if name in _SIM_CHANNELS:
-        available = _SIM_CHANNELS[name]
-        sim = cfg.backend.sim
-        assert sim is not None
-        want = "robot" if name == "robot_sim" else "cutting"
-        if sim.plant != want:
-            raise ConfigError(f"backend.sim.plant: got {sim.plant!r}; expected {want!r} for backend {name!r}")
-    elif name == "can":
-        assert cfg.backend.can is not None
-        available = tuple(cfg.backend.can.channels)
-    else:
-        assert cfg.backend.serial is not None
-        available = tuple(cfg.backend.serial.channels)
+    available = backend_channels(cfg)
     for i, out in enumerate(cfg.measurement.outputs):
         if out.channel not in available:
             raise ConfigError(
@@ -258,11 +257,11 @@ def check_safety(cfg: JobConfig, available: tuple[str, ...]) -> None:
             f"actuator.manual_v: got {a.manual_v}; expected a command within [actuator.min_v, actuator.max_v] = "
             f"[{a.min_v}, {a.max_v}]"
         )
-    for name in ("can", "serial"):
-        section = getattr(cfg.backend, name)
-        if section is not None and section.safe_command_v != FEED_STOP_V:
+    for key, section in cfg.backend.sections().items():
+        safe = section.get("safe_command_v", FEED_STOP_V)
+        if safe != FEED_STOP_V:
             raise ConfigError(
-                f"backend.{name}.safe_command_v: got {section.safe_command_v}; expected {FEED_STOP_V}, the command "
+                f"backend.{key}.safe_command_v: got {safe}; expected {FEED_STOP_V}, the command "
                 f"that stops the feed (feed = actuator.feed_per_volt_mm_min × command): feed hold always writes it"
             )
 

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from arsc_rt import backends
 from arsc_rt.config.schema import JobConfig
 from arsc_rt.control import AcceptancePolicy, GainStructure, InternalModel, ModelStructure
 from arsc_rt.runtime.laws import ArscLaw, Law, OracleLaw, PILaw
@@ -17,21 +18,9 @@ LAWS = ("arsc", "fixed_servo", "pi", "constant_feed", "oracle")
 
 
 def backend_section(cfg: JobConfig) -> dict[str, Any]:
-    """The section handed to the backend: its own config plus what a simulator needs."""
-    b = cfg.backend
-    if b.name in ("sim", "robot_sim"):
-        assert b.sim is not None
-        section: dict[str, Any] = {"sim": b.sim.model_dump(mode="python"), "job": cfg.job.model_dump()}
-        section["noise_ref_n"] = abs(cfg.setpoint.value) or 1.0
-        section["plant_period_s"] = b.sim.robot.period_s
-        section["amplitude_rad"] = cfg.setpoint.amplitude
-        section["frequency_hz"] = cfg.setpoint.frequency_hz
-    elif b.name == "can":
-        assert b.can is not None
-        section = b.can.model_dump(mode="python")
-    else:
-        assert b.serial is not None
-        section = b.serial.model_dump(mode="python")
+    """The section handed to the backend: what the backend takes from its own section and the job."""
+    cls = backends.backend_class(cfg.backend.name)
+    section = cls.section_for_job(cfg.backend.own_section(), cfg.model_dump(mode="python"))
     section["safe_command_v"] = cfg.safe_command_v  # the feed-stop command, validated inside the limits
     return section
 

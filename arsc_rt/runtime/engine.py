@@ -32,7 +32,7 @@ from arsc_rt.runtime.summary import summarize
 from arsc_rt.runtime.supervisor import Lifecycle, PeriodGuard, SampleGuard, State
 from arsc_rt.runtime.tasks import GainJob, GainTask
 from arsc_rt.service.record import RecordWriter, RunRecord
-from hal import backend_class, create_backend
+from arsc_rt.backends import backend_class, create_backend
 from hal.base import Backend, HalError
 
 log = structlog.get_logger("arsc_rt.engine")
@@ -220,7 +220,7 @@ class Job:
         sim = self.cfg.backend.sim
         assert sim is not None
         outs = self.cfg.measurement.outputs
-        depth = float(self.backend.plant.depth_mm)
+        depth = float(self.backend.truth()["depth_mm"])
         scales = dict(force_scale_n=outs[0].scale, feed_scale_mm_min=outs[1].scale, u_scale_v=self.cfg.actuator.scale_v)
         if self.cfg.model.m == 1:
             return lifted_theta(
@@ -295,7 +295,7 @@ class Job:
 
 
     def _on_row(self, row: StepRow) -> None:
-        truth = self.backend.truth() if hasattr(self.backend, "truth") else {}
+        truth = self.backend.truth()
         row.extra = truth
         self.rows.append(row)
         if self.record is not None:
@@ -330,8 +330,7 @@ class Job:
         run = self.cfg.run
         if run.duration_s > 0 and t >= run.duration_s - 1e-9:
             return "duration"
-        finished = getattr(self.backend, "finished", None)
-        if finished is not None and finished():
+        if self.backend.finished():
             return "path_finished"
         if t >= run.max_time_s:
             return "max_time"

@@ -82,13 +82,10 @@ _ERRORS: dict[str, type[HalError]] = {"HalConfigError": HalConfigError, "Backend
 
 def check_supported(job: Job) -> None:
     """Refuse, with a :class:`ConfigError`, a job the sampler process cannot run."""
-    cfg = job.cfg
-    if cfg.backend.name == "can" and cfg.backend.can is not None and cfg.backend.can.interface == "virtual":
-        raise ConfigError(
-            "timing.sampler: got 'process' with backend.can.interface 'virtual'; python-can's virtual bus "
-            "exists only inside one process, so the sampler process would see no frames. Expected "
-            "timing.sampler: thread, or a bus that other processes can reach (e.g. socketcan)"
-        )
+    problem = job.backend.process_problem()
+    if problem is not None:
+        raise ConfigError(f"timing.sampler: got 'process' with {problem}; expected timing.sampler: thread, "
+                          f"or a backend setting other processes can reach")
     if job.law_kind == "oracle":
         raise ConfigError("timing.sampler: got 'process' with the oracle law, which reads the simulated plant "
                           "in the parent; expected timing.sampler: thread")

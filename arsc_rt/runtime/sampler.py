@@ -115,9 +115,6 @@ class Sampler:
         self._last_seq: int | None = None
         #: The newest operation the backend reported, read after every sample.
         self.operation: Operation | None = None
-        #: ``take_passed_over()`` of a streaming backend (serial, CAN): the samples its last
-        #: read took before the newest one it returned.
-        self._passed_over: Callable[[], list[Sample]] | None = getattr(backend, "take_passed_over", None)
 
     def request_hold(self, reason: str) -> None:
         """Ask for feed hold from another task (tool breakage): written on the next sample."""
@@ -175,14 +172,13 @@ class Sampler:
         except HalError as err:
             self._fault("backend_error", error=str(err), sample=self.n)
             return Boundary(self.boundary_index + 1, math.nan, [], 0, self.fault, self.command)
-        if self._passed_over is not None:
-            # Samples that arrived while this sampler was late: checked and measured too,
-            # oldest first, so the hard force limit sees every sample and the chain misses none.
-            for older in self._passed_over():
-                fault = self._check(older)
-                if fault is not None:
-                    return fault
-                self._measure(older)
+        # Samples a streaming backend decoded while this sampler was late: checked and measured
+        # too, oldest first, so the hard force limit sees every sample and the chain misses none.
+        for older in self.backend.take_passed_over():
+            fault = self._check(older)
+            if fault is not None:
+                return fault
+            self._measure(older)
         fault = self._check(sample)
         if fault is not None:
             return fault

@@ -17,7 +17,7 @@ from arsc_rt.runtime.realtime import RealtimeRunner
 from arsc_rt.runtime.tasks import RateLimitedLog
 from hal.protocol import FrameDecoder, encode_sample
 from hal.serial_daq import SerialBackend
-from hal.sim_bench import SimBench
+from arsc_rt.sim.backend import SimBench
 from tests.conftest import CUTTING, ROOT, load
 from tests.hal.test_serial_backend import PERIOD_S, PtyPeer, _section
 

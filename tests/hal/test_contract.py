@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import pytest
 
-import hal
+from arsc_rt import backends
 from arsc_rt.config.schema import CanSection, JobSection, SerialSection, SimSection
 from arsc_rt.daqsim import CanDaqSim, DaqSim, PlantSpec, SerialDaqSim
 from hal import Backend, BackendUnavailable, HalError, LifecycleState
@@ -40,23 +40,23 @@ class Rig:
 def _rig(name: str) -> Rig:
     if name == "sim":
         section = {"sim": SimSection().model_dump(), "job": JobSection().model_dump(), "noise_ref_n": 150.0}
-        return Rig(lambda: hal.create_backend(name, section, sample_period_s=PERIOD_S), None, 0.0)
+        return Rig(lambda: backends.create_backend(name, section, sample_period_s=PERIOD_S), None, 0.0)
     if name == "robot_sim":
         section = {"sim": SimSection(plant="robot").model_dump(), "plant_period_s": 0.05, "amplitude_rad": 0.785, "frequency_hz": 1 / 12}
-        return Rig(lambda: hal.create_backend(name, section, sample_period_s=PERIOD_S), None, 0.0)
+        return Rig(lambda: backends.create_backend(name, section, sample_period_s=PERIOD_S), None, 0.0)
     if name == "serial":
         serial_sim = SerialDaqSim(PlantSpec.default()).start()
         section = SerialSection(port=serial_sim.port, safe_command_v=SAFE_V, reconnect_attempts=0).model_dump()
-        return Rig(lambda: hal.create_backend(name, section, sample_period_s=PERIOD_S), serial_sim, SAFE_V)
+        return Rig(lambda: backends.create_backend(name, section, sample_period_s=PERIOD_S), serial_sim, SAFE_V)
     if name == "can":
         channel = f"contract-{uuid.uuid4().hex[:8]}"
         can_sim = CanDaqSim(PlantSpec.default(), channel).start()
         section = CanSection(channel=channel, safe_command_v=SAFE_V).model_dump()
-        return Rig(lambda: hal.create_backend(name, section, sample_period_s=PERIOD_S), can_sim, SAFE_V)
-    raise AssertionError(f"no rig for backend {name!r}: add one when adding a backend to hal.BACKENDS")
+        return Rig(lambda: backends.create_backend(name, section, sample_period_s=PERIOD_S), can_sim, SAFE_V)
+    raise AssertionError(f"no rig for backend {name!r}: add one when adding a backend to backends.BACKENDS")
 
 
-@pytest.fixture(params=sorted(hal.BACKENDS))
+@pytest.fixture(params=sorted(backends.BACKENDS))
 def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
     r = _rig(request.param)
     yield r
@@ -65,14 +65,14 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
 
 
 def test_registry_covers_the_four_backends() -> None:
-    assert set(hal.BACKENDS) == {"sim", "robot_sim", "can", "serial"}
-    for name in hal.BACKENDS:
-        assert issubclass(hal.backend_class(name), Backend)
+    assert set(backends.BACKENDS) == {"sim", "robot_sim", "can", "serial"}
+    for name in backends.BACKENDS:
+        assert issubclass(backends.backend_class(name), Backend)
 
 
 def test_unknown_backend_is_unavailable_and_named() -> None:
     with pytest.raises(BackendUnavailable, match="'no_such_daq'"):
-        hal.create_backend("no_such_daq", {}, sample_period_s=PERIOD_S)
+        backends.create_backend("no_such_daq", {}, sample_period_s=PERIOD_S)
 
 
 def test_double_close_is_harmless(rig: Rig) -> None:

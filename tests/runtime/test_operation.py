@@ -15,7 +15,7 @@ import pytest
 from arsc_rt.runtime import build
 from arsc_rt.runtime.engine import Job
 from hal.base import Backend, Operation
-from hal.sim_bench import SimBench
+from arsc_rt.sim.backend import SimBench
 from tests.conftest import CUTTING, load
 
 

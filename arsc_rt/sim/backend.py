@@ -1,9 +1,11 @@
 """Simulated backends: the end-milling bench (``sim``) and the robot joint (``robot_sim``).
 
-They are selected by the same config string as real hardware and behave like a DAQ with
-its own sample clock: every ``read()`` advances the plant by exactly one sample period
-under the last command written, so a run is deterministic for a given seed whatever the
-wall clock does (a virtual-clock run and a real-time run see the same samples).
+They are selected by the same config string as real hardware (see
+:mod:`arsc_rt.backends`) and behave like a DAQ with its own sample clock: every ``read()``
+advances the plant by exactly one sample period under the last command written, so a run
+is deterministic for a given seed whatever the wall clock does (a virtual-clock run and a
+real-time run see the same samples). They live with the simulator, not in ``hal``: the
+hardware layer knows nothing of the plant models.
 """
 
 from __future__ import annotations
@@ -16,6 +18,37 @@ from hal.base import Backend, HalConfigError, HalError, Sample
 
 class _SimBackend(Backend):
     plant: Any
+    config_key = "sim"
+
+    @classmethod
+    def config_model(cls) -> type[Any]:
+        from arsc_rt.config.schema import SimSection
+
+        return SimSection
+
+    offline_configure = True
+    #: The plant model (``backend.sim.plant``) this backend simulates.
+    plant_kind = ""
+
+    @classmethod
+    def check_job(cls, own: Mapping[str, Any], job: Mapping[str, Any]) -> None:
+        if own.get("plant") != cls.plant_kind:
+            name = job["backend"]["name"]
+            raise HalConfigError(f"backend.sim.plant: got {own.get('plant')!r}; expected {cls.plant_kind!r} "
+                                 f"for backend {name!r}")
+
+    @classmethod
+    def section_for_job(cls, own: Mapping[str, Any], job: Mapping[str, Any]) -> dict[str, Any]:
+        """The plant's section plus what the simulation takes from the job (path, set point)."""
+        setpoint = job["setpoint"]
+        return {
+            "sim": dict(own),
+            "job": job["job"],
+            "noise_ref_n": abs(setpoint["value"]) or 1.0,
+            "plant_period_s": own["robot"]["period_s"],
+            "amplitude_rad": setpoint["amplitude"],
+            "frequency_hz": setpoint["frequency_hz"],
+        }
 
     def _command(self) -> float:
         cmd = self.last_command
@@ -40,9 +73,6 @@ class _SimBackend(Backend):
     def finished(self) -> bool:
         return bool(self.plant.finished())
 
-    def truth(self) -> dict[str, float]:
-        """The plant's true state (for records and tests; a real backend has none)."""
-        return {}
 
 
 class SimBench(_SimBackend):
@@ -50,6 +80,7 @@ class SimBench(_SimBackend):
 
     channels = ("force_n", "position_mm")
     n_commands = 1
+    plant_kind = "cutting"
 
     def _make_plant(self) -> Any:
         from arsc_rt.sim.cutting import CuttingBench
@@ -79,6 +110,7 @@ class RobotSim(_SimBackend):
 
     channels = ("angle_rad",)
     n_commands = 1
+    plant_kind = "robot"
 
     def _make_plant(self) -> Any:
         from arsc_rt.sim.robot import RobotArm
