@@ -70,14 +70,24 @@ def backend_class(name: str) -> type[Backend]:
         raise BackendUnavailable(
             f"backend {name!r} is unavailable: cannot import {module_name} ({err})"
         ) from None
+    try:
+        return _backend_in(module, module_name, class_name)
+    except BackendUnavailable as err:
+        raise BackendUnavailable(f"backend {name!r} is unavailable: {err}") from None
+
+
+def _backend_in(module: Any, module_name: str, class_name: str) -> type[Backend]:
     obj: Any = module
     for part in class_name.split("."):
         obj = getattr(obj, part, None)
     if not (isinstance(obj, type) and issubclass(obj, Backend)):
-        raise BackendUnavailable(
-            f"backend {name!r} is unavailable: {module_name}:{class_name} is not a hal.base.Backend subclass"
-        )
+        raise BackendUnavailable(f"{module_name}:{class_name} is not a hal.base.Backend subclass")
     return obj
+
+
+def import_backend_class(module_name: str, class_name: str) -> type[Backend]:
+    """The backend class ``class_name`` (a dotted qualified name) of module ``module_name``."""
+    return _backend_in(importlib.import_module(module_name), module_name, class_name)
 
 
 def section_key(name: str) -> str:

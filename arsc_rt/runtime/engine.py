@@ -22,12 +22,12 @@ import structlog
 from arsc_rt.config.safety import safety_changes
 from arsc_rt.config.schema import JobConfig
 from arsc_rt.runtime import build
-from arsc_rt.runtime.estimator import EstimatorTask, StepRow
-from arsc_rt.runtime.laws import ArscLaw, Law
+from arsc_rt.runtime.estimator import InputTask, StepRow
+from arsc_rt.runtime.laws import Law
 from arsc_rt.runtime.measure import MeasurementChain
 from arsc_rt.runtime.ring import RingBuffer
 from arsc_rt.runtime.clock import VirtualClock
-from arsc_rt.runtime.sampler import Boundary, CommandSlot, Sampler, SamplerLoop
+from arsc_rt.runtime.sampler import BackendPort, Boundary, CommandSlot, Sampler, SamplerLoop, SamplerPort
 from arsc_rt.runtime.summary import summarize
 from arsc_rt.runtime.supervisor import Lifecycle, PeriodGuard, SampleGuard, State
 from arsc_rt.runtime.tasks import GainJob, GainTask
@@ -132,33 +132,46 @@ class Job:
         self.lifecycle = Lifecycle()
         self.fault_fields: dict[str, object] = {}
         self._fault_lock = threading.Lock()
-        if backend_factory is not None:
-            self.backend = backend_factory()
-        else:
-            self.backend = create_backend(
-                cfg.backend.name, build.backend_section(cfg), sample_period_s=self.period_s
-            )
-        channels = sampler_channels(cfg, self.backend)
-        self.channels = channels
-        self.guard, self.chain = sampler_checks(cfg, channels)
-        self.ring = RingBuffer(cfg.timing.ring_samples, len(channels))
-        self.slot = CommandSlot()
-        self.sampler = Sampler(
-            self.backend, self.chain, self.guard, self.ring, self.slot,
-            samples_per_control=self.spc, on_fault=self._fault,
-        )
+        backend = backend_factory() if backend_factory is not None else create_backend(
+            cfg.backend.name, build.backend_section(cfg), sample_period_s=self.period_s)
+        #: The job's backend and sampler: in this process, or (after attach_sampler_process)
+        #: the views of a sampler process's own.
+        self.backend: BackendPort = backend
+        self.sampler: SamplerPort = self._make_sampler(backend)
         self.law = self._make_law(law, baseline or {})
-        self.gain_task: GainTask | None = None
-        if self.law.uses_gain_task:
-            assert isinstance(self.law, ArscLaw)
-            self.gain_task = GainTask(
-                self.law.servo.solve, budget_s=cfg.timing.gain_budget_s,
-                control_period_s=self.control_period_s, virtual_cost_s=gain_cost_s,
-            )
-        feed_out = build.output_index(cfg, "feed")
-        self.period_guard = PeriodGuard(
+        solve = self.law.gain_solver()
+        self.gain_task: GainTask | None = None if solve is None else GainTask(
+            solve, budget_s=cfg.timing.gain_budget_s, control_period_s=self.control_period_s,
+            virtual_cost_s=gain_cost_s)
+        self.period_guard = self._make_period_guard()
+        self.rows: list[StepRow] = []
+        self._raw_count = 0
+        self.record: RunRecord | None = None
+        self.writer: RecordWriter | None = None
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        if self.out_dir is not None:
+            self.record = self._open_record(raw)
+        self.estimator = self._make_input_task(backend.safe_command()[0])
+        self.finished_reason: str | None = None
+        self.wall_s = 0.0
+        self.t_end_s = 0.0
+
+    # -- construction helpers ------------------------------------------------------
+    def _make_sampler(self, backend: Backend) -> Sampler:
+        """The sampler of this process, with its guard, measurement chain, ring and command slot."""
+        self.channels = sampler_channels(self.cfg, backend)
+        self.guard, self.chain = sampler_checks(self.cfg, self.channels)
+        self.ring = RingBuffer(self.cfg.timing.ring_samples, len(self.channels))
+        self.slot = CommandSlot()
+        self.local_sampler = Sampler(backend, self.chain, self.guard, self.ring, self.slot,
+                                      samples_per_control=self.spc, on_fault=self._fault)
+        return self.local_sampler
+
+    def _make_period_guard(self) -> PeriodGuard:
+        cfg = self.cfg
+        return PeriodGuard(
             force_output=build.output_index(cfg, "force_peak"),
-            feed_output=feed_out,
+            feed_output=build.output_index(cfg, "feed"),
             air_cut_force_n=cfg.safety.air_cut_force_n,
             engaged_force_n=cfg.safety.engaged_force_n,
             breakage_drop=cfg.safety.breakage_drop_pct / 100.0,
@@ -169,29 +182,20 @@ class Job:
             u_max_v=cfg.actuator.max_v,
             feed_per_volt_mm_min=cfg.actuator.feed_per_volt_mm_min,
         )
-        self.rows: list[StepRow] = []
-        self._raw_count = 0
-        self.record: RunRecord | None = None
-        self.writer: RecordWriter | None = None
-        self.out_dir = Path(out_dir) if out_dir is not None else None
-        if self.out_dir is not None:
-            self.record = self._open_record(raw)
-        y_scales = np.array([o.scale for o in cfg.measurement.outputs])
-        self.estimator = EstimatorTask(
+
+    def _make_input_task(self, safe_v: float) -> InputTask:
+        cfg = self.cfg
+        return InputTask(
             law=self.law, guard=self.period_guard, slot=self.slot, gain_task=self.gain_task,
-            reference=build.reference_fn(cfg), y_scales=y_scales, u_scale_v=cfg.actuator.scale_v,
-            regulated_output=cfg.model.regulated[0], feed_output=feed_out,
-            period_s=self.control_period_s, budget_s=cfg.timing.estimator_budget_s,
-            gain_every=cfg.control.gain_update_every, idle_feed_mm_min=cfg.safety.idle_feed_mm_min,
-            manual_steps=cfg.control.manual_steps, manual_v=cfg.actuator.manual_v,
-            on_fault=self._fault, on_row=self._on_row, safe_v=self.backend.safe_command()[0],
+            reference=build.reference_fn(cfg), y_scales=np.array([o.scale for o in cfg.measurement.outputs]),
+            u_scale_v=cfg.actuator.scale_v, regulated_output=cfg.model.regulated[0],
+            feed_output=build.output_index(cfg, "feed"), period_s=self.control_period_s,
+            budget_s=cfg.timing.estimator_budget_s, gain_every=cfg.control.gain_update_every,
+            idle_feed_mm_min=cfg.safety.idle_feed_mm_min, manual_steps=cfg.control.manual_steps,
+            manual_v=cfg.actuator.manual_v, on_fault=self._fault, on_row=self._on_row, safe_v=safe_v,
             entry_ramp_s=cfg.setpoint.entry_ramp_s,
         )
-        self.finished_reason: str | None = None
-        self.wall_s = 0.0
-        self.t_end_s = 0.0
 
-    # -- construction helpers ------------------------------------------------------
     def _open_record(self, raw: Mapping[str, Any] | None) -> RunRecord:
         cfg = self.cfg
         assert self.out_dir is not None
@@ -357,11 +361,12 @@ class Job:
             self.lifecycle.to(State.FINALIZED, reason)
 
     # -- sampler process (timing.sampler: process) ------------------------------------
-    def attach_sampler_process(self, sampler: Sampler, backend: Backend, ring: RingBuffer) -> None:
-        """Hand the sampler side to a child process: keep the parent's views of its parts.
+    def attach_sampler_process(self, sampler: SamplerPort, backend: BackendPort, ring: RingBuffer) -> None:
+        """Hand the sampler side to a child process: the job's sampler and backend become the
+        process implementations of their ports.
 
-        ``sampler`` and ``backend`` mirror the child's sampler and backend (counters, fault,
-        hold requests, truth, stats) and ``ring`` is the child's ring buffer in shared
+        ``sampler`` and ``backend`` are the views of the child's sampler and backend (counters,
+        fault, hold requests, truth, stats) and ``ring`` is the child's ring buffer in shared
         memory, so every other part of the job reads them exactly as in thread mode.
         """
         self.sampler = sampler
@@ -403,7 +408,7 @@ class Job:
                 loop.stop.set()
 
         # The same absolute-deadline loop as in real time, on a clock that jumps to each deadline.
-        loop = SamplerLoop(self.sampler, VirtualClock(), self.period_s, on_boundary)
+        loop = SamplerLoop(self.local_sampler, VirtualClock(), self.period_s, on_boundary)
         loop.run()
         reason = state["reason"] or self.done() or "stopped"
         self.t_end_s = self.sampler.n * self.period_s

@@ -1,4 +1,4 @@
-"""The estimator/input task: one step per control period.
+"""The input task: one step per control period (the papers' estimator/input routine).
 
 Per step, in this order:
 
@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import structlog
 
-from arsc_rt.runtime.laws import ArscLaw, Law
+from arsc_rt.runtime.laws import ControlLaw
 from arsc_rt.runtime.sampler import Boundary, CommandSlot
 from arsc_rt.runtime.supervisor import Mode, PeriodGuard
 from arsc_rt.runtime.tasks import ExecStats, GainJob, GainTask, Mailbox
@@ -49,11 +49,13 @@ class StepRow:
     extra: dict[str, float] = field(default_factory=dict)
 
 
-class EstimatorTask:
+class InputTask:
+    """The control task: from each boundary's window, the next actuator command (see the module)."""
+
     def __init__(
         self,
         *,
-        law: Law,
+        law: ControlLaw,
         guard: PeriodGuard,
         slot: CommandSlot,
         gain_task: GainTask | None,
@@ -96,7 +98,6 @@ class EstimatorTask:
         self.u_last_v = float(safe_v)
         self.safe_v = float(safe_v)
         self.busy = False
-        self.nonfinite_periods = 0
         self.gain_accepted = 0
         self.gain_rejected = 0
         self.last_reject_reason = ""
@@ -156,14 +157,14 @@ class EstimatorTask:
             self.gain_rejected += 1
             self.last_reject_reason = reason
             log.warning("gain_rejected", step=step_index, reason=reason)
-        if isinstance(self.law, ArscLaw) and self.law.degraded and not self.degraded_logged:
+        if self.law.degraded and not self.degraded_logged:
             self.degraded_logged = True
             log.warning(
                 "gain_health_degraded",
                 consecutive_rejections=self.law.consecutive_rejections,
                 action=self.law.degraded_mode,
             )
-        elif isinstance(self.law, ArscLaw) and not self.law.degraded:
+        elif not self.law.degraded:
             self.degraded_logged = False
 
     def step(self, b: Boundary) -> None:
@@ -211,7 +212,6 @@ class EstimatorTask:
         self.law.cap(ceiling_v / self.u_scale_v)
 
         if not np.all(np.isfinite(y)):
-            self.nonfinite_periods += 1
             u_v = min(u_prev_v, applied_v)  # doubtful data: never faster
         elif self.guard.breakage(y_phys) and b.bad_samples == 0:
             # (A window holding bad samples is judged by the sample guard, not as a breakage.)
@@ -249,8 +249,7 @@ class EstimatorTask:
                     r_phys = self._ramped(t, self._reference_at(t, op))
                     r = np.array([r_phys / self.y_scales[self.reg]])
             u_nd = self.law.step(y, r, u_applied)
-            fallback = isinstance(self.law, ArscLaw) and self.law.using_fallback
-            self._set_mode(Mode.FALLBACK if fallback else Mode.AUTO, t)
+            self._set_mode(Mode.FALLBACK if self.law.using_fallback else Mode.AUTO, t)
             u_v = float(u_nd[0]) * self.u_scale_v
         u_cmd = self.guard.limit(u_v, u_prev_v, y_phys, b.bad_samples)
         if self.mode is Mode.AUTO and abs(u_cmd - u_v) > 1e-12:
@@ -282,3 +281,7 @@ class EstimatorTask:
         outs = list(b.outputs) if b.outputs else [math.nan] * len(self.y_scales)
         feed = outs[self.feed] if self.feed is not None else math.nan
         self.on_row(StepRow(t, b.index, self.mode.value, r_phys, outs[self.reg], feed, u_v, outs))
+
+
+#: The former name of :class:`InputTask` (it estimates nothing itself: the law does).
+EstimatorTask = InputTask

@@ -14,7 +14,7 @@ All laws work on nondimensional signals (outputs divided by their scales, the in
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -38,6 +38,35 @@ def _column_name(param: str) -> str:
     return out
 
 
+class ControlLaw(Protocol):
+    """What the input task needs of a law (nondimensional signals); :class:`Law` implements it."""
+
+    name: str
+    gain_names: tuple[str, ...]
+    theta_names: tuple[str, ...]
+    uses_gain_task: bool
+    #: The law's gain health: True after ``degraded_after`` consecutive rejected gain sets.
+    degraded: bool
+    consecutive_rejections: int
+    #: What the law does while degraded (``fixed_law``: its fallback drives), for the log.
+    degraded_mode: str
+
+    @property
+    def using_fallback(self) -> bool: ...
+
+    def gain_solver(self) -> Callable[[Any], Any] | None: ...
+    def resume(self, y: np.ndarray, u_current: np.ndarray) -> None: ...
+    def observe(self, y: np.ndarray, u_applied: np.ndarray) -> None: ...
+    def track(self, y: np.ndarray, u_applied: np.ndarray) -> None: ...
+    def cap(self, u_max: float) -> None: ...
+    def step(self, y: np.ndarray, r: np.ndarray, u_applied: np.ndarray) -> np.ndarray: ...
+    def request(self) -> Any: ...
+    def offer(self, result: Any) -> tuple[bool, str]: ...
+    def gains(self) -> list[float]: ...
+    def theta(self) -> list[float]: ...
+    def set_poles(self, poles: Sequence[complex]) -> None: ...
+
+
 class Law:
     """Base: a law that needs no history and has no gains."""
 
@@ -45,6 +74,18 @@ class Law:
     gain_names: tuple[str, ...] = ()
     theta_names: tuple[str, ...] = ()
     uses_gain_task = False
+    degraded = False
+    consecutive_rejections = 0
+    degraded_mode = ""
+
+    @property
+    def using_fallback(self) -> bool:
+        """True while a conservative fallback law drives instead of this one."""
+        return False
+
+    def gain_solver(self) -> Callable[[Any], Any] | None:
+        """The pure gain solve the gain task runs for this law (None: the law has no gain task)."""
+        return None
 
     def resume(self, y: np.ndarray, u_current: np.ndarray) -> None:
         """Bumpless entry into automatic control from ``u_current``."""
@@ -172,6 +213,9 @@ class ArscLaw(Law):
     @property
     def using_fallback(self) -> bool:
         return self._using_fallback
+
+    def gain_solver(self) -> Callable[[Any], Any]:
+        return self.servo.solve
 
     def resume(self, y: np.ndarray, u_current: np.ndarray) -> None:
         self.servo.bumpless_start(y, u_current)

@@ -22,10 +22,12 @@ and reported with the boundary. At the end it writes the safe command, closes th
 and sends its final report (jitter samples, counters, backend stats, truth).
 
 The parent keeps the estimator and gain tasks. :class:`SamplerProcess` is its "sampler
-thread": :meth:`SamplerProcess.run` relays boundaries into the estimator queue, and
-:class:`SamplerProxy` / :class:`BackendProxy` stand in for the child's sampler and backend
-inside :class:`Job`, so the rest of the runtime reads them exactly as in thread mode. A
-child lost without its final report (killed, crashed) is the fault
+thread": :meth:`SamplerProcess.run` relays boundaries into the estimator queue, and the
+job's sampler and backend are :class:`RemoteSampler` and :class:`RemoteBackend`, the
+process implementations of the job's :class:`~arsc_rt.runtime.sampler.SamplerPort` and
+:class:`~arsc_rt.runtime.sampler.BackendPort` (the thread implementations are the
+:class:`Sampler` and the backend themselves). Each updates itself from the child's
+reports. A child lost without its final report (killed, crashed) is the fault
 ``sampler_process_lost``: the parent cannot reach the backend, so the feed hold is
 unconfirmed. A child whose parent disappears stops in feed hold on its next sample.
 
@@ -36,11 +38,12 @@ child would inherit locks held by those threads and duplicates of those descript
 child starts from a clean interpreter, at the cost of ~0.6 s of imports once per run,
 before READY. (``forkserver`` would pay the same start-up once more for its server.)
 
-Wire protocol: pickled tuples over one duplex ``multiprocessing.Pipe``.
-parent → child: ``configure``, ``activate``, ``safe``, ``start``, ``(cmd, index, values)``,
-``(hold, reason)``, ``stop``. child → parent: ``(ok, what)``, ``(error, what, kind, text)``,
-``(rt, applied, problems)``, ``(b, …)`` boundaries, ``(log, method, logger, event)``,
-``(final, report)``. A status array in shared memory carries the child's last wake time
+Wire protocol: one typed message dataclass per message, pickled over one duplex
+``multiprocessing.Pipe``. parent → child: :class:`Request` (configure, activate, safe),
+:class:`Start`, :class:`Command`, :class:`Hold`, :class:`WriteSafe`, :class:`Stop`.
+child → parent: :class:`Ok`, :class:`Error`, :class:`RtReport`, :class:`BoundaryReport`,
+:class:`LogEvent`, :class:`HostStop`, :class:`FinalReport`. A status array in shared
+memory carries the child's last wake time
 (watchdog) and the parent workers' busy flags (the child counts wakes that coincide).
 """
 
@@ -60,6 +63,7 @@ from collections.abc import Callable, Mapping
 from ctypes import Array, c_double
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
+from dataclasses import dataclass
 from typing import Any
 
 import structlog
@@ -71,7 +75,7 @@ from arsc_rt.runtime.clock import MonotonicClock
 from arsc_rt.runtime.engine import Job, sampler_channels, sampler_checks
 from arsc_rt.runtime.ring import RingBuffer
 from arsc_rt.runtime.sampler import Boundary, CommandSlot, JitterStats, Sampler, SamplerLoop
-from hal.base import Backend, BackendUnavailable, HalConfigError, HalError, LifecycleState, Operation, Sample
+from hal.base import Backend, BackendUnavailable, HalConfigError, HalError, LifecycleState
 
 log = structlog.get_logger("arsc_rt.procsampler")
 
@@ -103,76 +107,223 @@ def backend_class_path(backend: Backend) -> tuple[str, str]:
 
 
 def _import_backend_class(path: tuple[str, str]) -> type[Backend]:
-    import importlib
+    from arsc_rt.backends import import_backend_class
 
-    module, qualname = path
-    obj: Any = importlib.import_module(module)
-    for part in qualname.split("."):
-        obj = getattr(obj, part)
-    if not (isinstance(obj, type) and issubclass(obj, Backend)):
-        raise BackendUnavailable(f"backend class {module}.{qualname} is not a hal.base.Backend")
-    return obj
+    return import_backend_class(*path)
 
 
-class SamplerProxy(Sampler):
-    """The parent's view of the child's sampler: counters mirrored by the relay, holds sent on."""
+# ============================================================================ messages
+# Every message across the pipe is one of these (pickled): typed fields, no positional tuples.
+@dataclass(frozen=True, slots=True)
+class Request:
+    """parent → idle child: ``configure``/``activate``/``safe`` the backend (answered Ok or Error)."""
 
-    def __init__(self, link: "SamplerProcess", backend: Backend, ring: RingBuffer, job: Job) -> None:
-        super().__init__(backend, job.chain, job.guard, ring, job.slot,
-                         samples_per_control=job.spc, on_fault=job._fault)
+    what: str
+
+
+@dataclass(frozen=True, slots=True)
+class Start:
+    """parent → child: run the sampler loop."""
+
+
+@dataclass(frozen=True, slots=True)
+class Stop:
+    """parent → child: end the loop (safe output, backend closed, final report)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """parent → child: the command for boundary ``index`` (CommandSlot semantics in the child)."""
+
+    index: int
+    values: tuple[float, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Hold:
+    """parent → child: feed hold on the next sample (a parent task's fault)."""
+
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class WriteSafe:
+    """parent → running child: one safe write now (the next boundary command replaces it)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Ok:
+    """child → parent: request ``what`` done (``built``: the child's parts are built)."""
+
+    what: str
+
+
+@dataclass(frozen=True, slots=True)
+class Error:
+    """child → parent: ``stage`` failed with exception class ``kind`` and ``text``."""
+
+    stage: str
+    kind: str
+    text: str
+
+
+@dataclass(frozen=True, slots=True)
+class RtReport:
+    """child → parent: the real-time settings applied and refused in the child."""
+
+    applied: list[str]
+    problems: list[str]
+
+
+@dataclass(frozen=True, slots=True)
+class BoundaryReport:
+    """child → parent: one boundary, with what the parent shows of the child's backend and sampler."""
+
+    boundary: Boundary
+    truth: dict[str, float]
+    finished: bool
+    late_commands: int
+    #: The fields of a fault the child's sampler raised with this boundary (None: none).
+    fault_fields: dict[str, object] | None
+
+
+@dataclass(frozen=True, slots=True)
+class LogEvent:
+    """child → parent: one log event, re-emitted in the parent's stream."""
+
+    method: str
+    logger: str
+    event: dict[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
+class HostStop:
+    """child → parent: the host ended the sampler process with ``signal`` as a normal stop."""
+
+    signal: str
+
+
+@dataclass(frozen=True, slots=True)
+class FinalReport:
+    """child → parent, last: the loop's statistics and counters, the backend's end state."""
+
+    late_us: bytes
+    overruns: int
+    wakes_while_busy: int
+    n: int
+    late_commands: int
+    boundary_index: int
+    last_tick_s: float
+    fault: str | None
+    counters: dict[str, int]
+    backend_stats: dict[str, float | int]
+    truth: dict[str, float]
+    safe_written: bool
+    command_at_stop: tuple[float, ...] | None
+    fault_command: tuple[float, ...] | None
+    last_command: tuple[float, ...] | None
+    parent_lost: bool
+
+
+# ============================================================================ parent side
+class RemoteSampler:
+    """The parent's view of the child's sampler (a :class:`~arsc_rt.runtime.sampler.SamplerPort`).
+
+    Its counters are the child's, as reported with each boundary, read from the shared
+    status array (the last wake) and the ring (samples), and taken from the final report;
+    a feed hold asked for here is sent to the child, which writes it on its next sample.
+    """
+
+    def __init__(self, link: "SamplerProcess") -> None:
         self._link = link
+        self.n = 0
+        self.boundary_index = 0
+        self.fault: str | None = None
+        self.late_commands = 0
+        self.last_tick_s = 0.0
+        self.command: tuple[float, ...] = ()
 
     def request_hold(self, reason: str) -> None:
         """Feed hold from a parent task (tool breakage): the child writes it on its next sample."""
-        self._hold = reason
-        self._link.send(("hold", reason))
+        self._link.send(Hold(reason))
 
-    def tick(self) -> Boundary | None:
-        raise RuntimeError("SamplerProxy.tick: in process mode the samples are taken by the sampler process")
+    def mirror(self, n: int, last_tick_s: float) -> None:
+        self.n, self.last_tick_s = n, last_tick_s
+
+    def take_boundary(self, report: BoundaryReport) -> None:
+        b = report.boundary
+        self.boundary_index = max(self.boundary_index, b.index)
+        self.command = b.command_v
+        self.late_commands = report.late_commands
+        if b.fault is not None:
+            self.fault = b.fault
+
+    def take_final(self, report: FinalReport) -> None:
+        self.n = report.n
+        self.late_commands = report.late_commands
+        self.boundary_index = report.boundary_index
+        self.last_tick_s = report.last_tick_s
+        self.fault = self.fault or report.fault
 
 
-class BackendProxy(Backend):
-    """The parent's view of the child's backend: lifecycle by request, reports from the child."""
+class RemoteBackend:
+    """The parent's view of the child's backend (a :class:`~arsc_rt.runtime.sampler.BackendPort`).
+
+    The lifecycle goes to the child by request; truth, path end, the last command written
+    and the backend's statistics are what the child reported last.
+    """
 
     def __init__(self, link: "SamplerProcess", real: Backend, channels: tuple[str, ...]) -> None:
-        super().__init__(real.section, sample_period_s=real.sample_period_s)
+        self._link = link
         self.channels = channels
         self.n_commands = real.n_commands
-        self._link = link
-        self.latest_truth: dict[str, float] = {}
-        self.latest_finished = False
-        self.final_stats: dict[str, float | int] = {}
+        self.sample_period_s = real.sample_period_s
+        self._safe = real.safe_command()
+        self._truth: dict[str, float] = {}
+        self._finished = False
+        self._stats: dict[str, float | int] = {}
+        self._last_command: tuple[float, ...] | None = None
 
-    def _configure(self) -> None:
+    @property
+    def last_command(self) -> tuple[float, ...] | None:
+        return self._last_command
+
+    def configure(self) -> None:
         self._link.request("configure")
 
-    def _activate(self) -> None:
+    def activate(self) -> None:
+        """The child activates its backend (which writes the safe command), then one more safe write."""
         self._link.request("activate")
-
-    def _read(self) -> Sample:
-        raise HalError("in process mode the backend is read by the sampler process")
-
-    def _write(self, command: tuple[float, ...]) -> None:
-        raise HalError("in process mode commands reach the backend through the sampler process")
-
-    def _close(self) -> None:
-        self._link.close()
+        self._link.write_safe()
 
     def write_safe(self) -> None:
         """Make the child write the safe command (after its final report it already has)."""
         self._link.write_safe()
 
-    def record_command(self, command: tuple[float, ...] | None) -> None:
-        self._last_command = command
+    def close(self) -> None:
+        self._link.close()
+
+    def safe_command(self) -> tuple[float, ...]:
+        return self._safe
 
     def finished(self) -> bool:
-        return self.latest_finished
+        return self._finished
 
     def truth(self) -> dict[str, float]:
-        return self.latest_truth
+        return self._truth
 
     def stats(self) -> dict[str, float | int]:
-        return self.final_stats
+        return self._stats
+
+    def take_boundary(self, report: BoundaryReport) -> None:
+        self._truth = report.truth
+        self._finished = report.finished
+        self._last_command = report.boundary.command_v
+
+    def take_final(self, report: FinalReport) -> None:
+        self._stats = report.backend_stats
+        self._truth = report.truth or self._truth
+        self._last_command = report.last_command
 
 
 class _StopEvent(threading.Event):
@@ -214,15 +365,15 @@ class SamplerProcess:
         self.on_host_stop = on_host_stop
         self.start_timeout_s = float(start_timeout_s)
         self.stop_timeout_s = float(stop_timeout_s)
-        self.stop = _StopEvent(lambda: self.send(("stop",)))
+        self.stop = _StopEvent(lambda: self.send(Stop()))
         self.stats = JitterStats()
-        self.final: dict[str, Any] | None = None
+        self.final: FinalReport | None = None
         self.rt_applied: list[str] = []
         self.rt_problems: list[str] = []
         self.error: str | None = None
         self.ring: RingBuffer | None = None
-        self.sampler: SamplerProxy | None = None
-        self.backend: BackendProxy | None = None
+        self.sampler: RemoteSampler | None = None
+        self.backend: RemoteBackend | None = None
         self._ctx = mp.get_context("spawn")
         self._status: Array[c_double] | None = None
         self._conn: Connection | None = None
@@ -249,13 +400,14 @@ class SamplerProcess:
         finally:
             child_conn.close()  # only the child holds its end: the parent's exit is the child's EOF
         self._expect("built", self.start_timeout_s)
-        self.backend = BackendProxy(self, job.backend, job.channels)
-        self.sampler = SamplerProxy(self, self.backend, self.ring, job)
+        assert isinstance(job.backend, Backend)
+        self.backend = RemoteBackend(self, job.backend, job.channels)
+        self.sampler = RemoteSampler(self)
         job.attach_sampler_process(self.sampler, self.backend, self.ring)
 
     def request(self, what: str, timeout_s: float | None = None) -> None:
         """Ask the idle child to ``configure``/``activate``/``safe`` its backend; raise its HalError."""
-        if not self.send((what,)):
+        if not self.send(Request(what)):
             raise HalError(f"sampler process is gone; cannot {what} the backend")
         self._expect(what, self.start_timeout_s if timeout_s is None else timeout_s)
 
@@ -270,14 +422,14 @@ class SamplerProcess:
                 msg = self._conn.recv()
             except (EOFError, OSError):
                 raise HalError(f"sampler process exited before answering {what!r}") from None
-            if msg[0] == "ok" and msg[1] == what:
+            if isinstance(msg, Ok) and msg.what == what:
                 return
-            if msg[0] == "error" and msg[1] in (what, "build"):
-                raise _ERRORS.get(msg[2], HalError)(msg[3])
+            if isinstance(msg, Error) and msg.stage in (what, "build"):
+                raise _ERRORS.get(msg.kind, HalError)(msg.text)
             self._dispatch(msg)
 
     # -- messages to the child -------------------------------------------------------
-    def send(self, msg: tuple[Any, ...]) -> bool:
+    def send(self, msg: object) -> bool:
         """Send one message (thread-safe); False once the child is gone."""
         conn = self._conn
         if conn is None or self._closed:
@@ -291,14 +443,14 @@ class SamplerProcess:
 
     def post(self, boundary_index: int, values: tuple[float, ...]) -> None:
         """The command for ``boundary_index`` (CommandSlot semantics, in the child)."""
-        self.send(("cmd", boundary_index, tuple(values)))
+        self.send(Command(boundary_index, tuple(values)))
 
     def write_safe(self) -> None:
         """One safe write by the child, as ``Backend.write_safe`` (the next boundary command replaces it)."""
         if self.final is not None:
             return  # the child wrote the safe command before its final report
         if self._running:
-            self.send(("safe",))
+            self.send(WriteSafe())
         else:
             self.request("safe")
 
@@ -328,7 +480,7 @@ class SamplerProcess:
         if self.on_start is not None:
             self.on_start()
         self._running = True
-        self.send(("start",))
+        self.send(Start())
         log.info("sampler_process_started", pid=self._process.pid if self._process is not None else None)
         stop_deadline: float | None = None
         while self.final is None:
@@ -353,8 +505,7 @@ class SamplerProcess:
     def _mirror(self) -> None:
         """Live counters for the supervisor: samples from the ring, the last wake for the watchdog."""
         if self.sampler is not None and self.ring is not None and self._status is not None and self.final is None:
-            self.sampler.n = self.ring.count
-            self.sampler.last_tick_s = self._status[LAST_WAKE]
+            self.sampler.mirror(self.ring.count, self._status[LAST_WAKE])
 
     def _lost(self, why: str) -> None:
         # The parent cannot reach the backend: without the child's final report the safe
@@ -362,70 +513,55 @@ class SamplerProcess:
         self.error = self.error or why
         self.job._fault("sampler_process_lost", {"detail": why, "safe_output": "unconfirmed"})
 
-    def _dispatch(self, msg: tuple[Any, ...]) -> None:
-        kind = msg[0]
-        if kind == "b":
-            self._boundary(*msg[1:])
-        elif kind == "log":
-            _reemit(msg[1], msg[2], msg[3])
-        elif kind == "rt":
-            self.rt_applied.extend(f"sampler process: {m}" for m in msg[1])
-            self.rt_problems.extend(f"sampler process: {m}" for m in msg[2])
-        elif kind == "error":
-            self.error = f"{msg[2]}: {msg[3]}"
-            log.error("sampler_process_error", stage=msg[1], kind=msg[2], error=msg[3])
-            if msg[1] == "loop":
+    def _dispatch(self, msg: object) -> None:
+        if isinstance(msg, BoundaryReport):
+            self._boundary(msg)
+        elif isinstance(msg, LogEvent):
+            _reemit(msg.method, msg.logger, dict(msg.event))
+        elif isinstance(msg, RtReport):
+            self.rt_applied.extend(f"sampler process: {m}" for m in msg.applied)
+            self.rt_problems.extend(f"sampler process: {m}" for m in msg.problems)
+        elif isinstance(msg, Error):
+            self.error = f"{msg.kind}: {msg.text}"
+            log.error("sampler_process_error", stage=msg.stage, kind=msg.kind, error=msg.text)
+            if msg.stage == "loop":
                 # The child's sampler raised; it writes the safe command on its way out.
-                last = msg[3].strip().splitlines()[-1] if msg[3].strip() else msg[2]
+                last = msg.text.strip().splitlines()[-1] if msg.text.strip() else msg.kind
                 self.job._fault("task_failed", {"task": "sampler", "error": last, "process": "sampler"})
-        elif kind == "final":
-            self._final(msg[1])
-        elif kind == "host_stop":
+        elif isinstance(msg, FinalReport):
+            self._final(msg)
+        elif isinstance(msg, HostStop):
             # The host stopped the sampler process with SIGTERM as a normal stop (its backend's
             # ``stopped_by_host_sigterm``): stop the whole job in order, as a SIGTERM here does.
-            log.info("host_stop", signal=msg[1], process="sampler")
+            log.info("host_stop", signal=msg.signal, process="sampler")
             if self.on_host_stop is not None:
                 self.on_host_stop()
 
-    def _boundary(self, index: int, t_s: float, outputs: list[float], bad: int, fault: str | None,
-                  command_v: tuple[float, ...], truth: dict[str, float], finished: bool, late: int,
-                  fault_fields: dict[str, object] | None, operation: Operation | None,
-                  manual_command: tuple[float, ...]) -> None:
+    def _boundary(self, report: BoundaryReport) -> None:
         sampler, backend = self.sampler, self.backend
         assert sampler is not None and backend is not None
-        sampler.boundary_index = max(sampler.boundary_index, index)
-        sampler.command = command_v
-        sampler.late_commands = late
-        backend.latest_truth = truth
-        backend.latest_finished = finished
-        backend.record_command(command_v)
-        if fault is not None:
-            sampler.fault = fault  # first, so that Job._fault does not ask the child for a hold
-            if fault_fields is not None:
-                self.job._fault(fault, fault_fields)
+        backend.take_boundary(report)
+        sampler.take_boundary(report)  # the fault first, so that Job._fault does not ask the child for a hold
+        b = report.boundary
+        if b.fault is not None and report.fault_fields is not None:
+            self.job._fault(b.fault, report.fault_fields)
         self._mirror()
-        self.on_boundary(Boundary(index, t_s, outputs, bad, fault, command_v, operation, manual_command))
+        self.on_boundary(b)
 
-    def _final(self, report: dict[str, Any]) -> None:
+    def _final(self, report: FinalReport) -> None:
         self.stats.late_us = array("d")
-        self.stats.late_us.frombytes(report["late_us"])
-        self.stats.overruns = report["overruns"]
-        self.stats.wakes_while_busy = report["wakes_while_busy"]
+        self.stats.late_us.frombytes(report.late_us)
+        self.stats.overruns = report.overruns
+        self.stats.wakes_while_busy = report.wakes_while_busy
         sampler, backend = self.sampler, self.backend
         assert sampler is not None and backend is not None
-        sampler.n = report["n"]
-        sampler.late_commands = report["late_commands"]
-        sampler.boundary_index = report["boundary_index"]
-        sampler.last_tick_s = report["last_tick_s"]
-        sampler.fault = sampler.fault or report["fault"]
-        if report["fault"] is not None and not self.job.lifecycle.faulted:
+        sampler.take_final(report)
+        if report.fault is not None and not self.job.lifecycle.faulted:
             # A fault the child ended on without a boundary to carry it (e.g. a signal).
-            self.job._fault(report["fault"], {"task": "sampler", "process": "sampler",
-                                              "detail": "reported in the sampler's final report"})
-        backend.final_stats = report["backend_stats"]
-        backend.latest_truth = report["truth"] or backend.latest_truth
-        backend.record_command(report["last_command"])
-        self.job.absorb_sampler_counters(report["counters"])
+            self.job._fault(report.fault, {"task": "sampler", "process": "sampler",
+                                           "detail": "reported in the sampler's final report"})
+        backend.take_final(report)
+        self.job.absorb_sampler_counters(report.counters)
         self.final = report
 
     # -- end -------------------------------------------------------------------------
@@ -458,7 +594,7 @@ class SamplerProcess:
             except (EOFError, OSError):
                 conn = None
                 msg = None
-            if msg is not None and (msg[0] in ("log", "error") or (msg[0] == "final" and self.sampler is not None)):
+            if isinstance(msg, (LogEvent, Error)) or (isinstance(msg, FinalReport) and self.sampler is not None):
                 self._dispatch(msg)
             elif conn is None:
                 proc.join(max(0.0, deadline_s - time.monotonic()))
@@ -468,7 +604,8 @@ def _reemit(method: str, logger: str, event: dict[str, Any]) -> None:
     """Log a child's event in the parent's log stream, marked as coming from the sampler process."""
     name = event.pop("event", "event")
     level = method if method in ("debug", "info", "warning", "error", "critical") else "info"
-    getattr(structlog.get_logger(logger or "arsc_rt.procsampler"), level)(name, **event, process="sampler")
+    structlog.get_logger(logger or "arsc_rt.procsampler").log(logging.getLevelName(level.upper()), name,
+                                                              **event, process="sampler")
 
 
 # ============================================================================ child side
@@ -545,7 +682,7 @@ class _Child:
         if not self.running:
             self.loop.stop.set()
 
-    def send(self, msg: tuple[Any, ...]) -> None:
+    def send(self, msg: object) -> None:
         if not self.parent_lost:
             try:
                 self.conn.send(msg)
@@ -555,22 +692,21 @@ class _Child:
     def serve(self) -> None:
         """Answer lifecycle requests, run the loop on ``start``, and always end with the final report."""
         try:
-            self.send(("ok", "built"))
+            self.send(Ok("built"))
             while True:
                 msg = self.conn.recv()
-                kind = msg[0]
-                if kind in ("configure", "activate", "safe"):
-                    self._request(kind)
-                elif kind == "start":
+                if isinstance(msg, Request):
+                    self._request(msg.what)
+                elif isinstance(msg, Start):
                     self.running = True
                     self.loop.run()
                     return
-                elif kind == "stop":
+                elif isinstance(msg, Stop):
                     return
         except EOFError:
             self.parent_lost = True
         except BaseException as err:  # a bug must still end in feed hold and a report
-            self.send(("error", "loop", type(err).__name__, "".join(traceback.format_exception(err))))
+            self.send(Error("loop", type(err).__name__, "".join(traceback.format_exception(err))))
         finally:
             self._finish()
 
@@ -580,9 +716,9 @@ class _Child:
         try:
             action()
         except HalError as err:
-            self.send(("error", what, type(err).__name__, str(err)))
+            self.send(Error(what, type(err).__name__, str(err)))
             return
-        self.send(("ok", what))
+        self.send(Ok(what))
 
     def _realtime(self) -> None:
         cfg = self.cfg.timing.realtime
@@ -593,14 +729,14 @@ class _Child:
             results.append(rt.pin_cpu(cfg.sampler_cpu))
         if cfg.mlockall:
             results.append(rt.mlockall())
-        self.send(("rt", [why for ok, why in results if ok], [why for ok, why in results if not ok]))
+        self.send(RtReport([why for ok, why in results if ok], [why for ok, why in results if not ok]))
 
     def _drain(self) -> None:
         """Take every message the parent sent since the last sample (one poll when there is none)."""
         conn, poll = self.conn, self._poller.poll
         if self.host_stop_signal is not None and not self._host_stop_sent:
             self._host_stop_sent = True
-            self.send(("host_stop", self.host_stop_signal))
+            self.send(HostStop(self.host_stop_signal))
         while not self.parent_lost and poll(0):
             try:
                 msg = conn.recv()
@@ -608,17 +744,16 @@ class _Child:
                 self.parent_lost = True  # nobody computes commands any more: stop in feed hold
                 self.loop.stop.set()
                 return
-            kind = msg[0]
-            if kind == "cmd":
-                self.sampler.slot.post(msg[1], msg[2])
-            elif kind == "hold":
-                self.sampler.request_hold(msg[1])
-            elif kind == "safe":
+            if isinstance(msg, Command):
+                self.sampler.slot.post(msg.index, msg.values)
+            elif isinstance(msg, Hold):
+                self.sampler.request_hold(msg.reason)
+            elif isinstance(msg, WriteSafe):
                 try:
                     self.backend.write_safe()
                 except HalError as err:
-                    self.send(("error", "safe", type(err).__name__, str(err)))
-            elif kind == "stop":
+                    self.send(Error("safe", type(err).__name__, str(err)))
+            elif isinstance(msg, Stop):
                 self.loop.stop.set()
 
     def _on_fault(self, reason: str, fields: dict[str, object]) -> None:
@@ -627,13 +762,9 @@ class _Child:
         self.fault_command = self.backend.last_command
 
     def _send_boundary(self, b: Boundary) -> None:
-        backend = self.backend
-        truth = backend.truth() if hasattr(backend, "truth") else {}
-        finished = getattr(backend, "finished", None)
         fields, self.pending_fault = self.pending_fault, None
-        self.send(("b", b.index, b.t_s, b.outputs, b.bad_samples, b.fault, b.command_v, truth,
-                   bool(finished()) if finished is not None else False, self.sampler.late_commands, fields,
-                   b.operation, b.manual_command))
+        backend = self.backend
+        self.send(BoundaryReport(b, backend.truth(), bool(backend.finished()), self.sampler.late_commands, fields))
 
     def _finish(self) -> None:
         backend, sampler, stats = self.backend, self.sampler, self.loop.stats
@@ -644,25 +775,24 @@ class _Child:
             backend.write_safe()
         except HalError as err:
             safe_written = False
-            self.send(("error", "safe_output", type(err).__name__, str(err)))
-        truth = backend.truth() if live and hasattr(backend, "truth") else {}
+            self.send(Error("safe_output", type(err).__name__, str(err)))
+        truth = backend.truth() if live else {}
         backend_stats = backend.stats()
         last_command = backend.last_command
         try:
             backend.close()
         except HalError as err:
-            self.send(("error", "close", type(err).__name__, str(err)))
+            self.send(Error("close", type(err).__name__, str(err)))
         guard = sampler.guard
-        self.send(("final", {
-            "late_us": stats.late_us.tobytes(), "overruns": stats.overruns,
-            "wakes_while_busy": stats.wakes_while_busy, "n": sampler.n, "late_commands": sampler.late_commands,
-            "boundary_index": sampler.boundary_index, "last_tick_s": sampler.last_tick_s, "fault": sampler.fault,
-            "counters": {"nonfinite_total": guard.nonfinite_total, "stale_total": guard.stale_total,
-                         "chain_nonfinite_samples": sampler.chain.nonfinite_samples},
-            "backend_stats": backend_stats, "truth": truth, "safe_written": safe_written,
-            "command_at_stop": command_at_stop, "fault_command": self.fault_command, "last_command": last_command,
-            "parent_lost": self.parent_lost,
-        }))
+        self.send(FinalReport(
+            late_us=stats.late_us.tobytes(), overruns=stats.overruns, wakes_while_busy=stats.wakes_while_busy,
+            n=sampler.n, late_commands=sampler.late_commands, boundary_index=sampler.boundary_index,
+            last_tick_s=sampler.last_tick_s, fault=sampler.fault,
+            counters={"nonfinite_total": guard.nonfinite_total, "stale_total": guard.stale_total,
+                      "chain_nonfinite_samples": sampler.chain.nonfinite_samples},
+            backend_stats=backend_stats, truth=truth, safe_written=safe_written, command_at_stop=command_at_stop,
+            fault_command=self.fault_command, last_command=last_command, parent_lost=self.parent_lost,
+        ))
         self.ring.close()
         self.conn.close()
 
@@ -681,7 +811,7 @@ class _ForwardLogs(logging.Handler):
         self.child = child
 
     def emit(self, record: logging.LogRecord) -> None:
-        self.child.send(("log", record.levelname.lower(), record.name, {"event": record.getMessage()}))
+        self.child.send(LogEvent(record.levelname.lower(), record.name, {"event": record.getMessage()}))
 
 
 def _forward_logs(child: _Child) -> None:
@@ -689,7 +819,7 @@ def _forward_logs(child: _Child) -> None:
 
     def forward(logger: Any, method: str, event: Any) -> Any:
         plain = {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in event.items()}
-        child.send(("log", method, getattr(logger, "name", ""), plain))
+        child.send(LogEvent(method, logger.name if isinstance(logger, _NamedLogger) else "", plain))
         raise structlog.DropEvent
 
     structlog.configure(processors=[forward], wrapper_class=structlog.make_filtering_bound_logger(logging.DEBUG),
@@ -707,7 +837,7 @@ def child_main(conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, st
         child = _Child(conn, cfg_data, ring_name, status, backend_path)
     except BaseException as err:
         try:
-            conn.send(("error", "build", type(err).__name__, str(err)))
+            conn.send(Error("build", type(err).__name__, str(err)))
         finally:
             conn.close()
         return

@@ -122,7 +122,7 @@ class RealtimeRunner:
                 on_host_stop=self.stop.set)
         else:
             self.loop = SamplerLoop(
-                job.sampler,
+                job.local_sampler,
                 MonotonicClock(spin_s=cfg.spin_us * 1e-6),
                 job.period_s,
                 self._queue.put,
@@ -153,7 +153,7 @@ class RealtimeRunner:
                 if task == "sampler" and self.process is None:
                     # The sampler thread owned the backend: write the hold here, on its way out.
                     try:
-                        self.job.sampler._fault("task_failed", task=task, error=f"{type(err).__name__}: {err}")
+                        self.job.local_sampler.fail("task_failed", task=task, error=f"{type(err).__name__}: {err}")
                     except Exception:  # noqa: BLE001 - the backend is broken too: the supervisor holds
                         pass
                 self.job.task_failed(task, err)  # (a no-op when the line above reported it)
@@ -185,19 +185,8 @@ class RealtimeRunner:
 
     def _flag_gain_solves(self, proc: SamplerProcess) -> None:
         """Publish when the gain task computes, so the child can count wakes that coincide."""
-        gain_task = self.job.gain_task
-        if gain_task is None:
-            return
-        solve = gain_task.solve
-
-        def flagged(request: Any) -> Any:
-            proc.set_worker_busy(GAIN_BUSY, True)
-            try:
-                return solve(request)
-            finally:
-                proc.set_worker_busy(GAIN_BUSY, False)
-
-        gain_task.solve = flagged
+        if self.job.gain_task is not None:
+            self.job.gain_task.on_busy(lambda busy: proc.set_worker_busy(GAIN_BUSY, busy))
 
     def run(self) -> dict[str, Any]:
         """Run the job; in process mode the sampler process is reaped whatever happens."""

@@ -17,6 +17,7 @@ import threading
 from array import array
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import structlog
 
@@ -54,6 +55,38 @@ class Boundary:
     operation: Operation | None = None
     #: The backend's manual command, read while the operation is disabled (else empty).
     manual_command: tuple[float, ...] = ()
+
+
+class SamplerPort(Protocol):
+    """What the job reads of its sampler: a :class:`Sampler` in a thread, or the view of one in
+    the sampler process (:class:`arsc_rt.runtime.procsampler.RemoteSampler`)."""
+
+    n: int
+    boundary_index: int
+    fault: str | None
+    late_commands: int
+    last_tick_s: float
+
+    def request_hold(self, reason: str) -> None: ...
+
+
+class BackendPort(Protocol):
+    """What the job does with its backend: a :class:`hal.base.Backend` in this process, or the
+    view of the sampler process's one (:class:`arsc_rt.runtime.procsampler.RemoteBackend`)."""
+
+    channels: tuple[str, ...]
+
+    @property
+    def last_command(self) -> tuple[float, ...] | None: ...
+
+    def configure(self) -> None: ...
+    def activate(self) -> None: ...
+    def write_safe(self) -> None: ...
+    def close(self) -> None: ...
+    def safe_command(self) -> tuple[float, ...]: ...
+    def stats(self) -> dict[str, float | int]: ...
+    def truth(self) -> dict[str, float]: ...
+    def finished(self) -> bool: ...
 
 
 class CommandSlot:
@@ -119,6 +152,10 @@ class Sampler:
     def request_hold(self, reason: str) -> None:
         """Ask for feed hold from another task (tool breakage): written on the next sample."""
         self._hold = reason
+
+    def fail(self, reason: str, **fields: object) -> None:
+        """A fault seen by the sampler (or its supervisor): feed hold on this sample, then report it."""
+        self._fault(reason, **fields)
 
     def _fault(self, reason: str, **fields: object) -> None:
         if self.fault is not None:
@@ -293,9 +330,7 @@ class SamplerLoop:
             self._run()
         finally:
             self.overrun_log.final()
-            late_log = getattr(self.sampler, "late_log", None)
-            if late_log is not None:
-                late_log.final()
+            self.sampler.late_log.final()
 
     def _run(self) -> None:
         if self.on_start is not None:
@@ -303,7 +338,7 @@ class SamplerLoop:
         clock, period, sampler, stats = self.clock, self.period_s, self.sampler, self.stats
         late_append = stats.late_us.append
         deadline = clock.now() + period
-        window_s = max(OVERRUN_WINDOW_S, 2 * getattr(sampler, "spc", 1) * period)
+        window_s = max(OVERRUN_WINDOW_S, 2 * sampler.spc * period)
         window_end, window_skipped = deadline + window_s, 0
         while not self.stop.is_set():
             clock.sleep_until(deadline)
@@ -339,6 +374,6 @@ class SamplerLoop:
         if sampler.fault is not None:
             return None
         expected = max(1, int(round(window_s / self.period_s)))
-        sampler._fault("sampler_overrun", task="sampler", skipped=skipped, expected=expected,
+        sampler.fail("sampler_overrun", task="sampler", skipped=skipped, expected=expected,
                        window_s=round(window_s, 3), budget=OVERRUN_BUDGET)
         return Boundary(sampler.boundary_index + 1, math.nan, [], 0, sampler.fault, sampler.command)

@@ -160,6 +160,11 @@ class GainTask:
         #: what the supervisor's stall check reads.
         self.started_s = 0.0
         self.cycles = 0
+        self._busy_hooks: list[Callable[[bool], None]] = []
+
+    def on_busy(self, hook: Callable[[bool], None]) -> None:
+        """Call ``hook(True)`` before and ``hook(False)`` after every solve (e.g. to publish it)."""
+        self._busy_hooks.append(hook)
 
     # -- shared ---------------------------------------------------------------
     def submit(self, job: GainJob) -> None:
@@ -180,6 +185,8 @@ class GainTask:
 
     def _execute(self, job: GainJob) -> GainOutcome:
         self.busy = True
+        for hook in self._busy_hooks:
+            hook(True)
         t0 = time.perf_counter()
         self.started_s = time.monotonic()
         try:
@@ -187,6 +194,8 @@ class GainTask:
         finally:
             self.busy = False
             self.started_s = 0.0
+            for hook in self._busy_hooks:
+                hook(False)
         exec_s = time.perf_counter() - t0
         self.stats.add(exec_s, "gain")
         return GainOutcome(job.step_index, result, exec_s)

@@ -9,6 +9,8 @@ the samples were taken, only on the commands arriving in time (``late_commands =
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import multiprocessing
 import os
@@ -52,7 +54,7 @@ class Run:
     @property
     def final(self) -> dict[str, Any]:
         assert self.runner.process is not None and self.runner.process.final is not None
-        return self.runner.process.final
+        return dataclasses.asdict(self.runner.process.final)
 
     def steps(self) -> np.ndarray:
         return step_table(self.job)
@@ -260,5 +262,5 @@ def test_a_sampler_process_closed_before_its_loop_started_is_reaped_in_feed_hold
         job.activate()
     finally:
         proc.close()
-    assert proc.final is not None and proc.final["safe_written"] and proc.final["last_command"] == SAFE
-    assert proc.final["n"] == 0 and proc._process is not None and proc._process.exitcode == 0
+    assert proc.final is not None and proc.final.safe_written and proc.final.last_command == SAFE
+    assert proc.final.n == 0 and proc._process is not None and proc._process.exitcode == 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from arsc_rt.runtime.clock import Clock
+from arsc_rt.runtime.tasks import RateLimitedLog
 from arsc_rt.runtime.sampler import SamplerLoop
 
 
@@ -28,6 +29,8 @@ class CountingSampler:
         self.clock, self.loop_box = clock, loop_box
         self.ticks: list[float] = []
         self.last_tick_s = 0.0
+        self.spc = 1
+        self.late_log = RateLimitedLog("overrun", task="test")
 
     def tick(self):
         self.ticks.append(self.clock.t)
