@@ -272,6 +272,9 @@ class Backend(ABC):
         """Cross-checks of the backend's section against the job; raise :class:`HalConfigError`."""
         return None
 
+    #: What a field of the backend's own section expects, in words, for the one-line error of
+    #: a field validator: (field, expectation) pairs.
+    config_hints: tuple[tuple[str, str], ...] = ()
     #: Keys of the backend's own section that ``--set backend.KEY=…`` may abbreviate.
     section_aliases: tuple[str, ...] = ()
     #: ``configure()`` touches no hardware (a simulated backend): the pre-flight check of a

@@ -439,6 +439,7 @@ class CanBackend(StreamingBackend):
 
     n_commands = 1
     section_aliases = ("channel", "interface")
+    config_hints = (("dbc_file", "the path of an existing DBC file"), ("value_range", "[low, high] with low < high"))
 
     @classmethod
     def config_model(cls) -> type[CanSection]:

@@ -84,6 +84,7 @@ class SerialBackend(StreamingBackend):
 
     n_commands = 1
     section_aliases = ("port", "baudrate")
+    config_hints = (("value_range", "[low, high] with low < high"),)
 
     @classmethod
     def config_model(cls) -> type[SerialSection]:

@@ -112,10 +112,6 @@ _EXPECT = {
 #: What a field-level validator expects, by location (list indices and mapping keys left out).
 _FIELD_EXPECT = {
     ("estimator", "forgetting"): "a forgetting factor in (0, 1], or a list of them (one per output)",
-    ("backend", "can", "dbc_file"): "the path of an existing DBC file",
-    ("backend", "sim", "depth_profile"): "[x_mm, depth_mm] points with x_mm strictly increasing and depth_mm >= 0",
-    ("backend", "can", "value_range"): "[low, high] with low < high",
-    ("backend", "serial", "value_range"): "[low, high] with low < high",
     ("job", "name"): (
         "a plain file name (letters, digits, spaces, '.', '_', '+', '-'; starting with a letter or digit; at most "
         "100 characters): "
@@ -123,6 +119,25 @@ _FIELD_EXPECT = {
     ),
 }
 
+
+
+def _backend_hint(loc: tuple[str, ...]) -> str | None:
+    """What a backend's own field validator expects (its ``config_hints``), for ``backend.KEY.field``."""
+    if len(loc) != 3 or loc[0] != "backend":
+        return None
+    from arsc_rt.backends import backend_class, names
+    from hal.base import BackendUnavailable
+
+    for name in names():
+        try:
+            cls = backend_class(name)
+        except BackendUnavailable:
+            continue
+        if (cls.config_key or name) == loc[1]:
+            hint = dict(cls.config_hints).get(loc[2])
+            if hint is not None:
+                return hint
+    return None
 
 
 def _value_at(section: Mapping[str, Any], loc: tuple[Any, ...], key: str) -> Any:
@@ -222,7 +237,7 @@ def _format_error(err: Mapping[str, Any], data: Any, alternatives: Iterable[str]
             if section is not None:
                 return section
         generic = tuple(item for item in loc if isinstance(item, str))
-        expected = _FIELD_EXPECT.get(generic, "a valid value")
+        expected = _FIELD_EXPECT.get(generic) or _backend_hint(generic) or "a valid value"
         return f"{_dotted(loc)}: got {_short(value)}; expected {expected} ({msg})"
     expected = " or ".join(dict.fromkeys([_expected(err), *alternatives]))
     return f"{_dotted(loc)}: got {_short(value)}; expected {expected}"

@@ -18,7 +18,7 @@ MCL_FUTURE = 2
 
 def set_fifo(priority: int) -> tuple[bool, str]:
     """Give the CALLING thread SCHED_FIFO at ``priority`` (Linux: pid 0 is the calling thread)."""
-    if not hasattr(os, "sched_setscheduler"):
+    if sys.platform != "linux":
         return False, "os.sched_setscheduler is not available on this platform"
     try:
         lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
@@ -34,7 +34,7 @@ def set_fifo(priority: int) -> tuple[bool, str]:
 
 def set_normal() -> None:
     """Return the calling thread to SCHED_OTHER (used after tests and benchmarks)."""
-    if hasattr(os, "sched_setscheduler"):
+    if sys.platform == "linux":
         try:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         except OSError:
@@ -54,7 +54,7 @@ def mlockall() -> tuple[bool, str]:
 
 
 def pin_cpu(cpu: int) -> tuple[bool, str]:
-    if cpu < 0 or not hasattr(os, "sched_setaffinity"):
+    if cpu < 0 or sys.platform != "linux":
         return False, "no pinning"
     try:
         os.sched_setaffinity(0, {cpu})

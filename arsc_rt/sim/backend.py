@@ -27,6 +27,7 @@ class _SimBackend(Backend):
         return SimSection
 
     offline_configure = True
+    config_hints = (("depth_profile", "[x_mm, depth_mm] points with x_mm strictly increasing and depth_mm >= 0"),)
     #: The plant model (``backend.sim.plant``) this backend simulates.
     plant_kind = ""
 
