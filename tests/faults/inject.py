@@ -34,7 +34,7 @@ from typing import Any
 import structlog
 
 from arsc_rt.runtime import engine
-from arsc_rt.runtime.estimator import EstimatorTask
+from arsc_rt.runtime.estimator import InputTask
 from arsc_rt.runtime.sampler import Sampler
 from arsc_rt.runtime.tasks import GainJob, GainOutcome, GainTask
 from arsc_rt.service.record import RunRecord
@@ -46,8 +46,8 @@ class InjectedFault(RuntimeError):
     """The exception an injection raises."""
 
 
-def _estimator(kind: str, at: int, seconds: float) -> type[EstimatorTask]:
-    class FaultyEstimator(EstimatorTask):
+def _estimator(kind: str, at: int, seconds: float) -> type[InputTask]:
+    class FaultyEstimator(InputTask):
         def _step(self, b: Any) -> None:
             if b.index == at:
                 log.warning("injected", task="estimator", kind=kind, boundary=b.index)
@@ -136,7 +136,7 @@ def install(spec: str, setattr_: Callable[[Any, str, Any], None] = setattr) -> N
     task, kind, at = parts[0], parts[1], int(parts[2])
     seconds = float(parts[3]) if len(parts) > 3 else 0.0
     if task == "estimator" and kind in ("raise", "stall"):
-        setattr_(engine, "EstimatorTask", _estimator(kind, at, seconds))
+        setattr_(engine, "InputTask", _estimator(kind, at, seconds))
     elif task == "gain" and kind == "raise":
         setattr_(engine, "GainTask", _gain(at))
     elif task == "recorder" and kind in ("raise", "stall", "enospc"):
