@@ -1,6 +1,6 @@
 """Open backends: one registry, entry points for third-party backends, ``hal`` below the app.
 
-The third-party test builds a tiny backend package in a temporary folder (its own
+The third-party test builds the example backend of ``docs/backends.md`` into a package in a temporary folder (its own
 ``pyproject.toml`` with an ``arsc_rt.backends`` entry point and an in-tree build backend,
 so that no build tool needs to be downloaded), pip-installs it into this venv, runs jobs on
 it through the command line with no edit to ``arsc_rt``, and uninstalls it afterwards.
@@ -136,59 +136,14 @@ def test_an_unknown_backend_in_a_job_is_one_line_and_exit_2() -> None:
 
 
 # ------------------------------------------------------------------ a third-party backend
-TINY_BACKEND = '''
-"""A tiny third-party backend: a first-order feed drive and a cutting force, no simulator."""
-
-from __future__ import annotations
-
-from collections.abc import Mapping
-from typing import Any
-
-from hal.base import Backend, Operation, Sample, parse_section
-from hal.config import PositiveFloat, Strict
+def _docs_backend() -> str:
+    """The example backend of docs/backends.md, as written there: the test runs the documented code."""
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "docs" / "backends.md").read_text(encoding="utf-8"), re.S)
+    module = next(b for b in blocks if "class TinyDrive(Backend)" in b)
+    return module
 
 
-class TinySection(Strict):
-    feed_per_volt_mm_min: PositiveFloat = 450.0
-    force_per_feed_n: PositiveFloat = 0.05
-    time_constant_s: PositiveFloat = 0.2
-    tool: int = 4
-
-
-class TinyDrive(Backend):
-    channels = ("force_n", "position_mm")
-    n_commands = 1
-    stopped_by_host_sigterm = True
-
-    @classmethod
-    def config_model(cls) -> type[TinySection]:
-        return TinySection
-
-    def __init__(self, section: Mapping[str, Any], *, sample_period_s: float) -> None:
-        super().__init__(section, sample_period_s=sample_period_s)
-        own = {k: v for k, v in self.section.items() if k != "safe_command_v"}
-        self.config = parse_section(TinySection, own, "backend.tiny")
-
-    def _configure(self) -> None:
-        self.k, self.feed, self.position = 0, 0.0, 0.0
-
-    def _read(self) -> Sample:
-        c, dt = self.config, self.sample_period_s
-        u = (self.last_command or self.safe_command())[0]
-        self.feed += dt / c.time_constant_s * (c.feed_per_volt_mm_min * u - self.feed)
-        self.position += self.feed / 60.0 * dt
-        self.k += 1
-        return Sample(self.k * dt, self.k, (c.force_per_feed_n * self.feed, self.position))
-
-    def _write(self, command: tuple[float, ...]) -> None:
-        return None
-
-    def _close(self) -> None:
-        return None
-
-    def operation(self) -> Operation:
-        return Operation(tool=self.config.tool)
-'''
+TINY_BACKEND = _docs_backend()
 
 BUILD_BACKEND = '''
 """An in-tree PEP 517 backend: writes the wheel of this one-module package, needs no build tool."""
