@@ -179,79 +179,101 @@ class InputTask:
     def _step(self, b: Boundary) -> None:
         j = b.index
         t = j * self.period_s
-        applied_v = b.command_v[0] if b.command_v else self.safe_v
         if b.fault is not None:
             self._set_mode(Mode.HOLD, t)
             self.u_last_v = self.safe_v
             self._row(b, t, math.nan, self.safe_v)
             return
-        change = self._change.take()
-        if change is not None:
-            poles, setpoint = change
-            if poles is not None:
-                self.law.set_poles(poles)
-                log.info("poles_changed", step=j, poles=[str(p) for p in poles])
-            if setpoint is not None:
-                self.reference = setpoint
-                log.info("setpoint_changed", step=j, value=self.reference(t))
+        self._apply_change(j, t)
         self._offer(j)
         op = b.operation
         self._take_operation(op, j)
+        applied_v = b.command_v[0] if b.command_v else self.safe_v
         y_phys = b.outputs
         r_phys = self._ramped(t, self._reference_at(t, op))
         y = np.asarray(y_phys, dtype=float) / self.y_scales
-        r = np.array([r_phys / self.y_scales[self.reg]])
         u_applied = np.array([applied_v / self.u_scale_v])
         u_prev_v = self.u_last_v
-        # The feed governor's ceiling is the law's upper input limit for this period, and so is
-        # the last command on a window with bad samples (never faster on doubtful data): the law
-        # stops integrating against it as at the drive's limit, instead of being re-aligned.
-        ceiling_v = self.guard.governor(y_phys, u_prev_v)
-        if b.bad_samples:
-            ceiling_v = min(ceiling_v, u_prev_v)
-        self.law.cap(ceiling_v / self.u_scale_v)
-
+        self._cap_law(y_phys, u_prev_v, b.bad_samples)
         if not np.all(np.isfinite(y)):
             u_v = min(u_prev_v, applied_v)  # doubtful data: never faster
         elif self.guard.breakage(y_phys) and b.bad_samples == 0:
             # (A window holding bad samples is judged by the sample guard, not as a breakage.)
-            self.guard.breakage_events += 1
-            log.error("alarm", kind="tool_breakage", step=j, force_n=y_phys[self.reg])
-            self.on_fault("tool_breakage", {"step": j, "force_n": y_phys[self.reg]})
-            self._set_mode(Mode.HOLD, t)
-            self.u_last_v = self.safe_v
-            self.slot.post(j + 1, (self.safe_v,))
-            self._row(b, t, r_phys, self.safe_v)
+            self._tool_breakage(b, t, r_phys)
             return
-        elif op is not None and not op.enabled:
+        else:
+            u_v, r_phys = self._law_or_mode_command(b, t, y, r_phys, u_applied, u_prev_v)
+        self._post(b, t, y, r_phys, u_v, u_prev_v)
+
+    def _apply_change(self, j: int, t: float) -> None:
+        """A reload's new poles and set point, taken whole between two steps."""
+        change = self._change.take()
+        if change is None:
+            return
+        poles, setpoint = change
+        if poles is not None:
+            self.law.set_poles(poles)
+            log.info("poles_changed", step=j, poles=[str(p) for p in poles])
+        if setpoint is not None:
+            self.reference = setpoint
+            log.info("setpoint_changed", step=j, value=self.reference(t))
+
+    def _cap_law(self, y_phys: list[float], u_prev_v: float, bad_samples: int) -> None:
+        """The feed governor's ceiling is the law's upper input limit for this period, and so is
+        the last command on a window with bad samples (never faster on doubtful data): the law
+        stops integrating against it as at the drive's limit, instead of being re-aligned."""
+        ceiling_v = self.guard.governor(y_phys, u_prev_v)
+        if bad_samples:
+            ceiling_v = min(ceiling_v, u_prev_v)
+        self.law.cap(ceiling_v / self.u_scale_v)
+
+    def _tool_breakage(self, b: Boundary, t: float, r_phys: float) -> None:
+        """Tool breakage: alarm, FAULT, and the safe command for the next boundary."""
+        j, force = b.index, b.outputs[self.reg]
+        self.guard.breakage_events += 1
+        log.error("alarm", kind="tool_breakage", step=j, force_n=force)
+        self.on_fault("tool_breakage", {"step": j, "force_n": force})
+        self._set_mode(Mode.HOLD, t)
+        self.u_last_v = self.safe_v
+        self.slot.post(j + 1, (self.safe_v,))
+        self._row(b, t, r_phys, self.safe_v)
+
+    def _law_or_mode_command(self, b: Boundary, t: float, y: np.ndarray, r_phys: float,
+                             u_applied: np.ndarray, u_prev_v: float) -> tuple[float, float]:
+        """The command of this period's mode, in volts, and the reference it was computed for."""
+        op = b.operation
+        if op is not None and not op.enabled:
             # The program disabled control: the backend's manual command, the law kept up to
             # date but not driving (re-entry is bumpless, as after an air cut).
             self._set_mode(Mode.PAUSED, t)
             self.law.observe(y, u_applied)
-            u_v = b.manual_command[0] if b.manual_command else self.safe_v
-        elif j <= self.manual_steps:
+            return (b.manual_command[0] if b.manual_command else self.safe_v), r_phys
+        if b.index <= self.manual_steps:
             self._set_mode(Mode.MANUAL, t)
             self.law.observe(y, u_applied)
-            u_v = self.manual_v
-        elif self.guard.air_cut(y_phys):
+            return self.manual_v, r_phys
+        if self.guard.air_cut(b.outputs):
             self._set_mode(Mode.AIRCUT, t)
             self.law.observe(y, u_applied)
-            u_v = self.idle_v
-        else:
-            if self.mode in (Mode.AIRCUT, Mode.MANUAL, Mode.PAUSED):
-                self.law.resume(y, np.array([u_prev_v / self.u_scale_v]))
-                if self.closed_loop_start_s is None:
-                    self.closed_loop_start_s = t
-                if self.entry_ramp_s > 0.0:
-                    # Soft entry: the reference starts at the output measured now and reaches the
-                    # set point in entry_ramp_s, so that the loop is not hit by a full set-point step.
-                    self._ramp = (t, float(y_phys[self.reg]))
-                    r_phys = self._ramped(t, self._reference_at(t, op))
-                    r = np.array([r_phys / self.y_scales[self.reg]])
-            u_nd = self.law.step(y, r, u_applied)
-            self._set_mode(Mode.FALLBACK if self.law.using_fallback else Mode.AUTO, t)
-            u_v = float(u_nd[0]) * self.u_scale_v
-        u_cmd = self.guard.limit(u_v, u_prev_v, y_phys, b.bad_samples)
+            return self.idle_v, r_phys
+        if self.mode in (Mode.AIRCUT, Mode.MANUAL, Mode.PAUSED):
+            self.law.resume(y, np.array([u_prev_v / self.u_scale_v]))
+            if self.closed_loop_start_s is None:
+                self.closed_loop_start_s = t
+            if self.entry_ramp_s > 0.0:
+                # Soft entry: the reference starts at the output measured now and reaches the
+                # set point in entry_ramp_s, so that the loop is not hit by a full set-point step.
+                self._ramp = (t, float(b.outputs[self.reg]))
+                r_phys = self._ramped(t, self._reference_at(t, op))
+        r = np.array([r_phys / self.y_scales[self.reg]])
+        u_nd = self.law.step(y, r, u_applied)
+        self._set_mode(Mode.FALLBACK if self.law.using_fallback else Mode.AUTO, t)
+        return float(u_nd[0]) * self.u_scale_v, r_phys
+
+    def _post(self, b: Boundary, t: float, y: np.ndarray, r_phys: float, u_v: float, u_prev_v: float) -> None:
+        """The supervisor's limits, the command for the next boundary, the row, the gain request."""
+        j = b.index
+        u_cmd = self.guard.limit(u_v, u_prev_v, b.outputs, b.bad_samples)
         if self.mode is Mode.AUTO and abs(u_cmd - u_v) > 1e-12:
             # The supervisor clamped the law's command: re-align the law's integrator with what
             # is really applied (back-calculation), so that it does not wind up behind a clamp.
