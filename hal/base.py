@@ -270,7 +270,6 @@ class Backend(ABC):
     @classmethod
     def check_job(cls, own: Mapping[str, Any], job: Mapping[str, Any]) -> None:
         """Cross-checks of the backend's section against the job; raise :class:`HalConfigError`."""
-        return None
 
     #: What a field of the backend's own section expects, in words, for the one-line error of
     #: a field validator: (field, expectation) pairs.

@@ -47,10 +47,15 @@ from typing import Annotated, Any, Literal
 
 import can
 import structlog
-
 from pydantic import Field, field_validator
 
-from hal.base import BackendUnavailable, HalConfigError, HalError, Sample, StreamingBackend
+from hal.base import (
+    BackendUnavailable,
+    HalConfigError,
+    HalError,
+    Sample,
+    StreamingBackend,
+)
 from hal.base import parse_section as base_parse_section
 from hal.config import FEED_STOP_V, PositiveFloat, Range, Strict
 

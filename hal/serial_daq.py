@@ -38,7 +38,6 @@ from typing import Annotated, Any
 
 import serial
 import structlog
-
 from pydantic import Field
 
 from hal.base import HalConfigError, HalError, Sample, StreamingBackend

@@ -19,7 +19,7 @@ from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, Field, create_model, field_validator, model_validator
 
-from hal.config import FEED_STOP_V, NonNegFloat, Pair, PositiveFloat, Range, Strict
+from hal.config import FEED_STOP_V, NonNegFloat, Pair, PositiveFloat, Strict
 
 GainEntry = Union[float, str]
 
@@ -500,6 +500,6 @@ def backend_section_model() -> type[_BackendSectionBase]:
 BackendSection = backend_section_model()
 JobConfig.model_rebuild()
 
-# Backend section models, where they were before the backends owned them.
-from hal.can_bus import CanSection, SignalSpec  # noqa: E402
-from hal.serial_daq import SerialSection  # noqa: E402
+# Backend section models, importable from here as before the backends owned them.
+from hal.can_bus import CanSection, SignalSpec  # noqa: F401
+from hal.serial_daq import SerialSection  # noqa: F401

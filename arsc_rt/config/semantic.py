@@ -62,6 +62,16 @@ def _shape(rows: list[list[object]]) -> tuple[int, int]:
 
 
 def check_semantics(cfg: JobConfig) -> None:
+    """Every cross-section check, in this order; the first that fails is the one error."""
+    _check_model(cfg)
+    _check_structure(cfg)
+    _check_poles(cfg)
+    _check_timing(cfg)
+    check_safety(cfg, _check_channels(cfg))
+
+
+def _check_model(cfg: JobConfig) -> None:
+    """model.*: regulated outputs, θ0 and the shapes that follow it; estimator.forgetting."""
     alpha = len(cfg.measurement.outputs)
     beta = cfg.model.inputs
     model = cfg.model
@@ -85,14 +95,31 @@ def check_semantics(cfg: JobConfig) -> None:
                 f"model.theta0[{i}]: got {_short(row)} ({len(row)} values); expected α·n + β·(m+1) = "
                 f"{alpha}·{model.n} + {beta}·{model.m + 1} = {n_params}"
             )
-    if model.adapt is not None:
-        if len(model.adapt) != alpha or any(len(r) != n_params for r in model.adapt):
-            raise ConfigError(
-                f"model.adapt: got {_short(model.adapt)} (shape {len(model.adapt)}×"
-                f"{len(model.adapt[0]) if model.adapt else 0}); "
-                f"expected the shape of model.theta0, {alpha}×{n_params}"
-            )
+    if model.adapt is not None and (len(model.adapt) != alpha or any(len(r) != n_params for r in model.adapt)):
+        raise ConfigError(
+            f"model.adapt: got {_short(model.adapt)} (shape {len(model.adapt)}×"
+            f"{len(model.adapt[0]) if model.adapt else 0}); "
+            f"expected the shape of model.theta0, {alpha}×{n_params}"
+        )
 
+    _check_directions(cfg, n_params)
+    if model.known is not None and (len(model.known) != alpha or any(len(r) != n_params for r in model.known)):
+        raise ConfigError(
+            f"model.known: got shape {len(model.known)}×{len(model.known[0]) if model.known else 0}; "
+            f"expected the shape of model.theta0, {alpha}×{n_params}"
+        )
+
+    forgetting = cfg.estimator.forgetting
+    if isinstance(forgetting, list) and len(forgetting) != alpha:
+        raise ConfigError(
+            f"estimator.forgetting: got {len(forgetting)} values; expected one number or one per output ({alpha})"
+        )
+
+
+def _check_directions(cfg: JobConfig, n_params: int) -> None:
+    """model.directions: one entry per output, each null or finite non-zero rows of θ0's length."""
+    alpha = len(cfg.measurement.outputs)
+    model = cfg.model
     if model.directions is not None:
         if len(model.directions) != alpha:
             raise ConfigError(
@@ -113,19 +140,12 @@ def check_semantics(cfg: JobConfig) -> None:
             if dirs is not None and not dirs:
                 raise ConfigError(f"model.directions[{i}]: got []; expected null or at least one direction row")
 
-    if model.known is not None:
-        if len(model.known) != alpha or any(len(r) != n_params for r in model.known):
-            raise ConfigError(
-                f"model.known: got shape {len(model.known)}×{len(model.known[0]) if model.known else 0}; "
-                f"expected the shape of model.theta0, {alpha}×{n_params}"
-            )
 
-    forgetting = cfg.estimator.forgetting
-    if isinstance(forgetting, list) and len(forgetting) != alpha:
-        raise ConfigError(
-            f"estimator.forgetting: got {len(forgetting)} values; expected one number or one per output ({alpha})"
-        )
-
+def _check_structure(cfg: JobConfig) -> None:
+    """control.structure: the matrix shapes, the free gain names; control.initial_gains."""
+    alpha = len(cfg.measurement.outputs)
+    beta = cfg.model.inputs
+    model = cfg.model
     p = internal_model_order(cfg)
     r = len(model.regulated)
     s = len(cfg.control.structure.G0)
@@ -169,6 +189,9 @@ def check_semantics(cfg: JobConfig) -> None:
             f"control.initial_gains: got unknown gain(s) {unknown}; expected names from control.structure {sorted(names)}"
         )
 
+
+def _check_poles(cfg: JobConfig) -> None:
+    """The selected poles and every pole case: the closed loop's order, inside the unit circle."""
     poles = cfg.control.pole_list()
     where = "control.poles" if cfg.control.poles is not None else f"control.pole_cases[{cfg.control.pole_case}]"
     big_m, formula = closed_loop_order(cfg)
@@ -196,6 +219,9 @@ def check_semantics(cfg: JobConfig) -> None:
                     f"control.pole_cases[{case}]: got pole radius r = {sp.r:.4g}; expected r < 1 (inside the unit circle)"
                 )
 
+
+def _check_timing(cfg: JobConfig) -> None:
+    """The set point's frequency, the control period in whole samples, the ring's length."""
     if cfg.setpoint.kind == "sinusoid":
         nyquist = 0.5 / cfg.control.period_s
         if cfg.setpoint.frequency_hz >= nyquist:
@@ -215,6 +241,9 @@ def check_semantics(cfg: JobConfig) -> None:
             f"timing.ring_samples: got {cfg.timing.ring_samples}; expected at least 4 control periods ({4 * round(spc)})"
         )
 
+
+def _check_channels(cfg: JobConfig) -> tuple[str, ...]:
+    """Every measured output reads a channel the backend provides; returns those channels."""
     name = cfg.backend.name
     available = backend_channels(cfg)
     for i, out in enumerate(cfg.measurement.outputs):
@@ -223,7 +252,7 @@ def check_semantics(cfg: JobConfig) -> None:
                 f"measurement.outputs[{i}].channel: got {out.channel!r}; expected one of the "
                 f"{name} backend's channels {list(available)}"
             )
-    check_safety(cfg, available)
+    return available
 
 
 #: The hard force limit must exceed the largest force set point by this fraction of it: the
