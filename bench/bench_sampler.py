@@ -207,7 +207,7 @@ def record_worker_intervals(job: Any) -> array:
 def worker(kind: str, duration_s: float, out: Path) -> None:
     """One measured chunk of a row, in its own interpreter (``--worker``): writes ``out`` (npz)."""
     from arsc_rt.config import load_job
-    from arsc_rt.runtime import rt
+    from arsc_rt.runtime import scheduling as rt
 
     mode, _, variant = kind.partition("_")
     cfg, raw = load_job(JOB, [] if kind == "py_floor" else [f"timing.sampler={mode}"])

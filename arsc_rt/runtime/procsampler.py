@@ -70,7 +70,7 @@ import structlog
 
 from arsc_rt.config.schema import JobConfig
 from arsc_rt.errors import ConfigError
-from arsc_rt.runtime import build, rt
+from arsc_rt.runtime import build, scheduling
 from arsc_rt.runtime.clock import MonotonicClock
 from arsc_rt.runtime.engine import Job, sampler_channels, sampler_checks
 from arsc_rt.runtime.ring import RingBuffer
@@ -724,11 +724,11 @@ class _Child:
         cfg = self.cfg.timing.realtime
         results = []
         if cfg.sched_fifo:
-            results.append(rt.set_fifo(cfg.sampler_priority))
+            results.append(scheduling.set_fifo(cfg.sampler_priority))
         if cfg.sampler_cpu >= 0:
-            results.append(rt.pin_cpu(cfg.sampler_cpu))
+            results.append(scheduling.pin_cpu(cfg.sampler_cpu))
         if cfg.mlockall:
-            results.append(rt.mlockall())
+            results.append(scheduling.mlockall())
         self.send(RtReport([why for ok, why in results if ok], [why for ok, why in results if not ok]))
 
     def _drain(self) -> None:

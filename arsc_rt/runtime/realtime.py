@@ -34,7 +34,7 @@ from typing import Any, Protocol
 
 import structlog
 
-from arsc_rt.runtime import rt
+from arsc_rt.runtime import scheduling
 from arsc_rt.runtime.clock import MonotonicClock
 from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.procsampler import ESTIMATOR_BUSY, GAIN_BUSY, SamplerProcess
@@ -137,10 +137,10 @@ class RealtimeRunner:
     def _thread_rt(self, name: str, priority: int, cpu: int = -1) -> None:
         cfg = self.job.cfg.timing.realtime
         if cfg.sched_fifo:
-            ok, why = rt.set_fifo(priority)
+            ok, why = scheduling.set_fifo(priority)
             (self.rt_applied if ok else self.rt_problems).append(f"{name}: {why}")
         if cpu >= 0:
-            ok, why = rt.pin_cpu(cpu)
+            ok, why = scheduling.pin_cpu(cpu)
             (self.rt_applied if ok else self.rt_problems).append(f"{name}: {why}")
 
     def _guarded(self, task: str, target: Callable[[], None]) -> Callable[[], None]:
@@ -211,9 +211,9 @@ class RealtimeRunner:
 
             self.pinger = WatchdogPinger(self.notifier, self._healthy, self.watchdog_period_s)
         # The GIL hand-over period matters only while the sampler is a thread of this interpreter.
-        old_switch = rt.set_switch_interval(cfg.timing.realtime.switch_interval_s) if self.process is None else None
+        old_switch = scheduling.set_switch_interval(cfg.timing.realtime.switch_interval_s) if self.process is None else None
         if cfg.timing.realtime.mlockall:
-            ok, why = rt.mlockall()
+            ok, why = scheduling.mlockall()
             (self.rt_applied if ok else self.rt_problems).append(f"process: {why}")
         threads = [threading.Thread(target=self._guarded("estimator", self._estimator_thread),
                                     name="arsc-estimator", daemon=True)]
@@ -259,7 +259,7 @@ class RealtimeRunner:
             job.gain_task.stats.overrun_log.final()
         job.shutdown(reason)
         if old_switch is not None:
-            rt.set_switch_interval(old_switch)
+            scheduling.set_switch_interval(old_switch)
         job.wall_s = time.perf_counter() - t_start
         if self.process is not None:
             self.rt_applied += self.process.rt_applied

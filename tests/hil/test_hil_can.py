@@ -24,7 +24,7 @@ import pytest
 from structlog.testing import capture_logs
 
 from arsc_rt.daqsim import CanDaqSim, LinkFaults
-from arsc_rt.runtime import rt
+from arsc_rt.runtime import scheduling as rt
 from tests.hil.test_hil_serial import (
     DAEMON_PRIORITY,
     DAQ_PRIORITY,

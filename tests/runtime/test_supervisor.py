@@ -6,7 +6,7 @@ import os
 
 from structlog.testing import capture_logs
 
-from arsc_rt.runtime import rt
+from arsc_rt.runtime import scheduling as rt
 from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.realtime import RealtimeRunner
 from tests.conftest import CUTTING, load

@@ -1,4 +1,4 @@
-"""Real-time settings, all optional: SCHED_FIFO per thread, mlockall, GIL switch interval.
+"""Real-time scheduling settings, all optional: SCHED_FIFO per thread, mlockall, GIL switch interval.
 
 Nothing here is required. Where a setting is not permitted (no CAP_SYS_NICE, no cgroup
 RT budget, not Linux) the caller gets ``False`` and the reason, and the runtime logs one
