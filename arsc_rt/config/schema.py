@@ -124,7 +124,7 @@ class ModelSection(Strict):
     inputs: Annotated[int, Field(ge=1, le=8)] = 1
     #: Indices (into measurement.outputs) of the regulated outputs.
     regulated: list[Annotated[int, Field(ge=0)]] = Field(default_factory=lambda: [0])
-    #: Initial estimates: one row per output, [-A1 … -An, B0 … Bm] flattened (ARSC_NOTES §1).
+    #: Initial estimates: one row per output, [-A1 … -An, B0 … Bm] flattened (the notation of docs/arsc.md).
     theta0: list[list[float]]
     #: Per-parameter adaptation mask (same shape as theta0): true = adapted, false = fixed.
     adapt: list[list[bool]] | None = None

@@ -8,7 +8,7 @@ All laws work on nondimensional signals (outputs divided by their scales, the in
 - ``pi``: a fixed-gain PI on the regulated output, tuned at one depth;
 - ``constant_feed``: the programmer's constant conservative feed, held by a feed PI loop;
 - ``oracle``: the robust servo with gains placed, every period, for the TRUE frozen-time
-  model of the simulated plant (ARSC_NOTES §7) — a bound, not a product.
+  model of the simulated plant (see docs/arsc.md) — a bound, not a product.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """The sampler in its own process (``timing.sampler: process``).
 
 Why a process: a sampler thread shares the interpreter with the estimator and gain
-threads, and a deadline that falls while one of them computes waits for the GIL (issue 4;
-``bench/bench_sampler.py`` measures it in its ``gain+5ms`` rows). A child process has its
+threads, and a deadline that falls while one of them computes waits for the GIL
+(``bench/bench_sampler.py`` measures it in its ``gain+5ms`` rows). A child process has its
 own interpreter, so nothing the parent computes can delay the sampler or its hard force
 limit.
 

@@ -5,7 +5,7 @@ virtual clock and in real time. :class:`SamplerLoop` is the real-time driver: ab
 deadlines of a monotonic clock, skip-ahead by whole periods on an overrun (never a burst
 to catch up), and jitter statistics.
 
-Timing convention (ARSC_NOTES §2): the command computed from the window that ends at
+Timing convention (see docs/arsc.md): the command computed from the window that ends at
 control boundary j is written at boundary j+1, on the boundary sample itself, so the
 computational delay is exactly one control period whatever the task timing was.
 """

@@ -1,4 +1,4 @@
-"""Supervisor fault tests on the virtual clock (issue 4): feed hold, never a faster feed."""
+"""Supervisor fault tests on the virtual clock: feed hold, never a faster feed."""
 
 from __future__ import annotations
 
