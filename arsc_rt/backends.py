@@ -107,20 +107,28 @@ def section_models() -> dict[str, Any]:
     still fails with its one-line :class:`BackendUnavailable`.
     """
     models: dict[str, Any] = {}
-    for name in registry():
-        try:
-            cls = backend_class(name)
-        except BackendUnavailable:
-            continue
-        key = cls.config_key or name
+    for _, key, cls in available():
         model = cls.config_model()
         if key not in models or models[key] is None:
             models[key] = model
     return models
 
 
+def available() -> list[tuple[str, str, type[Backend]]]:
+    """(name, section key, class) of every registered backend that can be imported, by name."""
+    out: list[tuple[str, str, type[Backend]]] = []
+    for name in names():
+        try:
+            cls = backend_class(name)
+        except BackendUnavailable:
+            continue
+        out.append((name, cls.config_key or name, cls))
+    return out
+
+
 __all__ = [
     "BACKENDS",
+    "available",
     "ENTRY_POINT_GROUP",
     "backend_class",
     "create_backend",

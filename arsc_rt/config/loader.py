@@ -125,15 +125,10 @@ def _backend_hint(loc: tuple[str, ...]) -> str | None:
     """What a backend's own field validator expects (its ``config_hints``), for ``backend.KEY.field``."""
     if len(loc) != 3 or loc[0] != "backend":
         return None
-    from arsc_rt.backends import backend_class, names
-    from hal.base import BackendUnavailable
+    from arsc_rt.backends import available
 
-    for name in names():
-        try:
-            cls = backend_class(name)
-        except BackendUnavailable:
-            continue
-        if (cls.config_key or name) == loc[1]:
+    for _, key, cls in available():
+        if key == loc[1]:
             hint = dict(cls.config_hints).get(loc[2])
             if hint is not None:
                 return hint
@@ -275,16 +270,10 @@ def _aliases() -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
     ``backend.K`` for ``backend.SECTION.K`` for each key a backend declares in its
     ``section_aliases``.
     """
-    from arsc_rt.backends import backend_class, names
-    from hal.base import BackendUnavailable
+    from arsc_rt.backends import available
 
     out: list[tuple[tuple[str, ...], tuple[str, ...]]] = []
-    for name in names():
-        try:
-            cls = backend_class(name)
-        except BackendUnavailable:
-            continue
-        key = cls.config_key or name
+    for _, key, cls in available():
         if key not in JobConfig.model_fields and ((key,), ("backend", key)) not in out:
             out.append(((key,), ("backend", key)))
         out.extend((("backend", alias), ("backend", key, alias)) for alias in cls.section_aliases)
