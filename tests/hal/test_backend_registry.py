@@ -254,11 +254,15 @@ def _children(pid: int) -> list[int]:
     return [int(k) for k in kids.read_text().split()] if kids.exists() else []
 
 
-def test_sigterm_of_the_sampler_process_of_a_host_stopped_backend_is_an_orderly_stop(
-        tiny_package: Path, tmp_path: Path) -> None:
-    """The tiny backend says its host stops it with SIGTERM: the daemon ends FINALIZED, exit 0."""
+@pytest.mark.parametrize("mode", ["process", "thread"])
+def test_sigterm_from_the_host_of_a_host_stopped_backend_is_an_orderly_stop(
+        tiny_package: Path, tmp_path: Path, mode: str) -> None:
+    """The tiny backend says its host stops it with SIGTERM: the daemon ends FINALIZED, exit 0.
+
+    In process mode the signal goes to the sampler process alone; in thread mode to the daemon.
+    """
     out = tmp_path / "rt"
-    proc = subprocess.Popen([*ARSC_RT, "run", *_job("--set", "timing.sampler=process", "--set",
+    proc = subprocess.Popen([*ARSC_RT, "run", *_job("--set", f"timing.sampler={mode}", "--set",
                                                     "run.duration_s=0"), "--duration-s", "30", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     try:
@@ -266,8 +270,11 @@ def test_sigterm_of_the_sampler_process_of_a_host_stopped_backend_is_an_orderly_
         steps = out / "steps.csv"
         while time.monotonic() < deadline and (not steps.exists() or len(steps.read_text().splitlines()) < 6):
             time.sleep(0.1)
-        # The spawned sampler process (not multiprocessing's resource tracker).
-        kids = [k for k in _children(proc.pid) if "spawn_main" in Path(f"/proc/{k}/cmdline").read_text()]
+        if mode == "process":
+            # The spawned sampler process (not multiprocessing's resource tracker).
+            kids = [k for k in _children(proc.pid) if "spawn_main" in Path(f"/proc/{k}/cmdline").read_text()]
+        else:
+            kids = [proc.pid]
         assert kids, "the sampler process was not found"
         for kid in kids:
             os.kill(kid, signal.SIGTERM)
@@ -277,4 +284,7 @@ def test_sigterm_of_the_sampler_process_of_a_host_stopped_backend_is_an_orderly_
             proc.kill()
             proc.communicate()
     assert proc.returncode == 0, stderr[-2000:]
-    assert "FINALIZED" in stdout and "host_stop" in stderr
+    assert "FINALIZED" in stdout
+    assert ("host_stop" in stderr) == (mode == "process")
+    rows = steps.read_text().splitlines()
+    assert 6 <= len(rows) < 30 / 0.15  # stopped by the signal, long before --duration-s
