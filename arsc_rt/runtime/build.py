@@ -10,7 +10,12 @@ import numpy as np
 
 from arsc_rt import backends
 from arsc_rt.config.schema import JobConfig
-from arsc_rt.control import AcceptancePolicy, GainStructure, InternalModel, ModelStructure
+from arsc_rt.control import (
+    AcceptancePolicy,
+    GainStructure,
+    InternalModel,
+    ModelStructure,
+)
 from arsc_rt.runtime.laws import ArscLaw, Law, OracleLaw, PILaw
 from arsc_rt.runtime.measure import OutputDef
 

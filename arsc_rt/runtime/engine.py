@@ -19,20 +19,27 @@ from typing import Any
 import numpy as np
 import structlog
 
+from arsc_rt.backends import backend_class, create_backend
 from arsc_rt.config.safety import safety_changes
 from arsc_rt.config.schema import JobConfig
 from arsc_rt.runtime import build
+from arsc_rt.runtime.clock import VirtualClock
 from arsc_rt.runtime.estimator import InputTask, StepRow
 from arsc_rt.runtime.laws import Law
 from arsc_rt.runtime.measure import MeasurementChain
 from arsc_rt.runtime.ring import RingBuffer
-from arsc_rt.runtime.clock import VirtualClock
-from arsc_rt.runtime.sampler import BackendPort, Boundary, CommandSlot, Sampler, SamplerLoop, SamplerPort
+from arsc_rt.runtime.sampler import (
+    BackendPort,
+    Boundary,
+    CommandSlot,
+    Sampler,
+    SamplerLoop,
+    SamplerPort,
+)
 from arsc_rt.runtime.summary import summarize
 from arsc_rt.runtime.supervisor import Lifecycle, PeriodGuard, SampleGuard, State
 from arsc_rt.runtime.tasks import GainJob, GainTask
 from arsc_rt.service.record import RecordWriter, RunRecord
-from arsc_rt.backends import backend_class, create_backend
 from hal.base import Backend, HalError
 
 log = structlog.get_logger("arsc_rt.engine")

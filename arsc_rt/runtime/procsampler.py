@@ -61,9 +61,9 @@ import traceback
 from array import array
 from collections.abc import Callable, Mapping
 from ctypes import Array, c_double
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
-from dataclasses import dataclass
 from typing import Any
 
 import structlog
@@ -74,8 +74,20 @@ from arsc_rt.runtime import build, scheduling
 from arsc_rt.runtime.clock import MonotonicClock
 from arsc_rt.runtime.engine import Job, sampler_channels, sampler_checks
 from arsc_rt.runtime.ring import RingBuffer
-from arsc_rt.runtime.sampler import Boundary, CommandSlot, JitterStats, Sampler, SamplerLoop
-from hal.base import Backend, BackendUnavailable, HalConfigError, HalError, LifecycleState
+from arsc_rt.runtime.sampler import (
+    Boundary,
+    CommandSlot,
+    JitterStats,
+    Sampler,
+    SamplerLoop,
+)
+from hal.base import (
+    Backend,
+    BackendUnavailable,
+    HalConfigError,
+    HalError,
+    LifecycleState,
+)
 
 log = structlog.get_logger("arsc_rt.procsampler")
 

@@ -15,9 +15,9 @@ from arsc_rt.runtime import build
 from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.realtime import RealtimeRunner
 from arsc_rt.runtime.tasks import RateLimitedLog
+from arsc_rt.sim.backend import SimBench
 from hal.protocol import FrameDecoder, encode_sample
 from hal.serial_daq import SerialBackend
-from arsc_rt.sim.backend import SimBench
 from tests.conftest import CUTTING, ROOT, load
 from tests.hal.test_serial_backend import PERIOD_S, PtyPeer, _section
 

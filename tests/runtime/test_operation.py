@@ -14,8 +14,8 @@ import pytest
 
 from arsc_rt.runtime import build
 from arsc_rt.runtime.engine import Job
-from hal.base import Backend, Operation
 from arsc_rt.sim.backend import SimBench
+from hal.base import Backend, Operation
 from tests.conftest import CUTTING, load
 
 

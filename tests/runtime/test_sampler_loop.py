@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from arsc_rt.runtime.clock import Clock
-from arsc_rt.runtime.tasks import RateLimitedLog
 from arsc_rt.runtime.sampler import SamplerLoop
+from arsc_rt.runtime.tasks import RateLimitedLog
 
 
 class StallingClock(Clock):
