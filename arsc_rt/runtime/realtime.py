@@ -83,6 +83,7 @@ class RealtimeRunner:
         status_every_s: float = 1.0,
         stop: threading.Event | None = None,
         on_reload: Callable[[], None] | None = None,
+        reload_requested: threading.Event | None = None,
     ) -> None:
         self.job = job
         self.duration_s = duration_s
@@ -91,7 +92,9 @@ class RealtimeRunner:
         self.pinger: Any = None
         self.status_every_s = status_every_s
         self.stop = stop or threading.Event()
-        self.reload_requested = threading.Event()
+        #: Set (by a signal handler, or :meth:`request_reload`) to run ``on_reload`` on the main
+        #: thread, between two supervision checks; ``on_reload`` applies it with ``Job.reload``.
+        self.reload_requested = reload_requested or threading.Event()
         self.on_reload = on_reload
         self.rt_problems: list[str] = []
         self.rt_applied: list[str] = []
@@ -129,6 +132,10 @@ class RealtimeRunner:
                 busy=self._workers_busy,
                 on_start=lambda: self._thread_rt("sampler", cfg.sampler_priority, cfg.sampler_cpu),
             )
+
+    def request_reload(self) -> None:
+        """Ask for ``on_reload`` to run on the main thread (what SIGHUP does)."""
+        self.reload_requested.set()
 
     def _workers_busy(self) -> bool:
         g = self.job.gain_task
