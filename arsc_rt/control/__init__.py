@@ -43,7 +43,7 @@ from .servo import InternalModel
 from .solver import (
     PlacementResult,
     desired_coefficients,
-    place_poles,
+    DesiredCoefficients,
     place_poles_theta,
     unit_perturbation_jacobian,
 )
@@ -90,7 +90,7 @@ __all__ = [
     "fit_initial",
     "jury_stable",
     "output_matrix",
-    "place_poles",
+    "DesiredCoefficients",
     "place_poles_theta",
     "poly_from_roots",
     "realize",

@@ -24,7 +24,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ._fast import maker
 from .controller import ServoController
 from .errors import DimensionError, GainRejectedError, NonFiniteError
 from .model import ModelStructure, Regressor
@@ -87,10 +86,6 @@ class GainRequest:
     sequence: int
     max_iter: int = 8
     tol: float = 1e-10
-
-
-_new_step = maker(ControlStep)
-_new_request = maker(GainRequest)
 
 
 def _frozen(a: Any) -> np.ndarray:
@@ -199,7 +194,7 @@ class AdaptiveServo:
         coeffs = desired_coefficients(poles)
         if coeffs.size != self.closed_loop.M + 1:
             raise DimensionError(f"poles has {coeffs.size - 1} entries; expected M={self.closed_loop.M}")
-        return _frozen(coeffs)
+        return coeffs  # read-only, and it carries the poles' radius for the solver
 
     @property
     def desired(self) -> np.ndarray:
@@ -284,10 +279,10 @@ class AdaptiveServo:
         # The delay line keeps its timing even for a bad sample; RLS rejects regressors holding it.
         regressor._push_lists(yl, self._u_pending)
         if not math.isfinite(sum(yl)):
-            return _new_step(np.array(self._u_pending), self.controller.saturated, update, False)
+            return ControlStep(np.array(self._u_pending), self.controller.saturated, update, False)
         u = self.controller._step_lists(yl, ref)
         self._u_pending = u
-        return _new_step(np.array(u), self.controller.saturated, update, True)
+        return ControlStep(np.array(u), self.controller.saturated, update, True)
 
     def bumpless_start(self, y_m: Any, u_current: Any) -> np.ndarray:
         """Hand over from manual input ``u_current`` without a bump (see :meth:`ServoController.bumpless_start`)."""
@@ -298,7 +293,7 @@ class AdaptiveServo:
     def request_gains(self) -> GainRequest:
         """Snapshot for a gain solve (call from the control thread)."""
         self._sequence += 1
-        return _new_request(
+        return GainRequest(
             self.closed_loop,
             _frozen_owned(self.estimator.theta),
             self._warm,

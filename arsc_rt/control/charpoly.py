@@ -18,18 +18,19 @@ an exact polynomial identity, so the coefficient change is
 ``−e_cᵀ B_k u`` for ``d_(k+1)`` with no linearization error.
 
 The gain solver's hot path (:class:`PowerWorkspace`, :func:`stack_jacobian`)
-is the same method arranged for the fewest numpy calls: a per-thread 2-D
-power stack whose row blocks are written by plain ``dot`` calls into views
-made once, no σ scaling (exact, so the same bits, with the scaled
-:func:`charpoly_with_powers` as the fallback when a power overflows), and
-Newton's identities generated as straight-line code for each ``M``.
+is the same method arranged for the fewest numpy calls: a 2-D power stack,
+owned by the :class:`~arsc_rt.control.structure.ClosedLoop`, whose row blocks
+are written by plain ``dot`` calls into views made once, no σ scaling (exact,
+so the same bits, with the scaled :func:`charpoly_with_powers` as the
+fallback when a power overflows), and Newton's identities in Python floats
+(:func:`newton_identities`).  Everything here is public numpy; nothing is
+cached between calls (see docs/arsc.md, "Numerics").
 """
 
 from __future__ import annotations
 
 import math
 import threading
-from functools import lru_cache
 from itertools import combinations
 from typing import Any, NamedTuple
 
@@ -43,12 +44,14 @@ __all__ = [
     "charpoly_minors",
     "charpoly_jacobian",
     "charpoly_with_powers",
+    "gather_index",
+    "newton_identities",
     "rank_one_jacobian",
     "PowerStack",
     "PowerWorkspace",
     "poly_from_roots",
     "stack_jacobian",
-    "workspace",
+    "toeplitz_index",
 ]
 
 
@@ -57,28 +60,28 @@ def _check_square_stack(As: np.ndarray, name: str) -> None:
         raise DimensionError(f"{name} has shape {As.shape}; expected square matrices (…, M, M)")
 
 
-@lru_cache(maxsize=64)
-def _identity(M: int) -> np.ndarray:
-    eye = np.eye(M)
-    eye.setflags(write=False)
-    return eye
-
-
-@lru_cache(maxsize=64)
-def _arange(n: int, dtype: type = float) -> np.ndarray:
-    ar = np.arange(n, dtype=dtype)
-    ar.setflags(write=False)
-    return ar
-
-
-@lru_cache(maxsize=64)
-def _toeplitz_index(M: int) -> np.ndarray:
+def toeplitz_index(M: int) -> np.ndarray:
     """Index matrix ``idx[k, i] = k - i`` for ``i ≤ k`` and ``M`` (a zero slot) otherwise."""
     k = np.arange(M)[:, None]
     i = np.arange(M)[None, :]
     idx = np.where(i <= k, k - i, M)
     idx.setflags(write=False)
     return idx
+
+
+def newton_identities(p: list[float]) -> list[float]:
+    """Newton's identities in Python floats: ``[p_1, …, p_M]`` ↦ ``[1, d_1, …, d_M]``.
+
+    ``d_k = −(p_k + d_1 p_(k-1) + … + d_(k-1) p_1) / k``, summed left to right
+    (cheaper than numpy calls for M ≲ 16).
+    """
+    ch = [1.0]
+    for k in range(1, len(p) + 1):
+        acc = 0.0
+        for j in range(k):
+            acc += ch[j] * p[k - 1 - j]
+        ch.append(-acc / k)
+    return ch
 
 
 def _power_of_two_scale(norms: np.ndarray) -> np.ndarray:
@@ -203,7 +206,7 @@ def charpoly_with_powers(A: np.ndarray) -> tuple[np.ndarray, PowerStack]:
     e = math.frexp(norm)[1] if 0.0 < norm < math.inf else 0
     sigma = math.ldexp(1.0, e)
     S = np.empty((M + 1, M, M))
-    S[0] = _identity(M)
+    S[0] = np.eye(M)
     np.multiply(A, 1.0 / sigma, out=S[1])
     filled = 1
     while filled < M:
@@ -211,14 +214,8 @@ def charpoly_with_powers(A: np.ndarray) -> tuple[np.ndarray, PowerStack]:
         np.matmul(S[1 : 1 + k], S[filled], out=S[filled + 1 : filled + 1 + k])
         filled += k
     p = S.reshape(M + 1, M * M)[1:, :: M + 1].sum(axis=1).tolist()
-    # Newton's identities in Python floats: cheaper than numpy calls for M ≲ 16.
-    ch = [1.0]
-    for k in range(1, M + 1):
-        acc = 0.0
-        for j in range(k):
-            acc += ch[j] * p[k - 1 - j]
-        ch.append(-acc / k)
-    scale = sigma ** _arange(M + 1)
+    ch = newton_identities(p)
+    scale = sigma ** np.arange(M + 1, dtype=float)
     # d_k = σ^k d̂_k, exact, without forming σ^k (which can overflow when d_k does not).
     coeffs = np.array([math.ldexp(c, e * k) for k, c in enumerate(ch)])
     return coeffs, PowerStack(S, ch, scale)
@@ -244,42 +241,15 @@ def rank_one_jacobian(powers: PowerStack, columns: np.ndarray, vectors: np.ndarr
     S, ch, scale = powers
     M = S.shape[1]
     # W[i, g] = e_(c_g)ᵀ Â^i u_g for i = 0..M-1, one batched matmul and one gather.
-    W = np.matmul(S[:M], vectors)[:, columns, _arange(vectors.shape[1], int)]
+    W = np.matmul(S[:M], vectors)[:, columns, np.arange(vectors.shape[1])]
     ext = np.array(ch[:M] + [0.0])
-    J = ext[_toeplitz_index(M)] @ W
+    J = ext[toeplitz_index(M)] @ W
     J *= -scale[:M, None]
     return J
 
 
-def _newton_lines(M: int, indent: str) -> list[str]:
-    """Newton's identities ``d_k = −(p_k + d_1 p_(k-1) + … + d_(k-1) p_1) / k`` as straight-line code.
-
-    Evaluated left to right: the operations of the loop in
-    :func:`charpoly_with_powers`, in the same order, without the loop overhead.
-    """
-    lines = []
-    if M:
-        lines.append(indent + "".join(f"p{i}, " for i in range(1, M + 1)) + "= p")
-    for k in range(1, M + 1):
-        terms = [f"p{k}"] + [f"d{j} * p{k - j}" for j in range(1, k)]
-        lines.append(f"{indent}d{k} = -({' + '.join(terms)}) / {k}")
-    lines.append(indent + "return [1.0" + "".join(f", d{k}" for k in range(1, M + 1)) + "]")
-    return lines
-
-
-def _compile(lines: list[str], name: str, namespace: dict[str, Any]) -> Any:
-    exec("\n".join(lines), namespace)  # noqa: S102 - generated from integers only
-    return namespace[name]
-
-
-@lru_cache(maxsize=32)
-def newton_identities_fn(M: int) -> Any:
-    """Newton's identities for one ``M`` unrolled: ``[p_1, …, p_M]`` ↦ ``[1, d_1, …, d_M]``."""
-    return _compile(["def newton(p):"] + _newton_lines(M, "    "), "newton", {})
-
-
 class PowerWorkspace:
-    """Work arrays of the hot-path coefficient evaluation for one ``M`` (one per thread).
+    """Work arrays of the hot-path coefficient evaluation for one ``M``.
 
     ``S`` has shape ((M+1)·M, M), rows ``iM … iM+M-1`` for ``A^i``, ``I`` in the
     first block (never overwritten); the caller writes ``vec(A)`` into
@@ -287,21 +257,23 @@ class PowerWorkspace:
     doubling (``⌈log2 M⌉`` dots, ``[A^(f+1) … A^(f+k)] = [A … A^k] A^f``: row
     blocks of a 2-D array are contiguous 2-D views, so each is a plain 2-D
     ``dot`` into a view made once here), gets the power sums
-    ``p_k = vec(A^k)·vec(I)`` in one more dot and the coefficients by Newton's
-    identities in Python floats (:func:`newton_identities_fn`).
+    ``p_k = vec(A^k)·vec(I)`` in one more dot and the coefficients by
+    :func:`newton_identities`.
 
     No σ scaling: scaling by a power of two is exact, so it would give the
     same bits unless a power overflows; then (non-finite power sums)
     :meth:`coefficients` returns None and the caller uses the scaled
-    :func:`charpoly_with_powers`.  Use :func:`workspace` to get the calling
-    thread's instance; the arrays are overwritten by the next evaluation.
+    :func:`charpoly_with_powers`.  The arrays are overwritten by the next
+    evaluation, so one user at a time: a :class:`ClosedLoop` owns one and
+    lends it through :meth:`try_acquire` / :meth:`release` (a caller that
+    does not get it builds a private one).
     """
 
-    __slots__ = ("M", "S", "A", "A_flat", "head", "steps", "trace_rows", "eye", "newton", "busy")
+    __slots__ = ("M", "S", "A", "A_flat", "head", "steps", "trace_rows", "eye", "toeplitz", "_lock")
 
     def __init__(self, M: int) -> None:
         self.M = M
-        self.busy = False  # set by the solver while it uses the arrays
+        self._lock = threading.Lock()
         S = np.zeros(((M + 1) * M, M))
         S[:M] = np.eye(M)
         self.S = S
@@ -318,7 +290,20 @@ class PowerWorkspace:
         self.steps = tuple(steps)
         self.trace_rows = S[M:].reshape(M, M * M)
         self.eye = np.eye(M).reshape(-1)
-        self.newton = newton_identities_fn(M)
+        self.toeplitz = toeplitz_index(M)
+
+    def try_acquire(self) -> bool:
+        """Take the arrays for one solve; False if another solve holds them (never blocks)."""
+        return self._lock.acquire(blocking=False)
+
+    def release(self) -> None:
+        """Give the arrays back (after :meth:`try_acquire` returned True)."""
+        self._lock.release()
+
+    @property
+    def busy(self) -> bool:
+        """True while a solve holds the arrays."""
+        return self._lock.locked()
 
     def coefficients(self) -> list[float] | None:
         """``[1, d1, …, dM]`` of the matrix in ``A`` (None if a power overflowed)."""
@@ -327,44 +312,32 @@ class PowerWorkspace:
         p = self.trace_rows.dot(self.eye).tolist()
         if not math.isfinite(sum(p)):
             return None
-        return self.newton(p)
+        return newton_identities(p)
 
 
-_TLS = threading.local()
-
-
-def workspace(M: int) -> PowerWorkspace:
-    """The calling thread's :class:`PowerWorkspace` for ``M`` (threads never share work arrays)."""
-    spaces = _TLS.__dict__
-    ws = spaces.get(M)
-    if ws is None:
-        ws = spaces[M] = PowerWorkspace(M)
-    return ws
-
-
-@lru_cache(maxsize=64)
-def _gather_index(M: int, columns: tuple[int, ...]) -> np.ndarray:
-    G = len(columns)
+def gather_index(M: int, columns: Any) -> np.ndarray:
+    """Flat indices of ``W[i, g] = e_(c_g)ᵀ A^i u_g`` in ``[I; A; …; A^(M-1)]·U`` (for :func:`stack_jacobian`)."""
     cols = np.asarray(columns, dtype=int)
+    G = cols.size
     idx = (np.arange(M)[:, None] * M + cols[None, :]) * G + np.arange(G)[None, :]
     idx.setflags(write=False)
     return idx
 
 
-def stack_jacobian(head: np.ndarray, coeffs: list[float], gather: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+def stack_jacobian(ws: PowerWorkspace, coeffs: list[float], gather: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     """``−J`` of :func:`rank_one_jacobian`, from the unscaled powers of a :class:`PowerWorkspace`.
 
-    ``head`` is ``[I; A; …; A^(M-1)]`` (shape (M·M, M)), so
+    ``ws.head`` is ``[I; A; …; A^(M-1)]`` (shape (M·M, M)), so
     ``W[i, g] = e_(c_g)ᵀ A^i u_g`` is one dot ``head · U`` and one gather
-    (``gather`` from ``_gather_index(M, columns)``), and
+    (``gather`` from :func:`gather_index`), and
     ``−J[k-1, g] = Σ_(i<k) d_(k-1-i) W[i, g]`` is one Toeplitz dot.  The sign
     is left to the caller (the solver flips its right-hand side instead).
     """
-    M = head.shape[1]
-    W = head.dot(vectors).take(gather)
+    M = ws.M
+    W = ws.head.dot(vectors).take(gather)
     ext = coeffs[:M]
     ext.append(0.0)
-    return np.array(ext).take(_toeplitz_index(M)).dot(W)
+    return np.array(ext).take(ws.toeplitz).dot(W)
 
 
 def charpoly_jacobian(A: np.ndarray, columns: np.ndarray, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -35,7 +35,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ._fast import maker
 from .errors import DimensionError, InvalidParameterError
 from .model import ModelStructure
 
@@ -62,9 +61,6 @@ class RLSUpdate:
     errors: np.ndarray
     rejected: bool
     reset: bool = False
-
-
-_new_update = maker(RLSUpdate)
 
 
 class RLSEstimator:
@@ -323,7 +319,7 @@ class RLSEstimator:
             self._reset_P()
             self.n_resets += 1
             reset = True
-        return _new_update(upd, np.array(el), False, reset)
+        return RLSUpdate(upd, np.array(el), False, reset)
 
     def _reset_P(self) -> None:  # noqa: N802
         """``P = I/k0`` for every output (back to the shared mode when possible); Θ kept."""

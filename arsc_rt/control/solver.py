@@ -2,8 +2,9 @@
 
 The characteristic polynomial of Φ̂(K) is affine in each gain separately, so a
 unit change of gain ``g`` gives Jacobian column ``g`` exactly:
-``J[:, g] = c(K + e_g) − c(K)`` (ARSC_NOTES §5).  :func:`place_poles` computes
-the whole Jacobian from the adjugate identity of
+``J[:, g] = c(K + e_g) − c(K)`` (docs/arsc.md, "Gain solve").
+:func:`place_poles_theta`, the one solver entry point, computes the whole
+Jacobian from the adjugate identity of
 :func:`~arsc_rt.control.charpoly.rank_one_jacobian` (the same numbers as
 differencing the stack of :meth:`ClosedLoop.perturbed_stack`, see
 :func:`unit_perturbation_jacobian`), i.e. from the powers of Φ̂(K) that the
@@ -12,12 +13,13 @@ For the seeds' choices of free gains Newton terminates in two steps plus one
 confirming evaluation.
 
 The solve is call-bound (a 7×7 problem; every numpy call costs a few
-microseconds), so the hot path is arranged around the number of calls:
+microseconds), so the hot path is arranged around the number of calls, with
+public numpy only:
 
 * ``vec Φ̂(K) = L [K; 1]`` with ``L`` straight from Θ through a precompiled
-  linear map (:meth:`ClosedLoop.operator_from_theta`), written into a
-  per-thread power workspace (:class:`~arsc_rt.control.charpoly.PowerWorkspace`:
-  ⌈log2 M⌉ doubling dots, one trace dot, Newton's identities unrolled);
+  linear map (:meth:`ClosedLoop.operator_from_theta`), written into the closed
+  loop's power workspace (:class:`~arsc_rt.control.charpoly.PowerWorkspace`:
+  ⌈log2 M⌉ doubling dots, one trace dot, Newton's identities in floats);
 * one Jacobian per solve in the usual case: singular values from the Gram
   matrix when it is well conditioned (``_singular_values``), an LU step when
   the Jacobian is square at full numerical rank, the minimum-norm step from an
@@ -26,7 +28,9 @@ microseconds), so the hot path is arranged around the number of calls:
   Jacobian (``_CHORD_MARGIN``); warm started from the last gains, a solve is
   typically one Jacobian, one or two steps and two or three evaluations;
 * no ``eigvals`` when the residual certifies that the closed loop's spectral
-  radius is that of the desired poles (``_certified_radius``).
+  radius is that of the desired poles (``_certified_radius``); the radius of
+  the desired poles travels with the coefficients
+  (:class:`DesiredCoefficients`), so the result depends on the arguments only.
 
 Trailing coefficients that are zero together with their Jacobian rows are
 structurally fixed modes at the origin (e.g. the cutting model with
@@ -45,101 +49,26 @@ from typing import Any
 
 import numpy as np
 
-from ._fast import maker
 from .charpoly import (
+    PowerStack,
     PowerWorkspace,
     charpoly_batch,
     charpoly_with_powers,
     poly_from_roots,
     rank_one_jacobian,
     stack_jacobian,
-    workspace,
 )
 from .errors import DimensionError, InvalidParameterError
 from .structure import ClosedLoop
 
 __all__ = [
+    "DesiredCoefficients",
     "PlacementResult",
     "desired_coefficients",
-    "place_poles",
     "place_poles_theta",
-    "solve_from_base",
     "unit_perturbation_jacobian",
 ]
 
-
-def _svd_public(J: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    return np.linalg.svd(J, full_matrices=False)
-
-
-def _svdvals_public(J: np.ndarray) -> np.ndarray:
-    return np.linalg.svd(J, compute_uv=False)
-
-
-def _solve_public(J: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.linalg.solve(J, b)
-
-
-def _eigvals_public(A: np.ndarray) -> np.ndarray:
-    return np.linalg.eigvals(A)
-
-
-def _eigvalsh_public(A: np.ndarray) -> np.ndarray:
-    return np.linalg.eigvalsh(A)
-
-
-def _select_lapack() -> tuple[Any, Any, Any, Any, Any]:
-    """LAPACK entry points for the hot path: ``svd``, ``svdvals``, ``solve``, ``eigvals``, ``eigvalsh``.
-
-    ``np.linalg.svd``/``solve``/``eigvals`` spend most of their time for 7×7
-    matrices in argument handling; their gufuncs are called directly when they
-    exist in this numpy and give the public functions' answers on a probe,
-    otherwise the public functions are used.  Inputs are checked finite before
-    the call (a singular ``solve`` is never attempted: it is only used at full
-    numerical rank).
-    """
-    try:
-        from numpy.linalg import _umath_linalg as lapack
-
-        svd_gufunc = lapack.svd_s
-        svdvals_gufunc = lapack.svd
-        solve_gufunc = lapack.solve1
-        eig_gufunc = lapack.eigvals
-        eigh_gufunc = lapack.eigvalsh_lo
-
-        def svd(J: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            return svd_gufunc(J, signature="d->ddd")
-
-        def svdvals(J: np.ndarray) -> np.ndarray:
-            return svdvals_gufunc(J, signature="d->d")
-
-        def solve(J: np.ndarray, b: np.ndarray) -> np.ndarray:
-            return solve_gufunc(J, b, signature="dd->d")
-
-        def eigvals(A: np.ndarray) -> np.ndarray:
-            return eig_gufunc(A, signature="d->D")
-
-        def eigvalsh(A: np.ndarray) -> np.ndarray:
-            return eigh_gufunc(A, signature="d->d")
-
-        probe = np.array([[4.0, 1.0, 0.5], [0.0, 3.0, 2.0], [1.0, 0.0, 1.0]])
-        rhs = np.array([1.0, -2.0, 0.5])
-        u, s, vt = svd(probe)
-        ref_s = np.linalg.svd(probe, compute_uv=False)
-        good = np.allclose((u * s) @ vt, probe, atol=1e-12) and np.allclose(s, ref_s, atol=1e-12)
-        good = good and np.allclose(svdvals(probe), ref_s, atol=1e-12)
-        good = good and np.allclose(solve(probe, rhs), np.linalg.solve(probe, rhs), atol=1e-12)
-        good = good and np.allclose(np.sort_complex(eigvals(probe)), np.sort_complex(np.linalg.eigvals(probe)))
-        gram = probe.T @ probe
-        good = good and np.allclose(eigvalsh(gram), np.linalg.eigvalsh(gram), atol=1e-12)
-        if good:
-            return svd, svdvals, solve, eigvals, eigvalsh
-    except (ImportError, AttributeError, TypeError, ValueError):
-        pass
-    return _svd_public, _svdvals_public, _solve_public, _eigvals_public, _eigvalsh_public
-
-
-_svd, _svdvals, _solve, _eigvals, _eigvalsh = _select_lapack()
 
 # Singular values from the Gram matrix: the eigenvalues of JᵀJ carry an absolute
 # error of about M·eps·σ_max², so σ_i = √λ_i has a relative error of about
@@ -150,35 +79,57 @@ _GRAM_SAFE = 1e-6
 
 def _singular_values(J: np.ndarray) -> list[float]:
     """Singular values of a square ``J``, descending (a list), cheaply when well conditioned."""
-    lam = _eigvalsh(J.T.dot(J)).tolist()
+    lam = np.linalg.eigvalsh(J.T.dot(J)).tolist()
     if lam and lam[0] > _GRAM_SAFE * lam[-1] and math.isfinite(lam[-1]):
         lam.reverse()
         return list(map(math.sqrt, lam))
-    return _svdvals(J).tolist()
+    return np.linalg.svd(J, compute_uv=False).tolist()
 
 
-def desired_coefficients(poles: Any) -> np.ndarray:
-    """Real coefficients ``[1, d1*, …, dM*]`` of ``Π(μ − p_i)``.
+class DesiredCoefficients(np.ndarray):
+    """Read-only target coefficients ``[1, d1*, …, dM*]`` that know the radius of their poles.
+
+    Made by :func:`desired_coefficients`; a plain ndarray in every other
+    respect.  ``pole_radius`` is ``ρ_d = max |p_i|`` of the poles the
+    coefficients came from and ``certificate_margin`` is ``(1 − ρ_d)^M / M``
+    (see ``_certified_radius``); both are None when ``ρ_d >= 1`` or ``M = 0``.
+    Any array derived from one (a slice, a copy, arithmetic) is a plain
+    target again (no radius), so a radius never outlives its coefficients.
+    Pickling keeps the radius (a request may cross a process boundary).
+    """
+
+    pole_radius: float | None
+    certificate_margin: float | None
+
+    def __array_finalize__(self, obj: Any) -> None:
+        self.pole_radius = None
+        self.certificate_margin = None
+
+    def __reduce__(self) -> Any:
+        rebuild, args, state = super().__reduce__()  # type: ignore[misc]
+        return rebuild, args, (state, self.pole_radius, self.certificate_margin)
+
+    def __setstate__(self, state: Any) -> None:
+        base, self.pole_radius, self.certificate_margin = state
+        super().__setstate__(base)
+
+
+def desired_coefficients(poles: Any) -> DesiredCoefficients:
+    """Real coefficients ``[1, d1*, …, dM*]`` of ``Π(μ − p_i)`` (read-only, with the poles' radius).
 
     Raises
     ------
     PoleError
         If a complex pole has no conjugate partner or a pole is not finite.
     """
-    coeffs = poly_from_roots(poles)
+    coeffs = poly_from_roots(poles).view(DesiredCoefficients)
     M = coeffs.size - 1
     radius = float(np.abs(np.asarray(poles, dtype=complex)).max()) if M else 0.0
     if M and radius < 1.0:
-        if len(_POLE_RADIUS) >= 4096:  # bounded: a long run with ever-changing poles
-            _POLE_RADIUS.clear()
-        _POLE_RADIUS[coeffs.tobytes()] = (radius, (1.0 - radius) ** M / M)
+        coeffs.pole_radius = radius
+        coeffs.certificate_margin = (1.0 - radius) ** M / M
+    coeffs.setflags(write=False)
     return coeffs
-
-
-# Radius ρ_d of the poles that produced each coefficient vector (keyed by the bytes
-# of the float64 array), so that the solver knows the roots of the desired
-# polynomial exactly, with the certificate margin (1 − ρ_d)^M / M of _certified_radius.
-_POLE_RADIUS: dict[bytes, tuple[float, float]] = {}
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -254,9 +205,6 @@ class PlacementResult:
         return {n: float(v) for n, v in zip(self.names, self.gains, strict=True)}
 
 
-_new_result = maker(PlacementResult)
-
-
 def _finite(a: np.ndarray) -> bool:
     # One reduction instead of isfinite + all: NaN and ±inf propagate into the sum.
     return math.isfinite(float(a.sum()))
@@ -284,79 +232,6 @@ def _count_fixed(coeffs: np.ndarray, J: np.ndarray, fixed_tol: float) -> int:
             break
         fixed += 1
     return fixed
-
-
-def _max_abs(a: np.ndarray) -> float:
-    # For the short vectors here a Python pass over tolist() beats two numpy calls.
-    return max(map(abs, a.tolist())) if a.size else 0.0
-
-
-def place_poles(
-    closed_loop: ClosedLoop,
-    Phi: Any,
-    Gamma: Any,
-    desired: Any,
-    warm_start: Any = None,
-    *,
-    max_iter: int = 8,
-    tol: float = 1e-10,
-    rank_rtol: float = 1e-10,
-    fixed_tol: float = 1e-11,
-) -> PlacementResult:
-    """Free gains that give Φ̂(K) the desired characteristic polynomial.
-
-    Parameters
-    ----------
-    closed_loop : ClosedLoop
-        Compiled structure.
-    Phi, Gamma : array_like
-        Plant realization (estimated model).
-    desired : array_like, shape (M+1,)
-        Target coefficients ``[1, d1*, …, dM*]`` (see :func:`desired_coefficients`).
-    warm_start : array_like, optional
-        Starting gains (e.g. the last accepted ones); zeros if omitted or not finite.
-    max_iter : int, default 8
-        Maximum Newton steps.
-    tol : float, default 1e-10
-        Convergence threshold on the max-abs coefficient error.
-    rank_rtol : float, default 1e-10
-        Singular values below ``rank_rtol · σ_max`` are treated as zero.
-    fixed_tol : float, default 1e-11
-        Relative threshold for detecting structurally fixed modes at the origin.
-
-    Returns
-    -------
-    PlacementResult
-        Never raises for ill-conditioned or singular problems.  ``condition``
-        and ``rank`` come from the last Jacobian evaluated: at the final gains
-        when no step was needed, otherwise at the start of the last Newton
-        step (a chord step after it reuses that Jacobian).
-
-    Raises
-    ------
-    DimensionError
-        If ``desired``, ``Phi``, ``Gamma`` or ``warm_start`` have the wrong size.
-    """
-    A0, U = closed_loop.base(Phi, Gamma)
-    return solve_from_base(
-        closed_loop, A0, U, desired, warm_start, max_iter=max_iter, tol=tol, rank_rtol=rank_rtol, fixed_tol=fixed_tol
-    )
-
-
-def place_poles_theta(
-    closed_loop: ClosedLoop,
-    theta: Any,
-    desired: Any,
-    warm_start: Any = None,
-    *,
-    max_iter: int = 8,
-    tol: float = 1e-10,
-    rank_rtol: float = 1e-10,
-    fixed_tol: float = 1e-11,
-) -> PlacementResult:
-    """:func:`place_poles` for model parameters Θ (uses the precompiled Θ map of the closed loop)."""
-    L, U = closed_loop.operator_from_theta(theta)
-    return _solve_core(closed_loop, L, U, desired, warm_start, max_iter, tol, rank_rtol, fixed_tol)
 
 
 # A chord step (the previous Jacobian reused) is taken only when the last Newton
@@ -397,45 +272,37 @@ def _evaluate(
     return ch, stack, (r if math.isfinite(r + sum(ch)) else math.inf)
 
 
-def _certified_radius(target_full: np.ndarray, target: list[float], residual: float, M: int) -> float | None:
+def _certified_radius(desired: np.ndarray, target: list[float], residual: float) -> float | None:
     """Radius of the desired poles if the residual proves it is the closed loop's, else None.
 
     When the residual is within ``tol`` the achieved polynomial ``a`` is the
     desired ``d`` up to ``δ = a − d`` with ``|δ_k| <= r``, so its roots are the
     desired poles up to their sensitivity to ``δ``; ``eigvals`` is no better
     (it has a backward error ``eps·‖Φ̂‖`` and seven poles at 0.21 come back
-    spread by 1e-2, ARSC_NOTES §5), so the known radius ``ρ_d`` of the desired
-    poles is reported instead of an eigenvalue computation.  It is only used
-    with a certificate that the loop is stable: for a root ``z`` of ``a`` with
-    ``|z| >= 1``, ``(|z| − ρ_d)^M <= |d(z)| = |δ(z)| <= r M |z|^(M-1)``, and
-    ``x (1 − ρ_d/x)^M`` grows with ``x``, so ``(1 − ρ_d)^M > M r`` excludes any
-    root on or outside the unit circle (more generally every root is within
+    spread by 1e-2, docs/arsc.md "Pitfalls"), so the known radius ``ρ_d`` of
+    the desired poles is reported instead of an eigenvalue computation.  It is
+    only used with a certificate that the loop is stable: for a root ``z`` of
+    ``a`` with ``|z| >= 1``, ``(|z| − ρ_d)^M <= |d(z)| = |δ(z)| <= r M |z|^(M-1)``,
+    and ``x (1 − ρ_d/x)^M`` grows with ``x``, so ``(1 − ρ_d)^M > M r`` excludes
+    any root on or outside the unit circle (more generally every root is within
     ``(M r)^(1/M)`` of the desired radius).  ``r`` includes an allowance for the
     rounding of the evaluation (``_EVAL_ROUNDING`` relative to the largest
-    desired coefficient).  Without the certificate (poles very close to
-    the unit circle, a large residual) or for coefficients that did not come
-    from :func:`desired_coefficients`, the caller computes the eigenvalues.
+    desired coefficient).  Without the certificate (poles very close to the
+    unit circle, a large residual) or for coefficients that are not a
+    :class:`DesiredCoefficients` with a radius, the caller computes the
+    eigenvalues.
     """
-    known = _POLE_RADIUS.get(target_full.tobytes())
-    if known is None:
+    if not isinstance(desired, DesiredCoefficients) or desired.pole_radius is None:
         return None
-    rho, margin = known  # margin = (1 − ρ_d)^M / M
-    return rho if margin > residual + _EVAL_ROUNDING * max(1.0, max(map(abs, target))) else None
+    margin = desired.certificate_margin  # (1 − ρ_d)^M / M
+    assert margin is not None
+    bound = residual + _EVAL_ROUNDING * max(1.0, max(map(abs, target)))
+    return desired.pole_radius if margin > bound else None
 
 
-def _solve_core(
-    closed_loop: ClosedLoop,
-    L: np.ndarray,
-    U: np.ndarray,
-    desired: Any,
-    warm_start: Any,
-    max_iter: int,
-    tol: float,
-    rank_rtol: float,
-    fixed_tol: float,
-) -> PlacementResult:
-    M, G = closed_loop.M, closed_loop.n_free
-    if type(desired) is np.ndarray and desired.ndim == 1 and desired.dtype == np.float64:
+def _check_target(M: int, desired: Any) -> tuple[np.ndarray, list[float]]:
+    """The desired coefficients as a float array (the caller's array when it is one) and ``[d1*, …, dM*]``."""
+    if isinstance(desired, np.ndarray) and desired.ndim == 1 and desired.dtype == np.float64:
         target_full = desired  # keep identity: AdaptiveServo checks results against its own array
     else:
         target_full = np.asarray(desired, dtype=float).ravel()
@@ -444,31 +311,186 @@ def _solve_core(
     target_list = target_full.tolist()
     if target_list[0] != 1.0:
         raise InvalidParameterError(f"desired must be monic (leading 1); got leading {target_full[0]!r}")
+    return target_full, target_list[1:]
+
+
+def _start(closed_loop: ClosedLoop, warm_start: Any) -> np.ndarray:
+    """``[K; 1]`` at the warm start, or at zero gains if there is none or it is not finite."""
+    if warm_start is not None:
+        Kx = np.concatenate((closed_loop.check_gains(warm_start), _ONE))
+        if math.isfinite(sum(Kx.tolist())):
+            return Kx
+    G = closed_loop.n_free
+    Kx = np.zeros(G + 1)
+    Kx[G] = 1.0
+    return Kx
+
+
+class _Jacobian:
+    """One Jacobian (fixed-mode rows removed) with its singular values and numerical rank."""
+
+    __slots__ = ("J", "factors", "sv", "rank", "fixed")
+
+    def __init__(self, J: np.ndarray, factors: Any, sv: list[float], rank: int, fixed: int) -> None:
+        self.J, self.factors, self.sv, self.rank, self.fixed = J, factors, sv, rank, fixed
+
+
+def _jacobian(
+    closed_loop: ClosedLoop,
+    ws: PowerWorkspace,
+    ch: list[float],
+    scaled: PowerStack | None,
+    U: np.ndarray,
+    rank_rtol: float,
+    fixed_tol: float,
+) -> _Jacobian | None:
+    """``NJ = −J`` at the coefficients just evaluated; None if it is not finite.
+
+    A result with no singular values (``sv == []``, rank 0) means the SVD failed
+    or gave non-finite values: the iteration stops there.
+    """
+    M = closed_loop.M
+    if scaled is None:
+        J = stack_jacobian(ws, ch, closed_loop._jacobian_gather, U)
+    else:
+        J = -rank_one_jacobian(scaled, closed_loop.columns, U)
+    Jf = J.ravel()
+    fro2 = float(Jf.dot(Jf))  # also the finiteness test of J
+    if not math.isfinite(fro2):
+        return None
+    # In the usual case the fixed-mode test fails on d_M alone.
+    thr = fixed_tol * max(1.0, math.sqrt(fro2))
+    fixed = _count_fixed(ch, J, fixed_tol) if abs(ch[M]) <= thr else 0
+    rows = M - fixed
+    Jr = J[:rows] if fixed else J
+    factors = None
+    try:
+        if rows == closed_loop.n_free:
+            svl = _singular_values(Jr)
+        else:  # not square: the minimum-norm step needs the factors
+            factors = np.linalg.svd(Jr, full_matrices=False)
+            svl = factors[1].tolist()
+    except np.linalg.LinAlgError:
+        return _Jacobian(Jr, None, [], 0, fixed)
+    if not svl or not math.isfinite(sum(svl)):
+        return _Jacobian(Jr, None, [], 0, fixed)
+    floor = rank_rtol * svl[0]
+    if svl[0] <= 0:
+        rank = 0
+    elif svl[-1] > floor:
+        rank = len(svl)
+    else:
+        rank = sum(1 for x in svl if x > floor)
+    return _Jacobian(Jr, factors, svl, rank, fixed)
+
+
+def _newton_step(jac: _Jacobian, ch: list[float], target: list[float]) -> tuple[np.ndarray, list[float]] | None:
+    """The step solving ``NJ Δ = achieved − desired`` (LU at full square rank, else minimum norm); None on failure."""
+    Jr, rank = jac.J, jac.rank
+    rows, G = Jr.shape
+    err = np.fromiter(map(operator.sub, ch[1:], target), float, rows)  # for NJ = −J
+    try:
+        if rank == rows == G:
+            step = np.linalg.solve(Jr, err)
+        else:
+            if jac.factors is None:
+                jac.factors = np.linalg.svd(Jr, full_matrices=False)
+            u_svd, s_full, vt = jac.factors
+            step = vt[:rank].T @ ((err @ u_svd[:, :rank]) / s_full[:rank])
+    except np.linalg.LinAlgError:
+        return None
+    stl = step.tolist()
+    if not math.isfinite(sum(stl)):
+        return None
+    return step, stl
+
+
+def _spectral_radius(L: np.ndarray, Kx: np.ndarray, M: int) -> float:
+    """``max |eigvals(Φ̂)|`` at the final gains (inf if Φ̂ is not finite or LAPACK fails)."""
+    A = L.dot(Kx).reshape(M, M)  # Φ̂ at the final gains (the workspace may hold other data)
+    if not _finite(A):
+        return math.inf
+    try:
+        return float(np.abs(np.linalg.eigvals(A)).max())
+    except np.linalg.LinAlgError:
+        return math.inf
+
+
+def place_poles_theta(
+    closed_loop: ClosedLoop,
+    theta: Any,
+    desired: Any,
+    warm_start: Any = None,
+    *,
+    max_iter: int = 8,
+    tol: float = 1e-10,
+    rank_rtol: float = 1e-10,
+    fixed_tol: float = 1e-11,
+) -> PlacementResult:
+    """Free gains that give Φ̂(K) of the model Θ the desired characteristic polynomial.
+
+    Per solve, typically: one coefficient evaluation and one Jacobian at the
+    warm start, singular values only (rank and condition), an LU step when the
+    Jacobian is square with full numerical rank (the minimum-norm SVD step
+    otherwise), one evaluation at the new gains and, if that is not yet within
+    ``tol``, a chord step reusing the same Jacobian when the Newton step
+    contracted strongly enough for one chord step to finish (see
+    ``_CHORD_MARGIN``), else a fresh Newton step.
+
+    Parameters
+    ----------
+    closed_loop : ClosedLoop
+        Compiled structure.
+    theta : array_like, shape (α, n_params)
+        Model parameters Θ (the estimate); mapped to Φ̂ through the closed
+        loop's precompiled linear map.
+    desired : array_like, shape (M+1,)
+        Target coefficients ``[1, d1*, …, dM*]``; from
+        :func:`desired_coefficients` they also carry the poles' radius.
+    warm_start : array_like, optional
+        Starting gains (e.g. the last accepted ones); zeros if omitted or not finite.
+    max_iter : int, default 8
+        Maximum Newton steps.
+    tol : float, default 1e-10
+        Convergence threshold on the max-abs coefficient error.
+    rank_rtol : float, default 1e-10
+        Singular values below ``rank_rtol · σ_max`` are treated as zero.
+    fixed_tol : float, default 1e-11
+        Relative threshold for detecting structurally fixed modes at the origin.
+
+    Returns
+    -------
+    PlacementResult
+        Never raises for ill-conditioned or singular problems.  ``condition``
+        and ``rank`` come from the last Jacobian evaluated: at the final gains
+        when no step was needed, otherwise at the start of the last Newton
+        step (a chord step after it reuses that Jacobian).  ``spectral_radius``
+        is the desired poles' radius when the residual certifies it (see
+        ``_certified_radius``), else ``max |eigvals(Φ̂)|``.
+
+    Raises
+    ------
+    DimensionError
+        If ``desired``, ``theta`` or ``warm_start`` have the wrong size.
+    InvalidParameterError
+        If ``desired`` is not monic or ``max_iter`` is not a non-negative integer.
+    """
+    M, G = closed_loop.M, closed_loop.n_free
+    target_full, target = _check_target(M, desired)
     if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 0:
         raise InvalidParameterError(f"max_iter must be a non-negative integer; got {max_iter!r}")
     max_iter = int(max_iter)
-    target = target_list[1:]
-    Kx = None  # [K; 1]: vec Φ̂(K) = L Kx
-    if warm_start is not None:
-        Kx = np.concatenate((closed_loop.check_gains(warm_start), _ONE))
-        k_list = Kx.tolist()
-        if not math.isfinite(sum(k_list)):
-            Kx = None
-    if Kx is None:
-        Kx = np.zeros(G + 1)
-        Kx[G] = 1.0
-        k_list = Kx.tolist()
-    # An upper bound of max|K| for the stagnation test (exact value only when it matters).
-    k_bound = max(map(abs, k_list))
+    L, U = closed_loop.operator_from_theta(theta)
+    Kx = _start(closed_loop, warm_start)  # [K; 1]: vec Φ̂(K) = L Kx
     K = Kx[:G]
-    ws = workspace(M)
-    if ws.busy:  # re-entered in this thread (a solve inside a solve): use a private one
+    # An upper bound of max|K| for the stagnation test (exact value only when it matters).
+    k_bound = max(map(abs, Kx.tolist()))
+    ws = closed_loop.workspace
+    owned = ws.try_acquire()
+    if not owned:  # another solve (another thread, or a solve inside a solve) holds it
         ws = PowerWorkspace(M)
-    ws.busy = True
     try:
-        svl: list[float] = []
-        rank = 0
-        fixed = 0
+        jac = None
         steps = 0
         if math.isfinite(sum(target)):
             ch, scaled, residual = _evaluate(L, Kx, ws, target)
@@ -476,63 +498,22 @@ def _solve_core(
             ch, scaled, residual = None, None, math.inf
         need_jacobian = True
         j_residual = math.inf
-        rows = M
-        Jr = None
-        factors = None
         while residual < math.inf:
             if need_jacobian:
-                # NJ = −J: the step solves NJ Δ = achieved − desired (= J Δ = desired − achieved).
-                if scaled is None:
-                    J = stack_jacobian(ws.head, ch, closed_loop._jacobian_gather, U)
-                else:
-                    J = -rank_one_jacobian(scaled, closed_loop.columns, U)
-                Jf = J.ravel()
-                fro2 = float(Jf.dot(Jf))  # also the finiteness test of J
-                if not math.isfinite(fro2):
+                new_jac = _jacobian(closed_loop, ws, ch, scaled, U, rank_rtol, fixed_tol)
+                if new_jac is None:
                     break
-                try:
-                    factors = None
-                    # In the usual case the fixed-mode test fails on d_M alone.
-                    thr = fixed_tol * max(1.0, math.sqrt(fro2))
-                    fixed = _count_fixed(ch, J, fixed_tol) if abs(ch[M]) <= thr else 0
-                    rows = M - fixed
-                    Jr = J[:rows] if fixed else J
-                    if rows == G:
-                        svl = _singular_values(Jr)
-                    else:  # not square: the minimum-norm step needs the factors
-                        factors = _svd(Jr)
-                        svl = factors[1].tolist()
-                except np.linalg.LinAlgError:
-                    svl, rank = [], 0
+                jac = new_jac
+                if not jac.sv:
                     break
-                if not svl or not math.isfinite(sum(svl)):
-                    svl, rank = [], 0
-                    break
-                floor = rank_rtol * svl[0]
-                if svl[0] <= 0:
-                    rank = 0
-                elif svl[-1] > floor:
-                    rank = len(svl)
-                else:
-                    rank = sum(1 for x in svl if x > floor)
                 need_jacobian = False
                 j_residual = residual
-            if residual <= tol or steps >= max_iter or rank == 0:
+            if residual <= tol or steps >= max_iter or jac.rank == 0:
                 break
-            err = np.fromiter(map(operator.sub, ch[1:], target), float, rows)  # for NJ = −J
-            try:
-                if rank == rows == G:
-                    step = _solve(Jr, err)
-                else:
-                    if factors is None:
-                        factors = _svd(Jr)
-                    u_svd, s_full, vt = factors
-                    step = vt[:rank].T @ ((err @ u_svd[:, :rank]) / s_full[:rank])
-            except np.linalg.LinAlgError:
+            found = _newton_step(jac, ch, target)
+            if found is None:
                 break
-            stl = step.tolist()
-            if not math.isfinite(sum(stl)):
-                break
+            step, stl = found
             K += step
             steps += 1
             ch, scaled, new_residual = _evaluate(L, Kx, ws, target)
@@ -548,24 +529,38 @@ def _solve_core(
                 need_jacobian = True
             residual = new_residual
     finally:
-        ws.busy = False
+        if owned:
+            ws.release()
+    return _result(closed_loop, L, Kx, ch, target_full, target, residual, jac, steps, tol)
 
+
+def _result(
+    closed_loop: ClosedLoop,
+    L: np.ndarray,
+    Kx: np.ndarray,
+    ch: list[float] | None,
+    target_full: np.ndarray,
+    target: list[float],
+    residual: float,
+    jac: _Jacobian | None,
+    steps: int,
+    tol: float,
+) -> PlacementResult:
+    """The :class:`PlacementResult` of a finished iteration (read-only arrays)."""
+    M, G = closed_loop.M, closed_loop.n_free
+    svl, rank, fixed = (jac.sv, jac.rank, jac.fixed) if jac is not None else ([], 0, 0)
     expected = min(G, M - fixed)
     condition = svl[0] / svl[rank - 1] if 0 < rank and rank >= expected else math.inf
     converged = residual <= tol
-    rho = _certified_radius(target_full, target, residual, M) if converged else None
-    if rho is not None:
-        spectral_radius = rho
-    else:
-        A = L.dot(Kx).reshape(M, M)  # Φ̂ at the final gains (the workspace may hold other data)
-        spectral_radius = float(np.abs(_eigvals(A)).max()) if _finite(A) else math.inf
-    gains = K.copy()
+    rho = _certified_radius(target_full, target, residual) if converged else None
+    spectral_radius = rho if rho is not None else _spectral_radius(L, Kx, M)
+    gains = Kx[:G].copy()
     gains.setflags(write=False)
     achieved = np.array(ch) if ch is not None else np.full(M + 1, np.nan)
     achieved.setflags(write=False)
     singular_values = np.array(svl)
     singular_values.setflags(write=False)
-    return _new_result(
+    return PlacementResult(
         gains,
         closed_loop.free_names,
         achieved,
@@ -579,38 +574,6 @@ def _solve_core(
         converged,
         fixed,
         singular_values,
-    )
-
-
-def solve_from_base(
-    closed_loop: ClosedLoop,
-    A0: np.ndarray,
-    U: np.ndarray,
-    desired: Any,
-    warm_start: Any = None,
-    *,
-    max_iter: int = 8,
-    tol: float = 1e-10,
-    rank_rtol: float = 1e-10,
-    fixed_tol: float = 1e-11,
-) -> PlacementResult:
-    """Newton iteration of :func:`place_poles` on ``Φ̂(K) = A0 + Σ K_g u_g e_(c_g)ᵀ``.
-
-    Per solve, typically: one coefficient evaluation and one Jacobian at the
-    warm start, singular values only (rank and condition), an LU step when the
-    Jacobian is square with full numerical rank (the minimum-norm SVD step
-    otherwise), one evaluation at the new gains and, if that is not yet within
-    ``tol``, a chord step reusing the same Jacobian when the Newton step
-    contracted strongly enough for one chord step to finish (see
-    ``_CHORD_MARGIN``), else a fresh Newton step.  ``condition`` and ``rank``
-    come from the last Jacobian evaluated.  ``spectral_radius`` is the desired
-    poles' radius when the residual certifies it (see ``_certified_radius``),
-    else ``max |eigvals(Φ̂)|``.
-    """
-    A0 = np.asarray(A0, dtype=float)
-    U = np.asarray(U, dtype=float)
-    return _solve_core(
-        closed_loop, closed_loop.operator(A0, U), U, desired, warm_start, max_iter, tol, rank_rtol, fixed_tol
     )
 
 

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from .charpoly import _gather_index
+from .charpoly import PowerWorkspace, gather_index
 from .errors import DimensionError, GainStructureError
 from .model import ModelStructure
 from .realization import output_matrix, realize
@@ -157,11 +157,6 @@ class GainStructure:
         return self._shape["s"]
 
     @property
-    def dims(self) -> dict[str, int]:
-        """``{"alpha", "beta", "pr", "s"}`` implied by the matrix shapes."""
-        return dict(self._shape)
-
-    @property
     def fixed_values(self) -> dict[str, np.ndarray]:
         """The matrices with free entries set to 0 (read-only arrays)."""
         return dict(self._fixed)
@@ -217,8 +212,11 @@ class ClosedLoop:
 
     Notes
     -----
-    The object is read-only after construction and keeps no work buffers, so
-    it can be shared by a control thread and a solver thread.
+    The object is read-only after construction, so it can be shared by a
+    control thread and a solver thread.  It owns one work buffer, the power
+    stack of the gain solver (:attr:`workspace`), which a solve takes with
+    :meth:`~arsc_rt.control.charpoly.PowerWorkspace.try_acquire`; a
+    concurrent solve that does not get it uses a private one.
     """
 
     def __init__(self, structure: ModelStructure, internal_model: InternalModel, gains: GainStructure) -> None:
@@ -260,7 +258,8 @@ class ClosedLoop:
         self.columns = cols
         self.columns.setflags(write=False)
         # Flat indices of W[i, g] = e_(c_g)ᵀ A^i u_g in [I; A; …; A^(M-1)]·U (solver hot path).
-        self._jacobian_gather = _gather_index(self.M, tuple(cols.tolist()))
+        self._jacobian_gather = gather_index(self.M, cols)
+        self.workspace = PowerWorkspace(self.M)
         self._u_static = u_static
         self._input_gain = np.array(input_gain, dtype=int)
         self._input_row = np.array(input_row, dtype=int)
@@ -287,18 +286,13 @@ class ClosedLoop:
         n_op = MM * (G + 1)
         zero = np.zeros((st.n_outputs, st.n_params))
         A0c, Uc = self.base(*realize(st, zero)[:2])
-        self._theta_const = np.concatenate([A0c.ravel(), Uc.ravel()])
         const_ext = np.concatenate([self.operator(A0c, Uc).ravel(), Uc.ravel()])
-        rows = np.empty((n_theta, MM + M * G))
         rows_ext = np.empty((n_theta, n_op + M * G))
         for q in range(n_theta):
             unit = zero.copy()
             unit.flat[q] = 1.0
             A0q, Uq = self.base(*realize(st, unit)[:2])
-            rows[q, :MM] = A0q.ravel() - A0c.ravel()
-            rows[q, MM:] = Uq.ravel() - Uc.ravel()
             rows_ext[q] = np.concatenate([self.operator(A0q, Uq).ravel(), Uq.ravel()]) - const_ext
-        self._theta_map = rows
         self._theta_map_ext = rows_ext
         self._theta_const_ext = const_ext
         self._n_op = n_op
@@ -371,14 +365,6 @@ class ClosedLoop:
             U[:nx, self._input_gain] = Gamma[:, self._input_row]
         return A0, U
 
-    def base_from_theta(self, theta: Any) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`base` straight from Θ through the precompiled linear map (one matmul)."""
-        th = self.structure.check_theta(theta)
-        v = th.reshape(-1) @ self._theta_map
-        v += self._theta_const
-        MM = self.M * self.M
-        return v[:MM].reshape(self.M, self.M), v[MM:].reshape(self.M, self.n_free)
-
     def compose(self, A0: np.ndarray, U: np.ndarray, gain_vector: np.ndarray) -> np.ndarray:
         """Φ̂(K) from :meth:`base` output: ``A0 + (U·diag K) E`` in one matmul."""
         return A0 + (U * gain_vector) @ self._select
@@ -410,10 +396,6 @@ class ClosedLoop:
         stack = np.broadcast_to(A, (G + 1, self.M, self.M)).copy()
         stack[np.arange(1, G + 1), :, self.columns] += U.T
         return stack
-
-    def realized(self, theta: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Convenience: :func:`~arsc_rt.control.realization.realize` for this model."""
-        return realize(self.structure, theta)
 
     def assemble_theta(self, theta: Any, gain_vector: Any) -> np.ndarray:
         """Φ̂(K) straight from model parameters Θ."""

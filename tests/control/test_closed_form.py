@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from arsc_rt.control import desired_coefficients, place_poles, realize
+from arsc_rt.control import desired_coefficients, place_poles_theta
 
 from .test_seed_vectors import ROBOT_CASES, ROBOT_ESTIMATE, ROBOT_OMEGA_RAD_PER_SAMPLE, robot_setup, robot_theta
 
@@ -75,8 +75,7 @@ def test_general_solver_matches_closed_form_on_random_estimates() -> None:
         poles = _random_poles(rng)
         d = desired_coefficients(poles)
         oracle = closed_form_gains(phi1, phi2, theta0, d[1:])
-        Phi, Gamma, _ = realize(structure, robot_theta(phi1, phi2, theta0))
-        result = place_poles(cl, Phi, Gamma, d)
+        result = place_poles_theta(cl, robot_theta(phi1, phi2, theta0), d)
         assert result.converged, (phi1, phi2, theta0, poles)
         for name, value in oracle.items():
             rel = abs(result.gain(name) - value) / max(1.0, abs(value))

@@ -1,7 +1,7 @@
 """The hot-path kernels of the control cycle against independent references.
 
 The cycle (RLS + next input + warm-started gain solve + acceptance) runs on
-specialised code paths: an unscaled power stack in a per-thread workspace, a
+specialised code paths: an unscaled power stack in the closed loop's workspace, a
 Jacobian of the opposite sign, singular values from the Gram matrix, LU and
 chord steps, a certified spectral radius, a shared covariance in RLS, a
 single matvec servo law.  Each is checked here against the straightforward
@@ -12,14 +12,18 @@ from __future__ import annotations
 
 import importlib
 import math
+import pickle
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from arsc_rt.control import (
     AdaptiveServo,
+    ClosedLoop,
     ControlStep,
+    DesiredCoefficients,
     ModelStructure,
     PlacementResult,
     RLSEstimator,
@@ -27,11 +31,9 @@ from arsc_rt.control import (
     ServoController,
     charpoly_minors,
     desired_coefficients,
-    place_poles,
     place_poles_theta,
     realize,
 )
-from arsc_rt.control._fast import maker
 
 from .test_seed_vectors import (
     CUTTING_CASES,
@@ -74,7 +76,7 @@ def test_newton_identities_are_the_loop_bit_for_bit() -> None:
             for j in range(k):
                 acc += ch[j] * p[k - 1 - j]
             ch.append(-acc / k)
-        assert charpoly_mod.newton_identities_fn(M)(p) == ch
+        assert charpoly_mod.newton_identities(p) == ch
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
@@ -82,7 +84,7 @@ def test_overflowing_powers_fall_back_to_the_scaled_evaluation() -> None:
     # tr(A^7) = 7e308 overflows, d_7 = −1e308 does not: only the scaled evaluation gets it.
     M = 7
     A = np.diag(np.full(M, 1e44)) + np.triu(np.full((M, M), 1e43), 1)
-    ws = charpoly_mod.workspace(M)
+    ws = charpoly_mod.PowerWorkspace(M)
     ws.A[...] = A
     assert ws.coefficients() is None
     expected = np.poly(np.full(M, 1e44))
@@ -101,14 +103,14 @@ def test_stack_jacobian_is_minus_the_rank_one_jacobian() -> None:
         Phi, Gamma, _ = realize(structure, theta)
         A0, U = cl.base(Phi, Gamma)
         rng = np.random.default_rng(12)
-        ws = charpoly_mod.workspace(cl.M)
+        ws = cl.workspace
         for _ in range(5):
             A = cl.compose(A0, U, rng.normal(scale=2.0, size=cl.n_free))
             ws.A[...] = A
             ch = ws.coefficients()
             coeffs, powers = charpoly_mod.charpoly_with_powers(A)
             ref = charpoly_mod.rank_one_jacobian(powers, cl.columns, U)
-            fast = charpoly_mod.stack_jacobian(ws.head, ch, cl._jacobian_gather, U)
+            fast = charpoly_mod.stack_jacobian(ws, ch, cl._jacobian_gather, U)
             np.testing.assert_allclose(-fast, ref, rtol=0, atol=1e-12 * max(1.0, np.abs(ref).max()))
             np.testing.assert_allclose(ch, coeffs, rtol=0, atol=1e-12 * max(1.0, np.abs(coeffs).max()))
 
@@ -145,33 +147,65 @@ def test_gram_singular_values_agree_with_the_svd_or_defer_to_it() -> None:
     assert solver._singular_values(J) == np.linalg.svd(J, compute_uv=False).tolist()
 
 
-def test_public_linalg_for_every_kernel_gives_the_same_results(monkeypatch: pytest.MonkeyPatch) -> None:
-    cases = []
-    for setup, theta, table in (
-        (cutting_setup, cutting_theta(), CUTTING_CASES),
-        (robot_setup, robot_theta(*ROBOT_ESTIMATE), ROBOT_CASES),
-    ):
-        structure, _, _, cl = setup()
-        Phi, Gamma, _ = realize(structure, theta)
-        for poles, _ in table.values():
-            cases.append((cl, Phi, Gamma, desired_coefficients(poles)))
-        cases.append((cl, Phi, Gamma, np.poly(np.full(cl.M, 0.4))))  # unregistered target: eigvals path
-    fast = [place_poles(*c) for c in cases]
-    for name in ("svd", "svdvals", "solve", "eigvals", "eigvalsh"):
-        monkeypatch.setattr(solver, f"_{name}", getattr(solver, f"_{name}_public"))
-    for c, f in zip(cases, fast, strict=True):
-        p = place_poles(*c)
-        np.testing.assert_allclose(p.gains, f.gains, rtol=1e-12, atol=1e-12)
-        assert p.condition == pytest.approx(f.condition, rel=1e-9)
-        assert p.spectral_radius == pytest.approx(f.spectral_radius, abs=1e-12)
-        assert (p.rank, p.iterations, p.converged) == (f.rank, f.iterations, f.converged)
+def test_results_depend_on_the_arguments_only_not_on_call_history() -> None:
+    # The same solve, first in a fresh interpreter state for these coefficients, then after
+    # many other solves: every field of the result is the same (no cache changes an answer).
+    structure, _, _, cl = cutting_setup()
+    rng = np.random.default_rng(31)
+    thetas = [cutting_theta() * (1 + rng.uniform(-0.05, 0.05, size=(2, 5))) for _ in range(4)]
+    poles = [[0.2 + 0.01 * i] * 7 for i in range(4)]
+    first = {}
+    for i, th in enumerate(thetas):
+        first[i] = place_poles_theta(ClosedLoop(*cutting_setup()[:3]), th, desired_coefficients(poles[i]))
+    for _ in range(3):
+        for j, th in enumerate(thetas):
+            for i in range(len(poles)):
+                place_poles_theta(cl, th, desired_coefficients(poles[i]), np.ones(cl.n_free))
+    for i, th in enumerate(thetas):
+        again = place_poles_theta(cl, th, desired_coefficients(poles[i]))
+        np.testing.assert_array_equal(again.gains, first[i].gains)
+        assert again.spectral_radius == first[i].spectral_radius
+        assert (again.condition, again.rank, again.iterations) == (
+            first[i].condition,
+            first[i].rank,
+            first[i].iterations,
+        )
+
+
+def test_the_radius_travels_with_the_coefficients() -> None:
+    structure, _, _, cl = cutting_setup()
+    d = desired_coefficients(CUTTING_CASES[1][0])
+    assert isinstance(d, DesiredCoefficients) and d.pole_radius == 0.21 and not d.flags.writeable
+    # Coefficients with the same values but no radius (a plain list, a copy, pickled and back):
+    # the radius comes from eigvals without the radius, from the poles with it.
+    plain = place_poles_theta(cl, cutting_theta(), d.tolist())
+    copied = place_poles_theta(cl, cutting_theta(), d.copy())
+    carried = place_poles_theta(cl, cutting_theta(), pickle.loads(pickle.dumps(d)))
+    known = place_poles_theta(cl, cutting_theta(), d)
+    assert known.spectral_radius == carried.spectral_radius == 0.21
+    eig = float(np.abs(np.linalg.eigvals(cl.assemble_theta(cutting_theta(), known.gains))).max())
+    assert plain.spectral_radius == copied.spectral_radius == pytest.approx(eig, abs=1e-12)
+    assert plain.spectral_radius != 0.21  # seven poles at 0.21 come back spread by eigvals
+    np.testing.assert_array_equal(plain.gains, known.gains)
+    assert d[1:].pole_radius is None and (d * 1.0).pole_radius is None
+
+
+def test_no_private_numpy_and_no_generated_code() -> None:
+    root = Path(__file__).resolve().parents[2]
+    hits = []
+    for sub in ("arsc_rt", "hal"):
+        for path in sorted((root / sub).rglob("*.py")):
+            for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+                if "_umath_linalg" in line or "exec(" in line:
+                    hits.append(f"{path.relative_to(root)}:{n}")
+    assert not hits
 
 
 def test_condition_is_the_two_norm_condition_of_the_jacobian() -> None:
     structure, _, _, cl = cutting_setup()
     Phi, Gamma, _ = realize(structure, cutting_theta())
     for poles, _ in CUTTING_CASES.values():
-        result = place_poles(cl, Phi, Gamma, desired_coefficients(poles), max_iter=0)
+        result = place_poles_theta(cl, cutting_theta(), desired_coefficients(poles), max_iter=0)
         J = solver.unit_perturbation_jacobian(cl, Phi, Gamma, np.zeros(cl.n_free))
         assert result.condition == pytest.approx(np.linalg.cond(J), rel=1e-9)
         np.testing.assert_allclose(result.singular_values, np.linalg.svd(J, compute_uv=False), rtol=1e-9)
@@ -231,7 +265,7 @@ def test_spectral_radius_is_the_desired_radius_when_certified() -> None:
     structure, _, _, cl = cutting_setup()
     Phi, Gamma, _ = realize(structure, cutting_theta())
     for poles, _ in CUTTING_CASES.values():
-        r = place_poles(cl, Phi, Gamma, desired_coefficients(poles))
+        r = place_poles_theta(cl, cutting_theta(), desired_coefficients(poles))
         assert r.converged
         rho_d = max(abs(complex(p)) for p in poles)
         assert r.spectral_radius == rho_d
@@ -246,12 +280,12 @@ def test_spectral_radius_uses_eigenvalues_without_a_certificate() -> None:
     Phi, Gamma, _ = realize(structure, robot_theta(*ROBOT_ESTIMATE))
     # Five poles at 0.995: (1 − ρ)^M / M is below the evaluation allowance, no certificate.
     for desired in (desired_coefficients([0.995] * 5), np.poly([0.5, 0.4, 0.3, 0.2, 0.1])):
-        r = place_poles(cl, Phi, Gamma, desired)
+        r = place_poles_theta(cl, robot_theta(*ROBOT_ESTIMATE), desired)
         assert r.converged
         eig = float(np.abs(np.linalg.eigvals(cl.assemble(Phi, Gamma, r.gains))).max())
         assert r.spectral_radius == pytest.approx(eig, abs=1e-12)
     # Not converged: eigenvalues too.
-    r = place_poles(cl, Phi, Gamma, desired_coefficients([0.5] * 5), max_iter=0)
+    r = place_poles_theta(cl, robot_theta(*ROBOT_ESTIMATE), desired_coefficients([0.5] * 5), max_iter=0)
     assert not r.converged
     assert r.spectral_radius == pytest.approx(np.abs(np.linalg.eigvals(cl.assemble(Phi, Gamma, r.gains))).max())
 
@@ -406,19 +440,14 @@ def test_limits_can_be_changed_and_are_read_only() -> None:
 # --------------------------------------------------------------------------- plumbing
 
 
-def test_fast_constructors_build_the_same_objects() -> None:
-    step = maker(ControlStep)(np.ones(1), False, None, True)
-    assert repr(step) == repr(ControlStep(np.ones(1), False, None, True))
-    assert type(step) is ControlStep and vars(step).keys() == vars(ControlStep(np.ones(1), False, None)).keys()
-    upd = maker(RLSUpdate)(np.ones(2, dtype=bool), np.zeros(2), False, True)
-    assert repr(upd) == repr(RLSUpdate(np.ones(2, dtype=bool), np.zeros(2), False, True))
-    with pytest.raises(Exception):
-        step.u = np.zeros(1)  # still frozen
+def test_results_are_read_only_frozen_objects() -> None:
     structure, _, _, cl = cutting_setup()
     r = place_poles_theta(cl, cutting_theta(), desired_coefficients(CUTTING_CASES[1][0]))
     assert isinstance(r, PlacementResult)
     assert not r.gains.flags.writeable and not r.achieved.flags.writeable
     assert r.as_dict() == {n: float(v) for n, v in zip(r.names, r.gains, strict=True)}
+    with pytest.raises(Exception):
+        r.residual = 0.0  # frozen
 
 
 def test_solves_in_threads_use_their_own_workspaces() -> None:
@@ -485,4 +514,4 @@ def test_a_solve_inside_a_solve_does_not_share_the_workspace(monkeypatch: pytest
     outer = place_poles_theta(cl, cutting_theta(), d1)
     np.testing.assert_array_equal(outer.gains, expected_outer.gains)
     np.testing.assert_array_equal(inner[0].gains, expected_inner.gains)
-    assert not charpoly_mod.workspace(cl.M).busy
+    assert not cl.workspace.busy

@@ -18,7 +18,7 @@ from arsc_rt.control import (
     charpoly_minors,
     charpoly_jacobian,
     desired_coefficients,
-    place_poles,
+    place_poles_theta,
     realize,
     unit_perturbation_jacobian,
 )
@@ -144,7 +144,7 @@ def test_robot_table(case: int) -> None:
     structure, _, _, cl = robot_setup()
     poles, expected = ROBOT_CASES[case]
     Phi, Gamma, _ = realize(structure, robot_theta(*ROBOT_ESTIMATE))
-    result = place_poles(cl, Phi, Gamma, desired_coefficients(poles))
+    result = place_poles_theta(cl, robot_theta(*ROBOT_ESTIMATE), desired_coefficients(poles))
     assert result.converged and result.residual <= 1e-10
     assert result.iterations <= 3
     for name, value in expected.items():
@@ -159,7 +159,7 @@ def test_cutting_table(case: int) -> None:
     poles, expected = CUTTING_CASES[case]
     assert len(poles) == cl.M
     Phi, Gamma, _ = realize(structure, cutting_theta())
-    result = place_poles(cl, Phi, Gamma, desired_coefficients(poles))
+    result = place_poles_theta(cl, cutting_theta(), desired_coefficients(poles))
     assert result.converged and result.residual <= 1e-10
     assert result.iterations <= 3
     assert result.rank == result.expected_rank == 7 and result.fixed_modes == 0
@@ -172,9 +172,8 @@ def test_cutting_table(case: int) -> None:
 def test_cutting_gamma01_is_fixed_by_top_coefficient_000_eq25() -> None:
     structure, _, _, cl = cutting_setup()
     poles, _ = CUTTING_CASES[1]
-    Phi, Gamma, _ = realize(structure, cutting_theta())
     d1 = desired_coefficients(poles)[1]
-    result = place_poles(cl, Phi, Gamma, desired_coefficients(poles))
+    result = place_poles_theta(cl, cutting_theta(), desired_coefficients(poles))
     # 000 eq. 25: γ01 = φ111 + φ122 − 1 − γ03 − d1*
     assert result.gain("g01") == pytest.approx(CUT_PHI1[0, 0] + CUT_PHI1[1, 1] - 1 - 0.1 - d1, abs=1e-12)
 

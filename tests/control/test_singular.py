@@ -15,7 +15,6 @@ from arsc_rt.control import (
     ModelStructure,
     charpoly_minors,
     desired_coefficients,
-    place_poles,
     place_poles_theta,
     realize,
 )
@@ -27,8 +26,7 @@ CASE2_POLES = [0.3] * 7
 
 def test_case2_is_reported_ill_conditioned() -> None:
     structure, _, _, cl = cutting_setup()
-    Phi, Gamma, _ = realize(structure, cutting_theta())
-    result = place_poles(cl, Phi, Gamma, desired_coefficients(CASE2_POLES))
+    result = place_poles_theta(cl, cutting_theta(), desired_coefficients(CASE2_POLES))
     policy = AcceptancePolicy()
     # γ01 = γ02 + γ03 = 0.6 is forced by d1*, where the gain equations are singular.
     assert result.gain("g01") == pytest.approx(0.6, abs=1e-5)
@@ -46,10 +44,9 @@ def test_structural_singularities_of_eq32(gamma01: float) -> None:
     rng = np.random.default_rng(int(gamma01 * 10))
     for _ in range(3):
         theta = cutting_theta() * (1 + rng.uniform(-0.3, 0.3, size=(2, 5)))
-        Phi, Gamma, _ = realize(structure, theta)
         k = rng.normal(size=cl.n_free)
         k[cl.free_names.index("g01")] = gamma01
-        result = place_poles(cl, Phi, Gamma, desired_coefficients([0.3] * 7), warm_start=k, max_iter=0)
+        result = place_poles_theta(cl, theta, desired_coefficients([0.3] * 7), warm_start=k, max_iter=0)
         assert result.rank < result.expected_rank
         assert math.isinf(result.condition)
 
@@ -117,23 +114,6 @@ def test_non_finite_model_never_raises() -> None:
     structure, _, _, cl = cutting_setup()
     theta = cutting_theta()
     theta[1, 0] = np.nan
-    Phi, Gamma, _ = realize(structure, theta)
-    result = place_poles(cl, Phi, Gamma, desired_coefficients([0.21] * 7), warm_start=[np.inf] * 7)
+    result = place_poles_theta(cl, theta, desired_coefficients([0.21] * 7), warm_start=[np.inf] * 7)
     assert not result.converged and math.isinf(result.residual)
     assert not AcceptancePolicy().judge(result).accepted
-
-
-def test_public_linalg_fallback_gives_the_same_gains(monkeypatch: pytest.MonkeyPatch) -> None:
-    import sys
-
-    solver = sys.modules["arsc_rt.control.solver"]
-    structure, _, _, cl = cutting_setup()
-    Phi, Gamma, _ = realize(structure, cutting_theta())
-    d = desired_coefficients(CUTTING_CASES[3][0])
-    fast = place_poles(cl, Phi, Gamma, d)
-    monkeypatch.setattr(solver, "_svd", solver._svd_public)
-    monkeypatch.setattr(solver, "_eigvals", solver._eigvals_public)
-    public = place_poles(cl, Phi, Gamma, d)
-    np.testing.assert_allclose(public.gains, fast.gains, rtol=1e-12, atol=1e-12)
-    assert public.spectral_radius == pytest.approx(fast.spectral_radius, abs=1e-12)
-    assert public.condition == pytest.approx(fast.condition, rel=1e-9)
