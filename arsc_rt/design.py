@@ -51,6 +51,7 @@ def design(cfg: JobConfig) -> dict[str, Any]:
         "assumptions": {
             "ok": report.ok,
             "problems": list(report.problems),
+            "notes": list(report.notes),
             "plant_spectral_radius": float(report.spectral_radius),
             "jury_stable": bool(report.jury_stable),
             "controllability_rank": int(report.controllability_rank),
@@ -70,6 +71,8 @@ def format_design(rep: dict[str, Any]) -> str:
     lines.append(f"  assumptions: {'ok' if a['ok'] else 'PROBLEMS'}")
     for p in a["problems"]:
         lines.append(f"    - {p}")
+    for note in a.get("notes", []):
+        lines.append(f"    - {note}")
     lines.append(f"  plant spectral radius {a['plant_spectral_radius']:.4g} (Jury {'stable' if a['jury_stable'] else 'unstable'}),"
                  f" ctrb rank {a['controllability_rank']}/{a['expected_rank']}, obsv rank {a['observability_rank']}/{a['expected_rank']}")
     lines.append("  gains: " + ", ".join(f"{k} = {v:.6g}" for k, v in rep["free_gains"].items()))

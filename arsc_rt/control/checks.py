@@ -123,9 +123,21 @@ def transmission_zeros(Phi: Any, Gamma: Any, Cm: Any, *, radius: float = 1.0) ->
     return np.roots(coeffs) if coeffs.size > 1 else np.zeros(0, dtype=complex)
 
 
+# The wording of an assumption that fails only through the model's intended fixed modes.
+FIXED_MODE_OK = "ok (fixed mode z = 0, stabilizable)"
+
+
 @dataclass(frozen=True)
 class AssumptionReport:
-    """Result of :func:`assumption_report`; ``ok`` is True iff ``problems`` is empty."""
+    """Result of :func:`assumption_report`; ``ok`` is True iff ``problems`` is empty.
+
+    ``notes`` lists what departs from the textbook assumptions only through
+    intended fixed modes: modes at z = 0 that no gain moves (e.g. the cutting
+    model with ``rank B0 < α`` and a total delay above one, docs/arsc.md
+    "Fixed modes at the origin").  Each stays a closed-loop pole at the origin,
+    which is stable, so each note ends with :data:`FIXED_MODE_OK`.
+    ``fixed_modes_at_origin`` counts them.
+    """
 
     spectral_radius: float
     jury_stable: bool
@@ -143,11 +155,87 @@ class AssumptionReport:
     M: int | None = None
     generic_gain_rank: int | None = None
     problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    fixed_modes_at_origin: int = 0
 
     @property
     def ok(self) -> bool:
-        """True if every assumption holds."""
+        """True if every assumption holds (intended fixed modes at z = 0 included)."""
         return not self.problems
+
+
+def _controllability(Phi: np.ndarray, Gamma: np.ndarray, eig: np.ndarray) -> tuple[int, int, str | None, bool]:
+    """``(rank, fixed modes at z = 0, line, is_problem)`` of the controllability check.
+
+    When all uncontrollable modes are at z = 0 the rank deficit is the number
+    of intended fixed modes at the origin: a note, not a problem.  Otherwise
+    the PBH test locates them (the eigenvalues λ with ``rank [λI − Φ, Γ] < nx``).
+    """
+    nx = Phi.shape[0]
+    ctrb = np.hstack([np.linalg.matrix_power(Phi, k) @ Gamma for k in range(nx)])
+    rc = _rank(ctrb)
+    if rc == nx:
+        return rc, 0, None, False
+    # Every uncontrollable mode is at z = 0 iff Φ is nilpotent on the quotient by the
+    # controllable subspace, i.e. Φ^nx maps into it (exact, unlike locating a multiple
+    # eigenvalue at 0, which eigvals spreads by eps^(1/k)).
+    if _rank(np.hstack([ctrb, np.linalg.matrix_power(Phi, nx)])) == rc:
+        n_fixed = nx - rc
+        modes = "mode" if n_fixed == 1 else f"{n_fixed} modes"
+        return rc, n_fixed, f"controllability: rank {rc} < {nx}, {modes} at z = 0: {FIXED_MODE_OK}", False
+    stuck = sorted(
+        {
+            complex(round(z.real, 9), round(z.imag, 9))
+            for z in eig
+            if _rank(np.hstack([z * np.eye(nx) - Phi, Gamma.astype(complex)])) < nx
+        },
+        key=abs,
+    )
+    where = ", ".join(f"{z.real:.4g}" if z.imag == 0 else f"{z:.4g}" for z in stuck)
+    verdict = "stabilizable" if all(abs(z) < 1 for z in stuck) else "NOT stabilizable"
+    line = (
+        f"(Φ, Γ) is not controllable: rank {rc} < {nx}; uncontrollable mode(s) at z = {where} "
+        f"({verdict}: each stays a closed-loop pole)"
+    )
+    return rc, 0, line, True
+
+
+def _gain_equations(
+    closed_loop: ClosedLoop, Phi: np.ndarray, Gamma: np.ndarray, fixed: int
+) -> tuple[int, list[str], list[str]]:
+    """Generic rank of the gain equations, with ``(problems, notes)``.
+
+    ``fixed`` modes at z = 0 need no gain: ``M − fixed`` free gains and a
+    generic rank of ``min(G, M − fixed)`` are what a well-posed problem has.
+    """
+    n_free, m_total = closed_loop.n_free, closed_loop.M
+    problems: list[str] = []
+    notes: list[str] = []
+    movable = m_total - fixed
+    if n_free < movable:
+        problems.append(f"only {n_free} free gains for M={m_total} closed-loop coefficients")
+    elif n_free < m_total:
+        notes.append(f"free gains: {n_free} for M={m_total} coefficients, {fixed} fixed at z = 0: {FIXED_MODE_OK}")
+    k = np.random.default_rng(0).normal(size=n_free)
+    generic = _rank(unit_perturbation_jacobian(closed_loop, Phi, Gamma, k), 1e-10)
+    if generic < min(n_free, movable):
+        problems.append(f"gain equations have generic rank {generic} < {min(n_free, movable)} (fixed modes)")
+    elif generic < min(n_free, m_total):
+        notes.append(f"gain equations: generic rank {generic} < {min(n_free, m_total)}: {FIXED_MODE_OK}")
+    return generic, problems, notes
+
+
+def _zeros_at_modes(
+    structure: ModelStructure, Phi: np.ndarray, Gamma: np.ndarray, Cm: np.ndarray, internal_model: InternalModel,
+    mode_tol: float,
+) -> tuple[np.ndarray | None, tuple[complex, ...]]:
+    """Transmission zeros (square systems only, else None) and those at a reference mode."""
+    if structure.n_outputs != structure.n_inputs:
+        return None, ()
+    zeros = transmission_zeros(Phi, Gamma, Cm)
+    modes = internal_model.modes()
+    at_modes = tuple(complex(z) for z in zeros if np.any(np.abs(modes - z) <= mode_tol) or not np.isfinite(z))
+    return zeros, at_modes
 
 
 def assumption_report(
@@ -169,8 +257,9 @@ def assumption_report(
     internal_model : InternalModel
         Reference/disturbance modes (for the transmission-zero check).
     closed_loop : ClosedLoop, optional
-        If given, also check that there are at least ``M`` free gains and that
-        the gain equations have full rank at a generic (seeded random) gain vector.
+        If given, also check that there are at least ``M`` free gains (less
+        the fixed modes at z = 0) and that the gain equations have full rank
+        at a generic (seeded random) gain vector.
     mode_tol : float, default 1e-6
         Distance below which a transmission zero counts as a reference mode.
 
@@ -181,28 +270,16 @@ def assumption_report(
     Phi, Gamma, Cm = realize(structure, theta)
     nx = Phi.shape[0]
     problems: list[str] = []
+    notes: list[str] = []
     eig = np.linalg.eigvals(Phi)
     rho = float(np.abs(eig).max())
     jury = jury_stable(charpoly(Phi))
-    agrees = jury == (rho < 1.0)
     if not jury:
         problems.append(f"plant estimate is not stable (spectral radius {rho:.4g}, Jury test fails)")
-    ctrb = np.hstack([np.linalg.matrix_power(Phi, k) @ Gamma for k in range(nx)])
-    obsv = np.vstack([Cm @ np.linalg.matrix_power(Phi, k) for k in range(nx)])
-    rc, ro = _rank(ctrb), _rank(obsv)
-    if rc < nx:
-        # PBH test: the eigenvalues λ with rank [λI − Φ, Γ] < nx are the modes no gain can move.
-        stuck = sorted(
-            {complex(round(z.real, 9), round(z.imag, 9)) for z in eig
-             if _rank(np.hstack([z * np.eye(nx) - Phi, Gamma.astype(complex)])) < nx},
-            key=abs,
-        )
-        where = ", ".join(f"{z.real:.4g}" if z.imag == 0 else f"{z:.4g}" for z in stuck)
-        verdict = "stabilizable" if all(abs(z) < 1 for z in stuck) else "NOT stabilizable"
-        problems.append(
-            f"(Φ, Γ) is not controllable: rank {rc} < {nx}; uncontrollable mode(s) at z = {where} "
-            f"({verdict}: each stays a closed-loop pole)"
-        )
+    rc, fixed, line, is_problem = _controllability(Phi, Gamma, eig)
+    if line is not None:
+        (problems if is_problem else notes).append(line)
+    ro = _rank(np.vstack([Cm @ np.linalg.matrix_power(Phi, k) for k in range(nx)]))
     if ro < nx:
         problems.append(f"(C_m, Φ) is not observable: rank {ro} < {nx}")
     _, B = split_theta(structure, theta)
@@ -212,28 +289,19 @@ def assumption_report(
     ge = structure.n_outputs >= structure.n_regulated
     if not ge:
         problems.append(f"fewer measured outputs ({structure.n_outputs}) than regulated ({structure.n_regulated})")
-    zeros = None
-    at_modes: tuple[complex, ...] = ()
-    if structure.n_outputs == structure.n_inputs:
-        zeros = transmission_zeros(Phi, Gamma, Cm)
-        modes = internal_model.modes()
-        at_modes = tuple(complex(z) for z in zeros if np.any(np.abs(modes - z) <= mode_tol) or not np.isfinite(z))
-        if at_modes:
-            problems.append(f"transmission zeros {at_modes} coincide with reference modes {modes.tolist()}")
+    zeros, at_modes = _zeros_at_modes(structure, Phi, Gamma, Cm, internal_model, mode_tol)
+    if at_modes:
+        problems.append(f"transmission zeros {at_modes} coincide with reference modes {internal_model.modes().tolist()}")
     n_free = m_total = generic = None
     if closed_loop is not None:
         n_free, m_total = closed_loop.n_free, closed_loop.M
-        if n_free < m_total:
-            problems.append(f"only {n_free} free gains for M={m_total} closed-loop coefficients")
-        k = np.random.default_rng(0).normal(size=n_free)
-        J = unit_perturbation_jacobian(closed_loop, Phi, Gamma, k)
-        generic = _rank(J, 1e-10)
-        if generic < min(n_free, m_total):
-            problems.append(f"gain equations have generic rank {generic} < {min(n_free, m_total)} (fixed modes)")
+        generic, gain_problems, gain_notes = _gain_equations(closed_loop, Phi, Gamma, fixed)
+        problems += gain_problems
+        notes += gain_notes
     return AssumptionReport(
         spectral_radius=rho,
         jury_stable=jury,
-        jury_agrees=bool(agrees),
+        jury_agrees=bool(jury == (rho < 1.0)),
         controllability_rank=rc,
         observability_rank=ro,
         expected_rank=nx,
@@ -247,6 +315,8 @@ def assumption_report(
         M=m_total,
         generic_gain_rank=generic,
         problems=problems,
+        notes=notes,
+        fixed_modes_at_origin=fixed,
     )
 
 

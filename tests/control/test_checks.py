@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 
 from arsc_rt.control import InternalModel, ModelStructure, assumption_report, transmission_zeros
+from arsc_rt.control import ClosedLoop, GainStructure
+from arsc_rt.control.checks import FIXED_MODE_OK
 
-from .test_seed_vectors import ROBOT_ESTIMATE, cutting_setup, cutting_theta, robot_setup, robot_theta
+from .test_seed_vectors import ROBOT_ESTIMATE, cutting_gains, cutting_setup, cutting_theta, robot_setup, robot_theta
+from .test_singular import _structured_theta
 
 
 def test_seed_estimates_satisfy_the_assumptions() -> None:
@@ -45,15 +48,53 @@ def test_problems_are_reported() -> None:
     assert "NOT stabilizable" in text
 
 
-def test_uncontrollable_modes_are_located() -> None:
-    from .test_seed_vectors import cutting_theta
-
+def test_fixed_modes_at_the_origin_read_ok() -> None:
     # The structured cutting model (n = 1, θ01 = 0, d_total = 2): B0 of rank 1 < α leaves one
-    # mode at z = 0 that no gain moves (ARSC_NOTES §5), which is harmless.
+    # mode at z = 0 that no gain moves (docs/arsc.md, "Fixed modes at the origin"), which is
+    # intended and harmless: a note ending "ok (fixed mode z = 0, stabilizable)", not a problem.
     structure = ModelStructure(n_outputs=2, n_inputs=1, n=1)
-    theta = cutting_theta()[:, [0, 1, 4]]
-    text = " ".join(assumption_report(structure, theta, InternalModel.constant()).problems)
-    assert "uncontrollable mode(s) at z = 0 (stabilizable" in text, text
+    rng = np.random.default_rng(5)
+    for scale in (1.0, *rng.uniform(0.5, 1.5, size=3)):
+        theta = cutting_theta()[:, [0, 1, 4]] * scale
+        report = assumption_report(structure, theta, InternalModel.constant())
+        assert report.ok, report.problems
+        assert report.fixed_modes_at_origin == 1 and report.controllability_rank == report.expected_rank - 1
+        assert [n.endswith(FIXED_MODE_OK) for n in report.notes] == [True], report.notes
+    assert FIXED_MODE_OK == "ok (fixed mode z = 0, stabilizable)"
+
+
+@pytest.mark.parametrize("depth", [0.2, 0.5, 1.0])
+def test_the_gain_check_allows_for_the_fixed_modes(depth: float) -> None:
+    # The reference job's shape (n = 1, d_total = 2, seven coefficients): the gain equations
+    # lose exactly the rank of the one fixed mode, so that is a note too.
+    structure = ModelStructure(n_outputs=2, n_inputs=1, n=1, m=0, d=1)
+    cl = ClosedLoop(structure, InternalModel.constant(), cutting_gains())
+    report = assumption_report(structure, _structured_theta(depth), InternalModel.constant(), cl)
+    assert report.ok, report.problems
+    assert report.fixed_modes_at_origin == 1 and report.generic_gain_rank == cl.M - 1
+    assert len(report.notes) == 2 and all(n.endswith(FIXED_MODE_OK) for n in report.notes), report.notes
+    # A rank loss beyond the fixed mode stays a problem: with g01 fixed at 0 the six gains
+    # still count enough for the six movable coefficients, but their equations lose a rank.
+    fewer = GainStructure(
+        G0=[[0.0, 0.5], [0.0, 0.1]], G1=[["g11", 1.0], [0.0, "g13"]], G2=[[1.0], ["g22"]],
+        Ky=[["g31", "g32"]], Ke=[[1.0, 1.0]], Kn=[["k"]],
+    )
+    cl5 = ClosedLoop(structure, InternalModel.constant(), fewer)
+    short = assumption_report(structure, _structured_theta(depth), InternalModel.constant(), cl5)
+    assert not short.ok and short.generic_gain_rank == cl5.M - 2, short.problems
+    assert short.problems == ["gain equations have generic rank 5 < 6 (fixed modes)"]
+
+
+def test_uncontrollable_modes_off_the_origin_stay_problems() -> None:
+    # Output 1 does not see the input: its own mode (−0.3 or −0.6) can be moved by no gain.
+    structure = ModelStructure(n_outputs=2, n_inputs=1, n=1)
+    for a1 in (0.3, 0.6):
+        theta = np.array([[-0.5, 0.0, 1.0], [0.0, -a1, 0.0]])
+        report = assumption_report(structure, theta, InternalModel.constant())
+        assert not report.ok and report.fixed_modes_at_origin == 0 and not report.notes
+        text = " ".join(report.problems)
+        assert f"uncontrollable mode(s) at z = 0, {-a1:.4g} (stabilizable" in text, text
+        assert FIXED_MODE_OK not in text
 
 
 def test_transmission_zero_at_a_reference_mode_is_flagged() -> None:
