@@ -1,34 +1,29 @@
 """Recursive least squares with dead zone, covariance reset, forgetting and masks.
 
-Per output ``i`` (001 eq. 37–38, ARSC_NOTES §1)::
+Per output ``i`` (001 eq. 37–38, docs/arsc.md "Estimation")::
 
     e = y_i − φᵀθ_i ;  s = λ_i + φᵀ P_i φ
     if e²/s > δ²:  θ_i += P_i φ e / s ;  P_i = (P_i − P_i φ φᵀ P_i / s) / λ_i
 
 with λ_i = 1 in the seeds.  All outputs share φ, so the α covariances and
-estimates are one stack ``Z`` of shape ``(α, p+1, p)``, ``Z_i = [P_i; θ_iᵀ]``,
-updated with batched numpy in about a dozen calls: ``v_i = Z_i φ = [Pφ; φᵀθ_i]``
-gives the gain direction and the prediction at once, and with
-``u_i = [Pφ; −e] / √s`` the whole update is the rank-one downdate
-``Z_i ← Z_i − u_i (Pφ/√s)ᵀ``, i.e. ``P − w wᵀ`` with ``w = Pφ/√s`` (exactly
-symmetric in floating point, ``w_j w_k == w_k w_j``) and
-``θ + (e/√s) w = θ + Pφ e / s``.  When all outputs have one mask and one
-forgetting factor (and no dead zone has let some update and others not), the
-covariance update does not depend on ``y``, so all ``P_i`` are equal: then one
-``P`` is kept, ``Zs = [P; Θ]`` of shape ``(p+α, p)``, and a sample is a handful
-of 2-D calls (the same arithmetic).  Positive definiteness is checked on the
+estimates are one stack ``Z`` of shape ``(α, p+1, p)``, ``Z_i = [P_i; θ_iᵀ]``
+(the one layout of the estimator), updated with batched numpy in about a
+dozen calls: ``v_i = Z_i φ = [Pφ; φᵀθ_i]`` gives the gain direction and the
+prediction at once, and with ``u_i = [Pφ; −e] / √s`` the whole update is the
+rank-one downdate ``Z_i ← Z_i − u_i (Pφ/√s)ᵀ``, i.e. ``P − w wᵀ`` with
+``w = Pφ/√s`` (exactly symmetric in floating point, ``w_j w_k == w_k w_j``)
+and ``θ + (e/√s) w = θ + Pφ e / s``.  Positive definiteness is checked on the
 diagonal after every update (an output whose covariance lost it is reset to
-``I/k0``) and the trace is bounded.  A parameter that is not
-adapted (mask False) has a zero row and column in ``P_i``: its gain is exactly
-zero, so it keeps its initial value, and its contribution is still part of
-the prediction ``φᵀθ_i`` (the same as subtracting it from ``y_i`` and running
-RLS over the adapted subset only).
+``I/k0``) and the trace is bounded.  A parameter that is not adapted (mask
+False) has a zero row and column in ``P_i``: its gain is exactly zero, so it
+keeps its initial value, and its contribution is still part of the
+prediction ``φᵀθ_i`` (the same as subtracting it from ``y_i`` and running RLS
+over the adapted subset only).
 """
 
 from __future__ import annotations
 
 import math
-import operator
 from dataclasses import dataclass
 from typing import Any
 from collections.abc import Sequence
@@ -61,6 +56,68 @@ class RLSUpdate:
     errors: np.ndarray
     rejected: bool
     reset: bool = False
+
+
+def _check_scalars(dead_zone: float, k0: float, reset_period: int, trace_max: float) -> None:
+    if not (math.isfinite(dead_zone) and dead_zone >= 0):
+        raise InvalidParameterError(f"dead_zone must be >= 0; got {dead_zone!r}")
+    if not (math.isfinite(k0) and k0 > 0):
+        raise InvalidParameterError(f"k0 must be > 0; got {k0!r}")
+    if isinstance(reset_period, bool) or int(reset_period) != reset_period or reset_period < 0:
+        raise InvalidParameterError(f"reset_period must be a non-negative integer; got {reset_period!r}")
+    if not (trace_max > 0 and math.isfinite(trace_max)):
+        raise InvalidParameterError(f"trace_max must be > 0; got {trace_max!r}")
+
+
+def _forgetting_factors(forgetting: float | Sequence[float], a: int) -> np.ndarray:
+    """λ per output, checked to be in (0, 1]."""
+    lam = np.asarray(forgetting, dtype=float)
+    lam = np.full(a, float(lam)) if lam.ndim == 0 else lam.ravel()
+    if lam.size != a:
+        raise DimensionError(f"forgetting has {lam.size} entries; expected α={a}")
+    if np.any(~(lam > 0)) or np.any(lam > 1):
+        raise InvalidParameterError(f"forgetting factors must be in (0, 1]; got {lam.tolist()}")
+    return lam
+
+
+def _adapt_mask(adapt_mask: Any, a: int, p: int) -> np.ndarray:
+    """The adaptation mask as a fresh bool array of shape (α, p) (all True if None)."""
+    if adapt_mask is None:
+        return np.ones((a, p), dtype=bool)
+    mask = np.asarray(adapt_mask, dtype=bool)
+    if mask.shape != (a, p):
+        raise DimensionError(f"adapt_mask has shape {mask.shape}; expected (α, n_params)=({a}, {p})")
+    return mask.copy()
+
+
+def _initial_covariance(
+    mask: np.ndarray, adapt_directions: Sequence[Any] | None, k0: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(mask, P0)``: ``P0_i = diag(mask_i) / k0``, or ``Σ d̂ d̂ᵀ / k0`` where directions are given.
+
+    A direction row replaces output ``i``'s mask: the parameters it touches adapt.
+    """
+    a, p = mask.shape
+    P0 = np.zeros((a, p, p))
+    for i in range(a):
+        P0[i][np.diag(mask[i])] = 1.0 / k0
+    if adapt_directions is None:
+        return mask, P0
+    if len(adapt_directions) != a:
+        raise DimensionError(f"adapt_directions has {len(adapt_directions)} entries; expected α={a}")
+    for i, dirs in enumerate(adapt_directions):
+        if dirs is None:
+            continue
+        D = np.atleast_2d(np.asarray(dirs, dtype=float))
+        if D.shape[1] != p or D.shape[0] < 1:
+            raise DimensionError(f"adapt_directions[{i}] has shape {D.shape}; expected (r, n_params={p})")
+        norms = np.linalg.norm(D, axis=1)
+        if not (np.all(np.isfinite(D)) and np.all(norms > 0)):
+            raise InvalidParameterError(f"adapt_directions[{i}] must be finite, non-zero vectors")
+        D = D / norms[:, None]
+        P0[i] = D.T @ D / k0
+        mask[i] = np.abs(D).max(axis=0) > 0
+    return mask, P0
 
 
 class RLSEstimator:
@@ -111,101 +168,34 @@ class RLSEstimator:
         if not np.all(np.isfinite(th)):
             raise InvalidParameterError("theta0 must be finite")
         a, p = structure.n_outputs, structure.n_params
-        if not (math.isfinite(dead_zone) and dead_zone >= 0):
-            raise InvalidParameterError(f"dead_zone must be >= 0; got {dead_zone!r}")
-        if not (math.isfinite(k0) and k0 > 0):
-            raise InvalidParameterError(f"k0 must be > 0; got {k0!r}")
-        if isinstance(reset_period, bool) or int(reset_period) != reset_period or reset_period < 0:
-            raise InvalidParameterError(f"reset_period must be a non-negative integer; got {reset_period!r}")
-        if not (trace_max > 0 and math.isfinite(trace_max)):
-            raise InvalidParameterError(f"trace_max must be > 0; got {trace_max!r}")
-        lam = np.asarray(forgetting, dtype=float)
-        lam = np.full(a, float(lam)) if lam.ndim == 0 else lam.ravel()
-        if lam.size != a:
-            raise DimensionError(f"forgetting has {lam.size} entries; expected α={a}")
-        if np.any(~(lam > 0)) or np.any(lam > 1):
-            raise InvalidParameterError(f"forgetting factors must be in (0, 1]; got {lam.tolist()}")
-        if adapt_mask is None:
-            mask = np.ones((a, p), dtype=bool)
-        else:
-            mask = np.asarray(adapt_mask, dtype=bool)
-            if mask.shape != (a, p):
-                raise DimensionError(f"adapt_mask has shape {mask.shape}; expected (α, n_params)=({a}, {p})")
-        mask = mask.copy()
-        self._P0 = np.zeros((a, p, p))
-        for i in range(a):
-            self._P0[i][np.diag(mask[i])] = 1.0 / float(k0)
-        if adapt_directions is not None:
-            if len(adapt_directions) != a:
-                raise DimensionError(f"adapt_directions has {len(adapt_directions)} entries; expected α={a}")
-            for i, dirs in enumerate(adapt_directions):
-                if dirs is None:
-                    continue
-                D = np.atleast_2d(np.asarray(dirs, dtype=float))
-                if D.shape[1] != p or D.shape[0] < 1:
-                    raise DimensionError(f"adapt_directions[{i}] has shape {D.shape}; expected (r, n_params={p})")
-                norms = np.linalg.norm(D, axis=1)
-                if not (np.all(np.isfinite(D)) and np.all(norms > 0)):
-                    raise InvalidParameterError(f"adapt_directions[{i}] must be finite, non-zero vectors")
-                D = D / norms[:, None]
-                self._P0[i] = D.T @ D / float(k0)
-                mask[i] = np.abs(D).max(axis=0) > 0
+        _check_scalars(dead_zone, k0, reset_period, trace_max)
+        lam = _forgetting_factors(forgetting, a)
+        mask, self._P0 = _initial_covariance(_adapt_mask(adapt_mask, a, p), adapt_directions, float(k0))
         self._mask = mask
         self._mask.setflags(write=False)
         self._dead_zone_sq = float(dead_zone) ** 2
         self._k0 = float(k0)
         self._reset_period = int(reset_period)
         self._lam = lam
+        self._lam_col = lam[:, None, None].copy()
         self._trace_max = float(trace_max)
         self._forgetting = bool(np.any(lam != 1.0))
         self._all_outputs = np.ones(a, dtype=bool)
         self._all_outputs.setflags(write=False)
         self._n_outputs, self._n_params = a, p
-        self._lam_col = lam[:, None, None].copy()
         self._adapted = [[j for j in range(p) if mask[i, j]] for i in range(a)]
-        # With one mask and one forgetting factor for all outputs, and no dead zone
-        # separating them, every output has the same covariance (its update does not
-        # depend on y): then one P is kept, Zs = [P; Θ] of shape (p+α, p), and a sample
-        # costs a handful of 2-D numpy calls.  Otherwise (or once a dead zone lets some
-        # outputs update and not others) the stack Z of shape (α, p+1, p) is used.
-        self._shareable = bool(all(np.array_equal(self._P0[i], self._P0[0]) for i in range(a)) and (lam == lam[0]).all())
-        self._lam0 = float(lam[0])
-        self._Z: np.ndarray | None = None
-        self._Zs: np.ndarray | None = None
-        if self._shareable:
-            Zs = np.empty((p + a, p))
-            Zs[:p] = self._P0[0]
-            Zs[p:] = th
-            self._Zs = Zs
-        else:
-            Z = np.empty((a, p + 1, p))
-            Z[:, :p] = self._P0
-            Z[:, p] = th
-            self._Z = Z
+        Z = np.empty((a, p + 1, p))
+        Z[:, :p] = self._P0
+        Z[:, p] = th
+        self._Z = Z
         self.n_updates = 0
         self.n_rejected = 0
         self.n_resets = 0
         self.n_repairs = 0
 
-    def _stack(self) -> np.ndarray:
-        """The per-output stack ``(α, p+1, p)`` (a new array in the shared mode)."""
-        if self._Zs is None:
-            return self._Z
-        p = self._n_params
-        Z = np.empty((self._n_outputs, p + 1, p))
-        Z[:, :p] = self._Zs[:p]
-        Z[:, p] = self._Zs[p:]
-        return Z
-
-    def _unshare(self) -> None:
-        self._Z = self._stack()
-        self._Zs = None
-
     @property
     def theta(self) -> np.ndarray:
         """Current estimate Θ (a copy)."""
-        if self._Zs is not None:
-            return self._Zs[self._n_params :].copy()
         return self._Z[:, self._n_params].copy()
 
     @property
@@ -216,13 +206,13 @@ class RLSEstimator:
     @property
     def P(self) -> list[np.ndarray]:  # noqa: N802 - the papers' name
         """Covariance per output over its adapted parameters (copies, mask order)."""
-        P = self._stack()[:, : self._n_params]
+        P = self._Z[:, : self._n_params]
         return [P[i][np.ix_(self._mask[i], self._mask[i])].copy() for i in range(self.structure.n_outputs)]
 
     @property
     def P_full(self) -> np.ndarray:  # noqa: N802
         """Covariance stack ``(α, p, p)`` with zero rows/columns for fixed parameters (copy)."""
-        return self._stack()[:, : self._n_params].copy()
+        return self._Z[:, : self._n_params].copy()
 
     def update(self, phi: Any, y_m: Any) -> RLSUpdate:
         """Process one sample ``y_m(t) = Θ φ(t-1) + w``.
@@ -250,67 +240,13 @@ class RLSEstimator:
         fl = f.tolist()
         if not math.isfinite(sum(fl) + sum(yl)):
             return self._reject(a)
-        if self._Zs is not None:
-            out = self._update_shared(f, fl, yl)
-            if out is not None:
-                return out
-        return self._update(f, y, yl)
+        return self._update(f, y)
 
     def _update_lists(self, f: list[float], y: list[float]) -> RLSUpdate:
         """:meth:`update` for lists of floats of the right sizes (hot path of :class:`AdaptiveServo`)."""
         if not math.isfinite(sum(f) + sum(y)):
             return self._reject(self._n_outputs)
-        fa = np.array(f)
-        if self._Zs is not None:
-            out = self._update_shared(fa, f, y)
-            if out is not None:
-                return out
-        return self._update(fa, np.array(y), y)
-
-    def _update_shared(self, f: np.ndarray, fl: list[float], yl: list[float]) -> RLSUpdate | None:
-        """One sample with the covariance shared by all outputs; None if the outputs must part."""
-        p = self._n_params
-        Zs = self._Zs
-        vl = Zs.dot(f).tolist()  # [Pφ; Θφ]
-        pf = vl[:p]
-        s_ = sum(map(operator.mul, pf, fl)) + self._lam0
-        el = list(map(operator.sub, yl, vl[p:]))
-        if self._dead_zone_sq > 0.0:
-            bound = self._dead_zone_sq * s_
-            flags = [e * e > bound for e in el]
-            if not all(flags):
-                if any(flags):
-                    self._unshare()  # some outputs update, others not: the covariances part
-                    return None
-                upd = np.zeros(self._n_outputs, dtype=bool)
-                return self._finish(upd, el)
-        rs = math.sqrt(s_)
-        # u = [w; −e/√s] with w = Pφ/√s: Zs − u wᵀ is P − w wᵀ (bit-symmetric) and Θ + e wᵀ/√s.
-        div = rs.__rtruediv__  # x ↦ x / rs
-        ul = list(map(div, pf))
-        ul += map(div, map(operator.neg, el))
-        # Zs is finite (every stored state is), so the update is finite unless u is not
-        # or is so large (> 1e150) that u wᵀ could overflow: reject such a sample.
-        if not (math.isfinite(sum(ul)) and max(map(abs, ul)) < 1e150):
-            return self._reject(self._n_outputs)
-        u = np.array(ul)
-        Z_new = Zs - u[:, None] * u[:p]
-        if self._lam0 != 1.0:
-            Z_new[:p] /= self._lam0
-        diag = Z_new.ravel()[: p * p : p + 1]
-        dl = diag.tolist()
-        tr = sum(dl)
-        if not math.isfinite(tr):  # forgetting overflowed P
-            return self._reject(self._n_outputs)
-        if tr > self._trace_max:
-            Z_new[:p] *= min(1.0, self._trace_max / tr)
-            dl = diag.tolist()
-        # Round-off can make a tiny covariance indefinite: repair it by a reset.
-        if min(dl) <= 0.0 and any(dl[j] <= 0.0 for j in self._adapted[0]):
-            Z_new[:p] = self._P0[0]
-            self.n_repairs += self._n_outputs
-        self._Zs = Z_new
-        return self._finish(self._all_outputs, el)
+        return self._update(np.array(f), np.array(y))
 
     def _finish(self, upd: np.ndarray, el: list[float]) -> RLSUpdate:
         self.n_updates += 1
@@ -322,20 +258,12 @@ class RLSEstimator:
         return RLSUpdate(upd, np.array(el), False, reset)
 
     def _reset_P(self) -> None:  # noqa: N802
-        """``P = I/k0`` for every output (back to the shared mode when possible); Θ kept."""
-        p = self._n_params
-        if self._shareable:
-            theta = self.theta
-            Zs = np.empty((p + self._n_outputs, p))
-            Zs[:p] = self._P0[0]
-            Zs[p:] = theta
-            self._Zs, self._Z = Zs, None
-        else:
-            Z = self._Z.copy()
-            Z[:, :p] = self._P0
-            self._Z = Z
+        """``P = I/k0`` for every output; Θ kept."""
+        Z = self._Z.copy()
+        Z[:, : self._n_params] = self._P0
+        self._Z = Z
 
-    def _update(self, f: np.ndarray, y: np.ndarray, yl: list[float]) -> RLSUpdate:
+    def _update(self, f: np.ndarray, y: np.ndarray) -> RLSUpdate:
         a, p = self._n_outputs, self._n_params
         Z = self._Z
         v = Z.dot(f)  # (α, p+1): [Pφ, φᵀθ] per output
@@ -404,16 +332,10 @@ class RLSEstimator:
         if P.shape != self._P0.shape:
             raise DimensionError(f"state P has shape {P.shape}; expected {self._P0.shape}")
         p = self._n_params
-        if self._shareable and all(np.array_equal(P[i], P[0]) for i in range(P.shape[0])):
-            Zs = np.empty((p + self._n_outputs, p))
-            Zs[:p] = P[0]
-            Zs[p:] = th
-            self._Zs, self._Z = Zs, None
-        else:
-            Z = np.empty((self._n_outputs, p + 1, p))
-            Z[:, :p] = P
-            Z[:, p] = th
-            self._Z, self._Zs = Z, None
+        Z = np.empty((self._n_outputs, p + 1, p))
+        Z[:, :p] = P
+        Z[:, p] = th
+        self._Z = Z
         self.n_updates = int(state["n_updates"])
         self.n_rejected = int(state["n_rejected"])
         self.n_resets = int(state["n_resets"])

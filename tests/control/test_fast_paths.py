@@ -3,7 +3,7 @@
 The cycle (RLS + next input + warm-started gain solve + acceptance) runs on
 specialised code paths: an unscaled power stack in the closed loop's workspace, a
 Jacobian of the opposite sign, singular values from the Gram matrix, LU and
-chord steps, a certified spectral radius, a shared covariance in RLS, a
+chord steps, a certified spectral radius, the stacked RLS update, a
 single matvec servo law.  Each is checked here against the straightforward
 computation it replaces.
 """
@@ -294,7 +294,7 @@ def test_spectral_radius_uses_eigenvalues_without_a_certificate() -> None:
 
 
 class _ReferenceRLS:
-    """The batched RLS written plainly (per output stack, no shared covariance)."""
+    """The batched RLS written plainly (per output, covariance and estimate apart)."""
 
     def __init__(
         self, a, p, theta0, *, dead_zone=0.0, k0=1.0, reset_period=0, forgetting=1.0, mask=None, trace_max=1e6
@@ -334,7 +334,7 @@ class _ReferenceRLS:
 
 
 RLS_CASES = {
-    "shared": {},
+    "plain": {},
     "forgetting per output": dict(forgetting=[0.98, 0.995], k0=1e-3),
     "one forgetting": dict(forgetting=0.97),
     "masks": dict(mask=[[True, True, True, True, False], [False, True, True, True, True]], k0=1e-2),
@@ -371,7 +371,7 @@ def test_rls_matches_the_plain_implementation(case: str) -> None:
         assert np.array_equal(P, P.T)
 
 
-def test_rls_state_round_trip_in_both_layouts() -> None:
+def test_rls_state_round_trip() -> None:
     structure = ModelStructure(n_outputs=2, n_inputs=1, n=2)
     rng = np.random.default_rng(5)
     for kwargs in ({}, dict(forgetting=[0.9, 0.95])):
