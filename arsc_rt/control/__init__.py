@@ -39,7 +39,7 @@ from .model import ModelStructure, Regressor
 from .policy import AcceptancePolicy, Verdict
 from .realization import output_matrix, realize, split_theta, theta_from_matrices
 from .rls import RLSEstimator, RLSUpdate
-from .servo import InternalModel
+from .internal_model import InternalModel
 from .solver import (
     PlacementResult,
     desired_coefficients,

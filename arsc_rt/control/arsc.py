@@ -29,7 +29,7 @@ from .errors import DimensionError, GainRejectedError, NonFiniteError
 from .model import ModelStructure, Regressor
 from .policy import AcceptancePolicy, Verdict
 from .rls import RLSEstimator, RLSUpdate
-from .servo import InternalModel
+from .internal_model import InternalModel
 from .solver import PlacementResult, desired_coefficients, place_poles_theta
 from .structure import ClosedLoop, GainStructure
 

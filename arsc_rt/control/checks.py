@@ -20,7 +20,7 @@ from .charpoly import charpoly
 from .errors import DimensionError
 from .model import ModelStructure
 from .realization import realize, split_theta
-from .servo import InternalModel
+from .internal_model import InternalModel
 from .solver import unit_perturbation_jacobian
 from .structure import ClosedLoop
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from .errors import DimensionError, InvalidParameterError, NonFiniteError
 from .model import ModelStructure
-from .servo import InternalModel
+from .internal_model import InternalModel
 from .structure import GainStructure
 
 __all__ = ["ServoController"]

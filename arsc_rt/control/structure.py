@@ -31,7 +31,7 @@ from .charpoly import PowerWorkspace, gather_index
 from .errors import DimensionError, GainStructureError
 from .model import ModelStructure
 from .realization import output_matrix, realize
-from .servo import InternalModel
+from .internal_model import InternalModel
 
 __all__ = ["GainStructure", "ClosedLoop", "MATRIX_NAMES"]
 

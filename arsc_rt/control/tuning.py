@@ -38,7 +38,7 @@ from .checks import compensator_radius, robust_radius
 from .controller import ServoController
 from .model import ModelStructure, Regressor
 from .policy import AcceptancePolicy
-from .servo import InternalModel
+from .internal_model import InternalModel
 from .solver import desired_coefficients, place_poles_theta
 from .structure import ClosedLoop, GainStructure
 
