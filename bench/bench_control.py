@@ -60,7 +60,7 @@ from arsc_rt.control import (  # noqa: E402
 SEED_CYCLE_US = 190_000.0
 SEED_ESTIMATION_INPUT_US = 140_000.0
 SEED_GAIN_UPDATE_US = 50_000.0
-GOAL_US = 300.0  # the acceptance: full cycle median, what lets ARSC run at 400 Hz
+GOAL_US = 300.0  # the acceptance goal for the full-cycle median (docs/arsc.md §10)
 PHI1 = np.array([[-0.12, -0.16], [0.07, -0.28]])
 PHI2 = np.array([[-0.03, -0.17], [0.1, -0.06]])
 THETA_EQ29 = np.hstack([-PHI1, -PHI2, [[0.0], [0.5]]])

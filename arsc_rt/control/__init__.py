@@ -1,7 +1,7 @@
 """Pure-numpy core of the adaptive robust servocontroller (ARSC).
 
 No I/O, no clock, no logging: every function is deterministic and works on
-numpy arrays.  See ``ARSC_NOTES.md`` for the notation.
+numpy arrays.  See ``docs/arsc.md`` for the notation.
 """
 
 from .arsc import AdaptiveServo, ControlStep, GainRequest

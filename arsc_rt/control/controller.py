@@ -1,7 +1,7 @@
 """Robust servo control law with saturation, anti-windup and bumpless start.
 
 Per tick, from the measurement ``y_m(t)`` and the reference ``y_r(t)``
-(ARSC_NOTES §4)::
+(docs/arsc.md §4)::
 
     u(t)   = Ky y_m(t) + Kε ε(t) + Kη η(t)          (applied at tick t+1)
     ε(t+1) = G0 ε(t) + G1 y_m(t) + G2 η(t)

@@ -4,7 +4,7 @@ The mode polynomial is ``μ^p + δ_p μ^(p-1) + … + δ_1`` and ``C`` is its
 companion matrix in the form of 001 eq. 10 (ones on the superdiagonal, last row
 ``[-δ_1 … -δ_p]``).  The servo compensator is
 ``η(t+1) = C* η(t) + B* (y(t) − y_r(t))`` with one copy of ``(C, b)`` per
-regulated output (ARSC_NOTES §4).
+regulated output (docs/arsc.md §4).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Plant model structure and the estimator's regressor.
 
-The plant is the output-decoupled ARMA vector model of ARSC_NOTES §1::
+The plant is the output-decoupled ARMA vector model of docs/arsc.md §1 (Estimation)::
 
     y(t) = -A1 y(t-1) - ... - An y(t-n) + B0 ua(t-d) + ... + Bm ua(t-d-m) + w(t)
 
@@ -47,7 +47,7 @@ class ModelStructure:
         Plant delay in control ticks, counted from the *applied* input.
     comp_delay : int, default 1
         Computational delay in ticks: the input computed from the measurement of
-        tick ``t`` is applied at tick ``t + comp_delay`` (ARSC_NOTES §2).
+        tick ``t`` is applied at tick ``t + comp_delay`` (docs/arsc.md §2, Timing).
     regulated : tuple of int, default (0,)
         Indices of the measured outputs that track a reference (``C_reg``).
 

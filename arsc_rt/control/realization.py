@@ -1,4 +1,4 @@
-"""Block observable canonical realization of the design model (ARSC_NOTES §3).
+"""Block observable canonical realization of the design model (docs/arsc.md §3).
 
 With ``N = max(n, d_total + m)``, ``Bt_k = B_(k-d_total)`` for
 ``k ∈ [d_total, d_total+m]`` (zero otherwise) and ``A_k = 0`` for ``k > n``::

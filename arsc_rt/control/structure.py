@@ -1,6 +1,6 @@
 """Controller gain structure and the compiled closed-loop matrix Φ̂(K).
 
-The controller (ARSC_NOTES §4) is::
+The controller (docs/arsc.md §4) is::
 
     ε(t+1) = G0 ε(t) + G1 y_m(t) + G2 η(t)
     u(t)   = Ky y_m(t) + Kε ε(t) + Kη η(t)

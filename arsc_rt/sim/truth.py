@@ -1,6 +1,6 @@
 """The simulated cutting plant's true frozen-time model, for the oracle and the baselines.
 
-The seeds' discrete plant (000 eq. 27–28, ARSC_NOTES §6) at control period T and depth δ,
+The seeds' discrete plant (000 eq. 27–28, docs/arsc.md §8) at control period T and depth δ,
 in the nondimensional units of the job (outputs over their scales, input over scale_v)::
 
     f(t) = a_f f(t−1) + g(δ) v(t−1)                     g = (1 − a_f) Kc δ v_s / F_s

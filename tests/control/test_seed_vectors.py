@@ -1,4 +1,4 @@
-"""Acceptance point 1: the seeds' test vectors (ARSC_NOTES §5) to 1e-6.
+"""Acceptance point 1: the seeds' test vectors (docs/arsc.md §7) to 1e-6.
 
 Also holds the shared builders of the two seed set-ups used by other test modules.
 """

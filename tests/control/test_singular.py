@@ -71,7 +71,7 @@ def test_adaptive_servo_keeps_previous_gains_on_case2() -> None:
 
 
 def _structured_theta(depth: float = 0.5) -> np.ndarray:
-    """Seed plant 000 eq. 27-28 (ARSC_NOTES §6), outputs [f, v], first order per channel."""
+    """Seed plant 000 eq. 27-28 (docs/arsc.md §8), outputs [f, v], first order per channel."""
     T_s, Tv, Tf, Kvs, Cfs = 0.15, 0.25, 0.20, 1.0, 1.5
     a11 = -math.exp(-T_s / Tv)
     b11 = Kvs * (1 + a11)
