@@ -5,7 +5,13 @@ numpy arrays.  See ``docs/arsc.md`` for the notation.
 """
 
 from .arsc import AdaptiveServo, ControlStep, GainRequest
-from .charpoly import charpoly, charpoly_batch, charpoly_jacobian, charpoly_minors, poly_from_roots
+from .charpoly import (
+    charpoly,
+    charpoly_batch,
+    charpoly_jacobian,
+    charpoly_minors,
+    poly_from_roots,
+)
 from .checks import (
     AssumptionReport,
     assumption_report,
@@ -25,6 +31,7 @@ from .errors import (
     NonFiniteError,
     PoleError,
 )
+from .internal_model import InternalModel
 from .learning import (
     FitResult,
     StructureChoice,
@@ -39,11 +46,10 @@ from .model import ModelStructure, Regressor
 from .policy import AcceptancePolicy, Verdict
 from .realization import output_matrix, realize, split_theta, theta_from_matrices
 from .rls import RLSEstimator, RLSUpdate
-from .internal_model import InternalModel
 from .solver import (
+    DesiredCoefficients,
     PlacementResult,
     desired_coefficients,
-    DesiredCoefficients,
     place_poles_theta,
     unit_perturbation_jacobian,
 )
@@ -53,18 +59,12 @@ __all__ = [
     "AcceptancePolicy",
     "AdaptiveServo",
     "AssumptionReport",
-    "compensator_radius",
-    "process_gain_mask",
-    "robust_radius",
     "ClosedLoop",
     "ControlError",
     "ControlStep",
+    "DesiredCoefficients",
     "DimensionError",
     "FitResult",
-    "StructureChoice",
-    "fit_records",
-    "residual_whiteness",
-    "select_structure",
     "GainRejectedError",
     "GainRequest",
     "GainStructure",
@@ -79,22 +79,28 @@ __all__ = [
     "RLSUpdate",
     "Regressor",
     "ServoController",
+    "StructureChoice",
     "Verdict",
     "assumption_report",
     "charpoly",
     "charpoly_batch",
     "charpoly_jacobian",
     "charpoly_minors",
+    "compensator_radius",
     "desired_coefficients",
     "excitation_signal",
     "fit_initial",
+    "fit_records",
     "jury_stable",
     "output_matrix",
-    "DesiredCoefficients",
     "place_poles_theta",
     "poly_from_roots",
+    "process_gain_mask",
     "realize",
     "regression_matrix",
+    "residual_whiteness",
+    "robust_radius",
+    "select_structure",
     "split_theta",
     "theta_from_matrices",
     "transmission_zeros",

@@ -18,18 +18,18 @@ in a worker)::
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
-from collections.abc import Sequence
 
 import numpy as np
 
 from .controller import ServoController
 from .errors import DimensionError, GainRejectedError, NonFiniteError
+from .internal_model import InternalModel
 from .model import ModelStructure, Regressor
 from .policy import AcceptancePolicy, Verdict
 from .rls import RLSEstimator, RLSUpdate
-from .internal_model import InternalModel
 from .solver import PlacementResult, desired_coefficients, place_poles_theta
 from .structure import ClosedLoop, GainStructure
 

@@ -39,17 +39,17 @@ import numpy as np
 from .errors import DimensionError, PoleError
 
 __all__ = [
+    "PowerStack",
+    "PowerWorkspace",
     "charpoly",
     "charpoly_batch",
-    "charpoly_minors",
     "charpoly_jacobian",
+    "charpoly_minors",
     "charpoly_with_powers",
     "gather_index",
     "newton_identities",
-    "rank_one_jacobian",
-    "PowerStack",
-    "PowerWorkspace",
     "poly_from_roots",
+    "rank_one_jacobian",
     "stack_jacobian",
     "toeplitz_index",
 ]
@@ -269,7 +269,7 @@ class PowerWorkspace:
     does not get it builds a private one).
     """
 
-    __slots__ = ("M", "S", "A", "A_flat", "head", "steps", "trace_rows", "eye", "toeplitz", "_lock")
+    __slots__ = ("A", "A_flat", "M", "S", "_lock", "eye", "head", "steps", "toeplitz", "trace_rows")
 
     def __init__(self, M: int) -> None:
         self.M = M

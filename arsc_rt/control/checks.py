@@ -18,9 +18,9 @@ import numpy as np
 
 from .charpoly import charpoly
 from .errors import DimensionError
+from .internal_model import InternalModel
 from .model import ModelStructure
 from .realization import realize, split_theta
-from .internal_model import InternalModel
 from .solver import unit_perturbation_jacobian
 from .structure import ClosedLoop
 

@@ -21,8 +21,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from .errors import DimensionError, InvalidParameterError, NonFiniteError
-from .model import ModelStructure
 from .internal_model import InternalModel
+from .model import ModelStructure
 from .structure import GainStructure
 
 __all__ = ["ServoController"]
@@ -102,9 +102,10 @@ class ServoController:
         self.anti_windup = bool(anti_windup)
         self._compile_layout()
         initial = np.zeros(gain_structure.n_free) if gains is None else gains
-        self._gains = self._compile(initial)
-        if self._gains is None:
+        first = self._compile(initial)
+        if first is None:
             raise NonFiniteError("initial gains must be finite")
+        self._gains: _GainSet = first
         self._xs = [0.0] * (self._s + self._pr)  # [ε; η] as Python floats
         self._u = [0.0] * b
         self._saturated = False

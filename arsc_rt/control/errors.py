@@ -10,11 +10,11 @@ from __future__ import annotations
 __all__ = [
     "ControlError",
     "DimensionError",
-    "InvalidParameterError",
-    "GainStructureError",
-    "PoleError",
-    "NonFiniteError",
     "GainRejectedError",
+    "GainStructureError",
+    "InvalidParameterError",
+    "NonFiniteError",
+    "PoleError",
 ]
 
 

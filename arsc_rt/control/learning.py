@@ -7,9 +7,10 @@ deterministically and :func:`fit_initial` fits Θ to the record in one batch.
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -179,7 +180,7 @@ def residual_whiteness(residual: Any, max_lag: int = 10, segments: Sequence[int]
     worst = 0.0
     for lag in range(1, max_lag + 1):
         acc = 0.0
-        for lo, hi in zip(bounds[:-1], bounds[1:]):
+        for lo, hi in itertools.pairwise(bounds):
             if hi - lo > lag:
                 acc += float(e[lo + lag : hi] @ e[lo : hi - lag])
         worst = max(worst, abs(acc) / denom)
@@ -273,7 +274,7 @@ def select_structure(
         fit_part, val_part = [], []
         for y, u in records:
             y, u = np.asarray(y, dtype=float), np.asarray(u, dtype=float)
-            cut = int(round(len(y) * (1.0 - holdout)))
+            cut = round(len(y) * (1.0 - holdout))
             fit_part.append((y[:cut], u[:cut]))
             val_part.append((y[cut - st.history_ticks:], u[cut - st.history_ticks:]))
         err = np.zeros(base.n_outputs)
@@ -294,7 +295,7 @@ def select_structure(
     size = {k: (k[0] + k[1] + 1, k[2]) for k in scores}
     ok = [k for k, v in scores.items() if v <= best * (1.0 + tolerance)]
     n, m, d = min(ok, key=lambda k: (size[k], scores[k]))
-    best_key = min(scores, key=scores.get)
+    best_key = min(scores, key=lambda k: scores[k])
     if (n, m, d) == best_key:
         reason = f"n={n}, m={m}, d={d} has the smallest hold-out error ({best:.4g})"
     else:

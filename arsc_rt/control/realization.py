@@ -14,15 +14,15 @@ so the computational delay is part of ``d_total``.
 
 from __future__ import annotations
 
-from typing import Any
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from .errors import DimensionError
 from .model import ModelStructure
 
-__all__ = ["realize", "split_theta", "theta_from_matrices", "output_matrix"]
+__all__ = ["output_matrix", "realize", "split_theta", "theta_from_matrices"]
 
 
 def split_theta(structure: ModelStructure, theta: Any) -> tuple[list[np.ndarray], list[np.ndarray]]:

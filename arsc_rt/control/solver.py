@@ -106,7 +106,9 @@ class DesiredCoefficients(np.ndarray):
         self.certificate_margin = None
 
     def __reduce__(self) -> Any:
-        rebuild, args, state = super().__reduce__()  # type: ignore[misc]
+        reduced = super().__reduce__()  # ndarray's: (reconstruct, args, state)
+        assert isinstance(reduced, tuple)
+        rebuild, args, state = reduced[:3]
         return rebuild, args, (state, self.pole_radius, self.certificate_margin)
 
     def __setstate__(self, state: Any) -> None:
@@ -214,7 +216,7 @@ _ONE = np.ones(1)
 _ONE.setflags(write=False)
 
 
-def _count_fixed(coeffs: np.ndarray, J: np.ndarray, fixed_tol: float) -> int:
+def _count_fixed(coeffs: list[float], J: np.ndarray, fixed_tol: float) -> int:
     """Trailing coefficients that are ~0 with ~0 Jacobian rows (structural roots at z = 0).
 
     Both are compared with ``fixed_tol · max(1, ‖J‖_F)``; in the usual case the
@@ -329,7 +331,7 @@ def _start(closed_loop: ClosedLoop, warm_start: Any) -> np.ndarray:
 class _Jacobian:
     """One Jacobian (fixed-mode rows removed) with its singular values and numerical rank."""
 
-    __slots__ = ("J", "factors", "sv", "rank", "fixed")
+    __slots__ = ("J", "factors", "fixed", "rank", "sv")
 
     def __init__(self, J: np.ndarray, factors: Any, sv: list[float], rank: int, fixed: int) -> None:
         self.J, self.factors, self.sv, self.rank, self.fixed = J, factors, sv, rank, fixed
@@ -498,7 +500,7 @@ def place_poles_theta(
             ch, scaled, residual = None, None, math.inf
         need_jacobian = True
         j_residual = math.inf
-        while residual < math.inf:
+        while ch is not None and residual < math.inf:
             if need_jacobian:
                 new_jac = _jacobian(closed_loop, ws, ch, scaled, U, rank_rtol, fixed_tol)
                 if new_jac is None:
@@ -508,6 +510,7 @@ def place_poles_theta(
                     break
                 need_jacobian = False
                 j_residual = residual
+            assert jac is not None  # evaluated on the first pass
             if residual <= tol or steps >= max_iter or jac.rank == 0:
                 break
             found = _newton_step(jac, ch, target)

@@ -29,11 +29,11 @@ import numpy as np
 
 from .charpoly import PowerWorkspace, gather_index
 from .errors import DimensionError, GainStructureError
+from .internal_model import InternalModel
 from .model import ModelStructure
 from .realization import output_matrix, realize
-from .internal_model import InternalModel
 
-__all__ = ["GainStructure", "ClosedLoop", "MATRIX_NAMES"]
+__all__ = ["MATRIX_NAMES", "ClosedLoop", "GainStructure"]
 
 MATRIX_NAMES: tuple[str, ...] = ("G0", "G1", "G2", "Ky", "Ke", "Kn")
 

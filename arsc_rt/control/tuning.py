@@ -384,7 +384,7 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
                  + 0.05 * max(0.0, cand.other_radius - 1.0) + 0.01 * w["rejected"])
 
 
-def _evaluate(spec: DesignSpec, fixed: Sequence[float], poles: Sequence[complex], *, simulate: bool = True,
+def _evaluate(spec: DesignSpec, fixed: Sequence[float] | np.ndarray, poles: Sequence[complex], *, simulate: bool = True,
               entry_ramp_s: float = 4.0) -> Candidate:
     cand = Candidate(tuple(float(v) for v in fixed), tuple(poles))
     _linear_checks(spec, cand)

@@ -7,7 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from arsc_rt.control import AdaptiveServo, DimensionError, GainRejectedError, split_theta
+from arsc_rt.control import (
+    AdaptiveServo,
+    DimensionError,
+    GainRejectedError,
+    split_theta,
+)
 
 from .test_seed_vectors import CUTTING_CASES, cutting_setup, cutting_theta
 

@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arsc_rt.control import PoleError, charpoly, charpoly_batch, charpoly_minors, jury_stable, poly_from_roots
+from arsc_rt.control import (
+    PoleError,
+    charpoly,
+    charpoly_batch,
+    charpoly_minors,
+    jury_stable,
+    poly_from_roots,
+)
 
 
 @pytest.mark.parametrize("M", [7, 12])

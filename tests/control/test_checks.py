@@ -5,11 +5,24 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arsc_rt.control import InternalModel, ModelStructure, assumption_report, transmission_zeros
-from arsc_rt.control import ClosedLoop, GainStructure
+from arsc_rt.control import (
+    ClosedLoop,
+    GainStructure,
+    InternalModel,
+    ModelStructure,
+    assumption_report,
+    transmission_zeros,
+)
 from arsc_rt.control.checks import FIXED_MODE_OK
 
-from .test_seed_vectors import ROBOT_ESTIMATE, cutting_gains, cutting_setup, cutting_theta, robot_setup, robot_theta
+from .test_seed_vectors import (
+    ROBOT_ESTIMATE,
+    cutting_gains,
+    cutting_setup,
+    cutting_theta,
+    robot_setup,
+    robot_theta,
+)
 from .test_singular import _structured_theta
 
 

@@ -13,7 +13,13 @@ import numpy as np
 
 from arsc_rt.control import desired_coefficients, place_poles_theta
 
-from .test_seed_vectors import ROBOT_CASES, ROBOT_ESTIMATE, ROBOT_OMEGA_RAD_PER_SAMPLE, robot_setup, robot_theta
+from .test_seed_vectors import (
+    ROBOT_CASES,
+    ROBOT_ESTIMATE,
+    ROBOT_OMEGA_RAD_PER_SAMPLE,
+    robot_setup,
+    robot_theta,
+)
 
 GAMMA21 = GAMMA22 = 0.5
 GAMMA4 = 1.0
@@ -43,7 +49,7 @@ def closed_form_gains(phi1: float, phi2: float, theta0: float, d: np.ndarray) ->
         ]
     )
     k11, k12, g1 = np.linalg.solve(P, delta)
-    return dict(g0=g0, g3=g3, k11=k11, k12=k12, g1=g1)
+    return {"g0": g0, "g3": g3, "k11": k11, "k12": k12, "g1": g1}
 
 
 def test_oracle_reproduces_the_table() -> None:
@@ -61,7 +67,7 @@ def _random_poles(rng: np.random.Generator) -> list[complex]:
 
 
 def test_general_solver_matches_closed_form_on_random_estimates() -> None:
-    structure, _, _, cl = robot_setup()
+    _structure, _, _, cl = robot_setup()
     rng = np.random.default_rng(2024)
     checked = 0
     worst = 0.0

@@ -34,7 +34,7 @@ def _design():
 def test_saturation_is_respected() -> None:
     structure, im, gains, theta, k, u_needed = _design()
     ctrl = ServoController(structure, im, gains, u_min=-0.2, u_max=0.5 * u_needed, gains=k)
-    y, ua, _ = simulate_plant(structure, theta, ctrl, lambda t: 1.0, 300)
+    _y, ua, _ = simulate_plant(structure, theta, ctrl, lambda t: 1.0, 300)
     assert ua.max() <= 0.5 * u_needed and ua.min() >= -0.2
     assert ctrl.saturated
 
@@ -55,7 +55,7 @@ def test_anti_windup_recovers_quickly_after_long_saturation() -> None:
     iae_aw, rec_aw, final_aw = _windup_run(True)
     iae_plain, rec_plain, final_plain = _windup_run(False)
     assert final_aw < 1e-9 and final_plain < 1e-6  # both settle eventually
-    assert rec_aw <= 15 < 100 <= rec_plain
+    assert rec_aw <= 15 and rec_plain >= 100
     assert iae_aw < 0.1 * iae_plain
 
 

@@ -10,6 +10,7 @@ computation it replaces.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 import pickle
@@ -26,7 +27,6 @@ from arsc_rt.control import (
     ModelStructure,
     PlacementResult,
     RLSEstimator,
-    RLSUpdate,
     ServoController,
     charpoly_minors,
     desired_coefficients,
@@ -36,7 +36,6 @@ from arsc_rt.control import (
 
 from .test_seed_vectors import (
     CUTTING_CASES,
-    ROBOT_CASES,
     ROBOT_ESTIMATE,
     cutting_setup,
     cutting_theta,
@@ -149,7 +148,7 @@ def test_gram_singular_values_agree_with_the_svd_or_defer_to_it() -> None:
 def test_results_depend_on_the_arguments_only_not_on_call_history() -> None:
     # The same solve, first in a fresh interpreter state for these coefficients, then after
     # many other solves: every field of the result is the same (no cache changes an answer).
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     rng = np.random.default_rng(31)
     thetas = [cutting_theta() * (1 + rng.uniform(-0.05, 0.05, size=(2, 5))) for _ in range(4)]
     poles = [[0.2 + 0.01 * i] * 7 for i in range(4)]
@@ -172,7 +171,7 @@ def test_results_depend_on_the_arguments_only_not_on_call_history() -> None:
 
 
 def test_the_radius_travels_with_the_coefficients() -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     d = desired_coefficients(CUTTING_CASES[1][0])
     assert isinstance(d, DesiredCoefficients) and d.pole_radius == 0.21 and not d.flags.writeable
     # Coefficients with the same values but no radius (a plain list, a copy, pickled and back):
@@ -203,7 +202,7 @@ def test_condition_is_the_two_norm_condition_of_the_jacobian() -> None:
 
 
 def test_warm_started_solves_match_cold_solves_and_use_chord_steps(monkeypatch: pytest.MonkeyPatch) -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     desired = desired_coefficients(CUTTING_CASES[1][0])
     rng = np.random.default_rng(21)
     jacobians: list[int] = []
@@ -236,7 +235,7 @@ def test_warm_started_solves_match_cold_solves_and_use_chord_steps(monkeypatch: 
 
 
 def test_max_iter_is_respected_and_the_jacobian_always_evaluated() -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     desired = desired_coefficients(CUTTING_CASES[3][0])
     for max_iter in (0, 1, 2):
         r = place_poles_theta(cl, cutting_theta(), desired, max_iter=max_iter)
@@ -323,12 +322,12 @@ class _ReferenceRLS:
 
 RLS_CASES = {
     "plain": {},
-    "forgetting per output": dict(forgetting=[0.98, 0.995], k0=1e-3),
-    "one forgetting": dict(forgetting=0.97),
-    "masks": dict(mask=[[True, True, True, True, False], [False, True, True, True, True]], k0=1e-2),
-    "dead zone": dict(dead_zone=0.02),
-    "reset period": dict(reset_period=37, k0=0.1),
-    "trace bound": dict(forgetting=0.5, trace_max=1e3),
+    "forgetting per output": {"forgetting": [0.98, 0.995], "k0": 1e-3},
+    "one forgetting": {"forgetting": 0.97},
+    "masks": {"mask": [[True, True, True, True, False], [False, True, True, True, True]], "k0": 1e-2},
+    "dead zone": {"dead_zone": 0.02},
+    "reset period": {"reset_period": 37, "k0": 0.1},
+    "trace bound": {"forgetting": 0.5, "trace_max": 1e3},
 }
 
 
@@ -362,7 +361,7 @@ def test_rls_matches_the_plain_implementation(case: str) -> None:
 def test_rls_state_round_trip() -> None:
     structure = ModelStructure(n_outputs=2, n_inputs=1, n=2)
     rng = np.random.default_rng(5)
-    for kwargs in ({}, dict(forgetting=[0.9, 0.95])):
+    for kwargs in ({}, {"forgetting": [0.9, 0.95]}):
         est = RLSEstimator(structure, cutting_theta(), **kwargs)
         for _ in range(20):
             est.update(rng.normal(size=5), rng.normal(size=2))
@@ -429,17 +428,17 @@ def test_limits_can_be_changed_and_are_read_only() -> None:
 
 
 def test_results_are_read_only_frozen_objects() -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     r = place_poles_theta(cl, cutting_theta(), desired_coefficients(CUTTING_CASES[1][0]))
     assert isinstance(r, PlacementResult)
     assert not r.gains.flags.writeable and not r.achieved.flags.writeable
     assert r.as_dict() == {n: float(v) for n, v in zip(r.names, r.gains, strict=True)}
-    with pytest.raises(Exception):
-        r.residual = 0.0  # frozen
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.residual = 0.0  # type: ignore[misc]  # frozen
 
 
 def test_solves_in_threads_use_their_own_workspaces() -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     rng = np.random.default_rng(2)
     thetas = [cutting_theta() * (1 + rng.uniform(-0.05, 0.05, size=(2, 5))) for _ in range(30)]
     targets = [desired_coefficients(CUTTING_CASES[c][0]) for c in (1, 3, 4)]
@@ -483,7 +482,7 @@ def test_adaptive_servo_cycle_keeps_its_contract() -> None:
 
 
 def test_a_solve_inside_a_solve_does_not_share_the_workspace(monkeypatch: pytest.MonkeyPatch) -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     d1, d3 = (desired_coefficients(CUTTING_CASES[c][0]) for c in (1, 3))
     expected_outer = place_poles_theta(cl, cutting_theta(), d1)
     expected_inner = place_poles_theta(cl, cutting_theta() * 1.01, d3)

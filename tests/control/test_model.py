@@ -35,12 +35,12 @@ def test_structure_properties() -> None:
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(n_outputs=0, n_inputs=1, n=1), "n_outputs must be >= 1"),
-        (dict(n_outputs=1, n_inputs=1, n=1, d=0), "d must be >= 1"),
-        (dict(n_outputs=1, n_inputs=1, n=1, m=1.5), "m must be an integer"),
-        (dict(n_outputs=2, n_inputs=1, n=1, regulated=(2,)), "expected 0 <= index < α=2"),
-        (dict(n_outputs=2, n_inputs=1, n=1, regulated=(1, 1)), "repeated"),
-        (dict(n_outputs=2, n_inputs=1, n=1, regulated=()), "expected at least 1"),
+        ({"n_outputs": 0, "n_inputs": 1, "n": 1}, "n_outputs must be >= 1"),
+        ({"n_outputs": 1, "n_inputs": 1, "n": 1, "d": 0}, "d must be >= 1"),
+        ({"n_outputs": 1, "n_inputs": 1, "n": 1, "m": 1.5}, "m must be an integer"),
+        ({"n_outputs": 2, "n_inputs": 1, "n": 1, "regulated": (2,)}, "expected 0 <= index < α=2"),
+        ({"n_outputs": 2, "n_inputs": 1, "n": 1, "regulated": (1, 1)}, "repeated"),
+        ({"n_outputs": 2, "n_inputs": 1, "n": 1, "regulated": ()}, "expected at least 1"),
     ],
 )
 def test_structure_validation(kwargs, match) -> None:

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arsc_rt.control import DimensionError, ModelStructure, Regressor, RLSEstimator, excitation_signal
+from arsc_rt.control import (
+    DimensionError,
+    ModelStructure,
+    Regressor,
+    RLSEstimator,
+    excitation_signal,
+)
 
 from .test_seed_vectors import cutting_theta
 

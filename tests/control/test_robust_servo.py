@@ -12,7 +12,13 @@ import math
 
 import numpy as np
 
-from arsc_rt.control import ModelStructure, ServoController, desired_coefficients, place_poles_theta, split_theta
+from arsc_rt.control import (
+    ModelStructure,
+    ServoController,
+    desired_coefficients,
+    place_poles_theta,
+    split_theta,
+)
 
 from .test_seed_vectors import (
     ROBOT_ESTIMATE,

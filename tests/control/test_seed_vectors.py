@@ -15,8 +15,8 @@ from arsc_rt.control import (
     GainStructure,
     InternalModel,
     ModelStructure,
-    charpoly_minors,
     charpoly_jacobian,
+    charpoly_minors,
     desired_coefficients,
     place_poles_theta,
     realize,
@@ -79,21 +79,21 @@ def cutting_setup(n: int = 2) -> tuple[ModelStructure, InternalModel, GainStruct
 
 
 ROBOT_CASES = {
-    1: ([0.5] * 5, dict(g0=-1.389315, g3=-6.413649, k11=-53.567619, k12=52.793613, g1=12.468321)),
-    2: ([0.75] * 5, dict(g0=-0.139315, g3=-1.451811, k11=-4.433948, k12=3.510698, g1=2.102007)),
-    3: ([0.45] + pair(0.5, 40.5) * 2, dict(g0=-1.918503, g3=-10.187253, k11=-186.357527, k12=185.174495, g1=23.423334)),
-    4: ([0.35] + pair(0.4, 53.5) * 2, dict(g0=-2.587598, g3=-15.099488, k11=-350.561136, k12=348.902286, g1=42.931876)),
+    1: ([0.5] * 5, {"g0": -1.389315, "g3": -6.413649, "k11": -53.567619, "k12": 52.793613, "g1": 12.468321}),
+    2: ([0.75] * 5, {"g0": -0.139315, "g3": -1.451811, "k11": -4.433948, "k12": 3.510698, "g1": 2.102007}),
+    3: ([0.45] + pair(0.5, 40.5) * 2, {"g0": -1.918503, "g3": -10.187253, "k11": -186.357527, "k12": 185.174495, "g1": 23.423334}),
+    4: ([0.35] + pair(0.4, 53.5) * 2, {"g0": -2.587598, "g3": -15.099488, "k11": -350.561136, "k12": 348.902286, "g1": 42.931876}),
 }
 
 CUTTING_CASES = {
-    1: ([0.21] * 7, dict(g01=-0.03, k=-2.857158, g11=1.167618, g13=-2.468127, g22=0.382165, g31=6.993319, g32=-0.9526)),
+    1: ([0.21] * 7, {"g01": -0.03, "k": -2.857158, "g11": 1.167618, "g13": -2.468127, "g22": 0.382165, "g31": 6.993319, "g32": -0.9526}),
     3: (
         [0.19] + pair(0.2, 68.8) * 3,
-        dict(g01=-0.876051, k=-2.665965, g11=1.043511, g13=-0.211254, g22=0.03274, g31=-2.602829, g32=-2.168994),
+        {"g01": -0.876051, "k": -2.665965, "g11": 1.043511, "g13": -0.211254, "g22": 0.03274, "g31": -2.602829, "g32": -2.168994},
     ),
     4: (
         [0.25] + pair(0.3, 51.8) * 3,
-        dict(g01=-0.136865, k=-3.225502, g11=-0.088953, g13=-2.802, g22=0.434403, g31=8.956116, g32=-1.343609),
+        {"g01": -0.136865, "k": -3.225502, "g11": -0.088953, "g13": -2.802, "g22": 0.434403, "g31": 8.956116, "g32": -1.343609},
     ),
 }
 
@@ -126,7 +126,7 @@ def test_robot_closed_loop_matches_001_fig3() -> None:
     phi1, phi2, th0 = ROBOT_ESTIMATE
     Phi, Gamma, _ = realize(structure, robot_theta(*ROBOT_ESTIMATE))
     g0, g1, g3, k11, k12 = 0.3, -0.7, 1.1, 2.0, -3.0
-    gains = dict(g0=g0, g1=g1, g3=g3, k11=k11, k12=k12)
+    gains = {"g0": g0, "g1": g1, "g3": g3, "k11": k11, "k12": k12}
     A = cl.assemble(Phi, Gamma, [gains[n] for n in cl.free_names])
     h0 = 2 * math.cos(ROBOT_OMEGA_RAD_PER_SAMPLE)
     fig3 = [
@@ -170,7 +170,7 @@ def test_cutting_table(case: int) -> None:
 
 
 def test_cutting_gamma01_is_fixed_by_top_coefficient_000_eq25() -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     poles, _ = CUTTING_CASES[1]
     d1 = desired_coefficients(poles)[1]
     result = place_poles_theta(cl, cutting_theta(), desired_coefficients(poles))
@@ -187,7 +187,7 @@ def test_adjugate_jacobian_equals_unit_perturbation_differences(setup) -> None:
     for _ in range(5):
         k = rng.normal(scale=3.0, size=cl.n_free)
         A0, U = cl.base(Phi, Gamma)
-        coeffs, J = charpoly_jacobian(cl.compose(A0, U, k), cl.columns, U)
+        _coeffs, J = charpoly_jacobian(cl.compose(A0, U, k), cl.columns, U)
         J_ref = unit_perturbation_jacobian(cl, Phi, Gamma, k)
         scale = max(1.0, np.abs(J_ref).max())
         np.testing.assert_allclose(J, J_ref, rtol=0, atol=1e-12 * scale)

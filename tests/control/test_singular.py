@@ -16,16 +16,20 @@ from arsc_rt.control import (
     charpoly_minors,
     desired_coefficients,
     place_poles_theta,
-    realize,
 )
 
-from .test_seed_vectors import CUTTING_CASES, cutting_gains, cutting_setup, cutting_theta
+from .test_seed_vectors import (
+    CUTTING_CASES,
+    cutting_gains,
+    cutting_setup,
+    cutting_theta,
+)
 
 CASE2_POLES = [0.3] * 7
 
 
 def test_case2_is_reported_ill_conditioned() -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     result = place_poles_theta(cl, cutting_theta(), desired_coefficients(CASE2_POLES))
     policy = AcceptancePolicy()
     # γ01 = γ02 + γ03 = 0.6 is forced by d1*, where the gain equations are singular.
@@ -40,7 +44,7 @@ def test_case2_is_reported_ill_conditioned() -> None:
 @pytest.mark.parametrize("gamma01", [0.6, 1.0])
 def test_structural_singularities_of_eq32(gamma01: float) -> None:
     """At γ01 = γ02 + γ03 or γ01 = 1 the Jacobian loses rank whatever the estimates."""
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     rng = np.random.default_rng(int(gamma01 * 10))
     for _ in range(3):
         theta = cutting_theta() * (1 + rng.uniform(-0.3, 0.3, size=(2, 5)))
@@ -111,7 +115,7 @@ def test_structured_model_without_pole_at_origin_is_rejected() -> None:
 
 
 def test_non_finite_model_never_raises() -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     theta = cutting_theta()
     theta[1, 0] = np.nan
     result = place_poles_theta(cl, theta, desired_coefficients([0.21] * 7), warm_start=[np.inf] * 7)
