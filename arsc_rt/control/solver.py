@@ -418,6 +418,64 @@ def _spectral_radius(L: np.ndarray, Kx: np.ndarray, M: int) -> float:
         return math.inf
 
 
+def _newton(
+    closed_loop: ClosedLoop,
+    L: np.ndarray,
+    U: np.ndarray,
+    Kx: np.ndarray,
+    ws: PowerWorkspace,
+    target: list[float],
+    max_iter: int,
+    tol: float,
+    rank_rtol: float,
+    fixed_tol: float,
+) -> tuple[list[float] | None, float, _Jacobian | None, int]:
+    """Newton (and chord) steps on ``Kx = [K; 1]`` in place: ``(coefficients, residual, last Jacobian, steps)``."""
+    K = Kx[: closed_loop.n_free]
+    # An upper bound of max|K| for the stagnation test (exact value only when it matters).
+    k_bound = max(map(abs, Kx.tolist()))
+    jac = None
+    steps = 0
+    if math.isfinite(sum(target)):
+        ch, scaled, residual = _evaluate(L, Kx, ws, target)
+    else:
+        ch, scaled, residual = None, None, math.inf
+    need_jacobian = True
+    j_residual = math.inf
+    while ch is not None and residual < math.inf:
+        if need_jacobian:
+            new_jac = _jacobian(closed_loop, ws, ch, scaled, U, rank_rtol, fixed_tol)
+            if new_jac is None:
+                break
+            jac = new_jac
+            if not jac.sv:
+                break
+            need_jacobian = False
+            j_residual = residual
+        assert jac is not None  # evaluated on the first pass
+        if residual <= tol or steps >= max_iter or jac.rank == 0:
+            break
+        found = _newton_step(jac, ch, target)
+        if found is None:
+            break
+        step, stl = found
+        K += step
+        steps += 1
+        ch, scaled, new_residual = _evaluate(L, Kx, ws, target)
+        step_max = max(map(abs, stl))
+        k_bound += step_max
+        if step_max <= 1e-15 * (1.0 + k_bound) and step_max <= 1e-15 * (1.0 + max(map(abs, K.tolist()))):
+            residual = new_residual
+            break
+        if new_residual > tol and not (
+            new_residual * new_residual <= _CHORD_MARGIN * tol * j_residual
+            and new_residual <= _CHORD_MARGIN * residual
+        ):
+            need_jacobian = True
+        residual = new_residual
+    return ch, residual, jac, steps
+
+
 def place_poles_theta(
     closed_loop: ClosedLoop,
     theta: Any,
@@ -477,60 +535,19 @@ def place_poles_theta(
     InvalidParameterError
         If ``desired`` is not monic or ``max_iter`` is not a non-negative integer.
     """
-    M, G = closed_loop.M, closed_loop.n_free
+    M = closed_loop.M
     target_full, target = _check_target(M, desired)
     if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 0:
         raise InvalidParameterError(f"max_iter must be a non-negative integer; got {max_iter!r}")
     max_iter = int(max_iter)
     L, U = closed_loop.operator_from_theta(theta)
     Kx = _start(closed_loop, warm_start)  # [K; 1]: vec Φ̂(K) = L Kx
-    K = Kx[:G]
-    # An upper bound of max|K| for the stagnation test (exact value only when it matters).
-    k_bound = max(map(abs, Kx.tolist()))
     ws = closed_loop.workspace
     owned = ws.try_acquire()
     if not owned:  # another solve (another thread, or a solve inside a solve) holds it
         ws = PowerWorkspace(M)
     try:
-        jac = None
-        steps = 0
-        if math.isfinite(sum(target)):
-            ch, scaled, residual = _evaluate(L, Kx, ws, target)
-        else:
-            ch, scaled, residual = None, None, math.inf
-        need_jacobian = True
-        j_residual = math.inf
-        while ch is not None and residual < math.inf:
-            if need_jacobian:
-                new_jac = _jacobian(closed_loop, ws, ch, scaled, U, rank_rtol, fixed_tol)
-                if new_jac is None:
-                    break
-                jac = new_jac
-                if not jac.sv:
-                    break
-                need_jacobian = False
-                j_residual = residual
-            assert jac is not None  # evaluated on the first pass
-            if residual <= tol or steps >= max_iter or jac.rank == 0:
-                break
-            found = _newton_step(jac, ch, target)
-            if found is None:
-                break
-            step, stl = found
-            K += step
-            steps += 1
-            ch, scaled, new_residual = _evaluate(L, Kx, ws, target)
-            step_max = max(map(abs, stl))
-            k_bound += step_max
-            if step_max <= 1e-15 * (1.0 + k_bound) and step_max <= 1e-15 * (1.0 + max(map(abs, K.tolist()))):
-                residual = new_residual
-                break
-            if new_residual > tol and not (
-                new_residual * new_residual <= _CHORD_MARGIN * tol * j_residual
-                and new_residual <= _CHORD_MARGIN * residual
-            ):
-                need_jacobian = True
-            residual = new_residual
+        ch, residual, jac, steps = _newton(closed_loop, L, U, Kx, ws, target, max_iter, tol, rank_rtol, fixed_tol)
     finally:
         if owned:
             ws.release()
