@@ -534,6 +534,10 @@ def place_poles_theta(
         If ``desired``, ``theta`` or ``warm_start`` have the wrong size.
     InvalidParameterError
         If ``desired`` is not monic or ``max_iter`` is not a non-negative integer.
+    OverflowError
+        If the characteristic polynomial of Φ̂ itself overflows float64 (a model
+        far outside any plant, e.g. Θ = 1e300): there are no gains to judge, and
+        a job's start-up reports this as a failed initial design.
     """
     M = closed_loop.M
     target_full, target = _check_target(M, desired)

@@ -121,3 +121,16 @@ def test_non_finite_model_never_raises() -> None:
     result = place_poles_theta(cl, theta, desired_coefficients([0.21] * 7), warm_start=[np.inf] * 7)
     assert not result.converged and math.isinf(result.residual)
     assert not AcceptancePolicy().judge(result).accepted
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
+@pytest.mark.parametrize("value", [1e300, -1e300, 3e299])
+def test_an_overflowing_model_fails_the_design_instead_of_giving_zero_gains(value: float) -> None:
+    # The runtime's start-up turns this into "initial design ... fails" (exit 2): it must not
+    # become a rejected-but-harmless result that would start the job on zero gains.
+    structure, im, gains, cl = cutting_setup()
+    theta = np.full((2, 5), value)
+    with pytest.raises(OverflowError):
+        place_poles_theta(cl, theta, desired_coefficients(CUTTING_CASES[1][0]))
+    with pytest.raises(OverflowError):
+        AdaptiveServo(structure, im, gains, theta, CUTTING_CASES[1][0], u_min=-5.0, u_max=5.0)
