@@ -292,6 +292,10 @@ class PowerWorkspace:
         self.eye = np.eye(M).reshape(-1)
         self.toeplitz = toeplitz_index(M)
 
+    def __reduce__(self) -> tuple[type[PowerWorkspace], tuple[int]]:
+        # Scratch arrays and a lock: a copy (pickle, deepcopy) is a fresh workspace.
+        return PowerWorkspace, (self.M,)
+
     def try_acquire(self) -> bool:
         """Take the arrays for one solve; False if another solve holds them (never blocks)."""
         return self._lock.acquire(blocking=False)

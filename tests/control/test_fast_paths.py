@@ -502,3 +502,16 @@ def test_a_solve_inside_a_solve_does_not_share_the_workspace(monkeypatch: pytest
     np.testing.assert_array_equal(outer.gains, expected_outer.gains)
     np.testing.assert_array_equal(inner[0].gains, expected_inner.gains)
     assert not cl.workspace.busy
+
+
+def test_a_closed_loop_pickles_and_solves_the_same() -> None:
+    # A request may cross a process boundary: the closed loop (with its workspace) and the
+    # desired coefficients (with their radius) survive pickling, and the copy solves alike.
+    *_, cl = cutting_setup()
+    d = desired_coefficients(CUTTING_CASES[3][0])
+    cl2, d2 = pickle.loads(pickle.dumps((cl, d)))
+    a = place_poles_theta(cl, cutting_theta(), d)
+    b = place_poles_theta(cl2, cutting_theta(), d2)
+    np.testing.assert_array_equal(a.gains, b.gains)
+    assert (a.spectral_radius, a.condition, a.iterations) == (b.spectral_radius, b.condition, b.iterations)
+    assert cl2.workspace is not cl.workspace and not cl2.workspace.busy
