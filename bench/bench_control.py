@@ -256,9 +256,7 @@ def _print(rows: list[dict[str, Any]]) -> None:
     print(f"{'what':<{width}}  {'median µs':>11}  {'p99 µs':>11}  {'n':>5}  {'vs seeds':>9}  note")
     for r in rows:
         speed = f"{r['speedup_vs_seeds']:>8.0f}×" if "speedup_vs_seeds" in r else " " * 9
-        print(
-            f"{r['name']:<{width}}  {r['median_us']:>11.1f}  {r['p99_us']:>11.1f}  {r['n']:>5}  {speed}  {r['note']}"
-        )
+        print(f"{r['name']:<{width}}  {r['median_us']:>11.1f}  {r['p99_us']:>11.1f}  {r['n']:>5}  {speed}  {r['note']}")
     full = next(r for r in rows if r["name"].startswith("full cycle"))
     scipy_rows = [r for r in rows if r["name"].startswith("scipy") and np.isfinite(r["median_us"])]
     solve = next(r for r in rows if "warm start" in r["name"])

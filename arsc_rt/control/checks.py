@@ -226,7 +226,11 @@ def _gain_equations(
 
 
 def _zeros_at_modes(
-    structure: ModelStructure, Phi: np.ndarray, Gamma: np.ndarray, Cm: np.ndarray, internal_model: InternalModel,
+    structure: ModelStructure,
+    Phi: np.ndarray,
+    Gamma: np.ndarray,
+    Cm: np.ndarray,
+    internal_model: InternalModel,
     mode_tol: float,
 ) -> tuple[np.ndarray | None, tuple[complex, ...]]:
     """Transmission zeros (square systems only, else None) and those at a reference mode."""
@@ -291,7 +295,9 @@ def assumption_report(
         problems.append(f"fewer measured outputs ({structure.n_outputs}) than regulated ({structure.n_regulated})")
     zeros, at_modes = _zeros_at_modes(structure, Phi, Gamma, Cm, internal_model, mode_tol)
     if at_modes:
-        problems.append(f"transmission zeros {at_modes} coincide with reference modes {internal_model.modes().tolist()}")
+        problems.append(
+            f"transmission zeros {at_modes} coincide with reference modes {internal_model.modes().tolist()}"
+        )
     n_free = m_total = generic = None
     if closed_loop is not None:
         n_free, m_total = closed_loop.n_free, closed_loop.M
@@ -345,8 +351,9 @@ def compensator_radius(closed_loop: ClosedLoop, gain_vector: Any) -> float:
     return float(np.abs(np.linalg.eigvals(G0)).max())
 
 
-def robust_radius(closed_loop: ClosedLoop, theta: Any, gain_vector: Any, *, gain_range: float,
-                  output: int | None = None) -> float:
+def robust_radius(
+    closed_loop: ClosedLoop, theta: Any, gain_vector: Any, *, gain_range: float, output: int | None = None
+) -> float:
     """Largest closed-loop spectral radius when the true process gain is off by ±``gain_range``.
 
     The gains designed for Θ are kept; the plant's regulated row has its process-gain

@@ -130,8 +130,9 @@ def fit_initial(
     return fit_records(structure, [(y_record, u_record)], adapt_mask, theta_fixed)
 
 
-def _solve(Phi: np.ndarray, Y: np.ndarray, mask: np.ndarray, fixed: np.ndarray,
-           segments: Sequence[int] | None = None) -> FitResult:
+def _solve(
+    Phi: np.ndarray, Y: np.ndarray, mask: np.ndarray, fixed: np.ndarray, segments: Sequence[int] | None = None
+) -> FitResult:
     a, p = mask.shape
     theta = np.where(mask, 0.0, fixed)
     rms = np.empty(a)
@@ -160,8 +161,9 @@ def _solve(Phi: np.ndarray, Y: np.ndarray, mask: np.ndarray, fixed: np.ndarray,
             except np.linalg.LinAlgError:
                 se[i, cols] = np.inf
         white[i] = residual_whiteness(resid, segments=segments)
-    return FitResult(theta=theta, rms_error=rms, r2=r2, condition=worst, n_samples=int(Y.shape[0]),
-                     std_errors=se, whiteness=white)
+    return FitResult(
+        theta=theta, rms_error=rms, r2=r2, condition=worst, n_samples=int(Y.shape[0]), std_errors=se, whiteness=white
+    )
 
 
 def residual_whiteness(residual: Any, max_lag: int = 10, segments: Sequence[int] | None = None) -> float:
@@ -269,21 +271,28 @@ def select_structure(
     """
     scores: dict[tuple[int, int, int], float] = {}
     for n, m, d in candidates:
-        st = ModelStructure(n_outputs=base.n_outputs, n_inputs=base.n_inputs, n=n, m=m, d=d,
-                            comp_delay=base.comp_delay, regulated=base.regulated)
+        st = ModelStructure(
+            n_outputs=base.n_outputs,
+            n_inputs=base.n_inputs,
+            n=n,
+            m=m,
+            d=d,
+            comp_delay=base.comp_delay,
+            regulated=base.regulated,
+        )
         fit_part, val_part = [], []
         for y, u in records:
             y, u = np.asarray(y, dtype=float), np.asarray(u, dtype=float)
             cut = round(len(y) * (1.0 - holdout))
             fit_part.append((y[:cut], u[:cut]))
-            val_part.append((y[cut - st.history_ticks:], u[cut - st.history_ticks:]))
+            val_part.append((y[cut - st.history_ticks :], u[cut - st.history_ticks :]))
         err = np.zeros(base.n_outputs)
         spread = np.zeros(base.n_outputs)
         try:
             # Each record (e.g. one learning cut at one depth) gets its own fit.
             for part, (y, u) in zip(fit_part, val_part, strict=True):
                 fit = fit_records(st, [part])
-                Y = y[st.history_ticks:]
+                Y = y[st.history_ticks :]
                 err += np.sum((Y - simulate_record(st, fit.theta, y, u)) ** 2, axis=0)
                 spread += np.sum((Y - Y.mean(axis=0)) ** 2, axis=0)
         except (DimensionError, InvalidParameterError):
@@ -299,9 +308,11 @@ def select_structure(
     if (n, m, d) == best_key:
         reason = f"n={n}, m={m}, d={d} has the smallest hold-out error ({best:.4g})"
     else:
-        reason = (f"n={n}, m={m}, d={d} is the smallest structure within {tolerance:.0%} of the best hold-out "
-                  f"error ({scores[(n, m, d)]:.4g} against {best:.4g} for n={best_key[0]}, m={best_key[1]}, "
-                  f"d={best_key[2]})")
+        reason = (
+            f"n={n}, m={m}, d={d} is the smallest structure within {tolerance:.0%} of the best hold-out "
+            f"error ({scores[(n, m, d)]:.4g} against {best:.4g} for n={best_key[0]}, m={best_key[1]}, "
+            f"d={best_key[2]})"
+        )
     return StructureChoice(n=n, m=m, d=d, validation=scores, reason=reason)
 
 

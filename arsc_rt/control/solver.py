@@ -468,8 +468,7 @@ def _newton(
             residual = new_residual
             break
         if new_residual > tol and not (
-            new_residual * new_residual <= _CHORD_MARGIN * tol * j_residual
-            and new_residual <= _CHORD_MARGIN * residual
+            new_residual * new_residual <= _CHORD_MARGIN * tol * j_residual and new_residual <= _CHORD_MARGIN * residual
         ):
             need_jacobian = True
         residual = new_residual

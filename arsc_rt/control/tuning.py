@@ -36,9 +36,9 @@ import numpy as np
 
 from .checks import compensator_radius, robust_radius
 from .controller import ServoController
+from .internal_model import InternalModel
 from .model import ModelStructure, Regressor
 from .policy import AcceptancePolicy
-from .internal_model import InternalModel
 from .solver import desired_coefficients, place_poles_theta
 from .structure import ClosedLoop, GainStructure
 

@@ -89,8 +89,12 @@ def test_the_gain_check_allows_for_the_fixed_modes(depth: float) -> None:
     # A rank loss beyond the fixed mode stays a problem: with g01 fixed at 0 the six gains
     # still count enough for the six movable coefficients, but their equations lose a rank.
     fewer = GainStructure(
-        G0=[[0.0, 0.5], [0.0, 0.1]], G1=[["g11", 1.0], [0.0, "g13"]], G2=[[1.0], ["g22"]],
-        Ky=[["g31", "g32"]], Ke=[[1.0, 1.0]], Kn=[["k"]],
+        G0=[[0.0, 0.5], [0.0, 0.1]],
+        G1=[["g11", 1.0], [0.0, "g13"]],
+        G2=[[1.0], ["g22"]],
+        Ky=[["g31", "g32"]],
+        Ke=[[1.0, 1.0]],
+        Kn=[["k"]],
     )
     cl5 = ClosedLoop(structure, InternalModel.constant(), fewer)
     short = assumption_report(structure, _structured_theta(depth), InternalModel.constant(), cl5)

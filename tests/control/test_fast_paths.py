@@ -156,7 +156,7 @@ def test_results_depend_on_the_arguments_only_not_on_call_history() -> None:
     for i, th in enumerate(thetas):
         first[i] = place_poles_theta(ClosedLoop(*cutting_setup()[:3]), th, desired_coefficients(poles[i]))
     for _ in range(3):
-        for j, th in enumerate(thetas):
+        for th in thetas:
             for i in range(len(poles)):
                 place_poles_theta(cl, th, desired_coefficients(poles[i]), np.ones(cl.n_free))
     for i, th in enumerate(thetas):

@@ -14,7 +14,17 @@ ROOT = Path(__file__).resolve().parents[2]
 CONTROL = sorted((ROOT / "arsc_rt" / "control").glob("*.py"))
 
 # Everything the core may import; anything else (os, time, logging, io, socket, …) is I/O or a clock.
-ALLOWED = {"__future__", "collections.abc", "dataclasses", "itertools", "math", "numpy", "operator", "threading", "typing"}
+ALLOWED = {
+    "__future__",
+    "collections.abc",
+    "dataclasses",
+    "itertools",
+    "math",
+    "numpy",
+    "operator",
+    "threading",
+    "typing",
+}
 FORBIDDEN_CALLS = {"open", "print", "exec", "eval", "compile", "input", "__import__"}
 
 
