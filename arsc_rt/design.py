@@ -69,10 +69,8 @@ def format_design(rep: dict[str, Any]) -> str:
     lines = [f"design of {rep['job']}: M = {rep['M']}"]
     a = rep["assumptions"]
     lines.append(f"  assumptions: {'ok' if a['ok'] else 'PROBLEMS'}")
-    for p in a["problems"]:
+    for p in a["problems"] + a.get("notes", []):  # notes: intended fixed modes, "ok (fixed mode z = 0, ...)"
         lines.append(f"    - {p}")
-    for note in a.get("notes", []):
-        lines.append(f"    - {note}")
     lines.append(f"  plant spectral radius {a['plant_spectral_radius']:.4g} (Jury {'stable' if a['jury_stable'] else 'unstable'}),"
                  f" ctrb rank {a['controllability_rank']}/{a['expected_rank']}, obsv rank {a['observability_rank']}/{a['expected_rank']}")
     lines.append("  gains: " + ", ".join(f"{k} = {v:.6g}" for k, v in rep["free_gains"].items()))
