@@ -114,6 +114,7 @@ class DesiredCoefficients(np.ndarray):
     def __setstate__(self, state: Any) -> None:
         base, self.pole_radius, self.certificate_margin = state
         super().__setstate__(base)
+        self.setflags(write=False)  # as made: the radius must not outlive a change of values
 
 
 def desired_coefficients(poles: Any) -> DesiredCoefficients:

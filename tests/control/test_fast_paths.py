@@ -186,6 +186,7 @@ def test_the_radius_travels_with_the_coefficients() -> None:
     assert plain.spectral_radius != 0.21  # seven poles at 0.21 come back spread by eigvals
     np.testing.assert_array_equal(plain.gains, known.gains)
     assert d[1:].pole_radius is None and (d * 1.0).pole_radius is None
+    assert not pickle.loads(pickle.dumps(d)).flags.writeable
 
 
 def test_condition_is_the_two_norm_condition_of_the_jacobian() -> None:
