@@ -77,8 +77,8 @@ def newton_identities(p: list[float]) -> list[float]:
     """
     ch = [1.0]
     for k in range(1, len(p) + 1):
-        acc = 0.0
-        for j in range(k):
+        acc = p[k - 1]  # p_k, then + d_1 p_(k-1) + … in that order
+        for j in range(1, k):
             acc += ch[j] * p[k - 1 - j]
         ch.append(-acc / k)
     return ch

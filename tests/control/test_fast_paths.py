@@ -64,17 +64,23 @@ def test_workspace_coefficients_match_minors(M: int) -> None:
         np.testing.assert_allclose(ws.head[(M - 1) * M :], np.linalg.matrix_power(A, M - 1), rtol=1e-12, atol=1e-12)
 
 
-def test_newton_identities_are_the_loop_bit_for_bit() -> None:
+def test_newton_identities_sum_left_to_right_from_p_k() -> None:
+    # d_k = −(p_k + d_1 p_(k−1) + … + d_(k−1) p_1) / k, summed in exactly that order (the
+    # straight-line formula, bit for bit, signed zeros included).
     rng = np.random.default_rng(3)
-    for M in (1, 4, 7, 11):
-        p = rng.normal(size=M).tolist()
-        ch = [1.0]
-        for k in range(1, M + 1):
-            acc = 0.0
-            for j in range(k):
-                acc += ch[j] * p[k - 1 - j]
-            ch.append(-acc / k)
-        assert charpoly_mod.newton_identities(p) == ch
+    for _ in range(50):
+        p = rng.normal(size=4).tolist()
+        p1, p2, p3, p4 = p
+        d1 = -(p1) / 1
+        d2 = -(p2 + d1 * p1) / 2
+        d3 = -(p3 + d1 * p2 + d2 * p1) / 3
+        d4 = -(p4 + d1 * p3 + d2 * p2 + d3 * p1) / 4
+        assert charpoly_mod.newton_identities(p) == [1.0, d1, d2, d3, d4]
+    assert math.copysign(1.0, charpoly_mod.newton_identities([-0.0])[1]) == 1.0
+    for M in (1, 7, 11):
+        A = rng.normal(size=(M, M))
+        p = [float(np.trace(np.linalg.matrix_power(A, k))) for k in range(1, M + 1)]
+        np.testing.assert_allclose(charpoly_mod.newton_identities(p), charpoly_minors(A), atol=1e-9)
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
