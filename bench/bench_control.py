@@ -36,9 +36,9 @@ from __future__ import annotations
 import sys
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-from collections.abc import Callable
 
 import numpy as np
 
@@ -60,7 +60,7 @@ from arsc_rt.control import (  # noqa: E402
 SEED_CYCLE_US = 190_000.0
 SEED_ESTIMATION_INPUT_US = 140_000.0
 SEED_GAIN_UPDATE_US = 50_000.0
-GOAL_US = 300.0  # the acceptance: full cycle median, what lets ARSC run at 400 Hz
+GOAL_US = 300.0  # the acceptance goal for the full-cycle median (docs/arsc.md §10)
 PHI1 = np.array([[-0.12, -0.16], [0.07, -0.28]])
 PHI2 = np.array([[-0.03, -0.17], [0.1, -0.06]])
 THETA_EQ29 = np.hstack([-PHI1, -PHI2, [[0.0], [0.5]]])
@@ -256,9 +256,7 @@ def _print(rows: list[dict[str, Any]]) -> None:
     print(f"{'what':<{width}}  {'median µs':>11}  {'p99 µs':>11}  {'n':>5}  {'vs seeds':>9}  note")
     for r in rows:
         speed = f"{r['speedup_vs_seeds']:>8.0f}×" if "speedup_vs_seeds" in r else " " * 9
-        print(
-            f"{r['name']:<{width}}  {r['median_us']:>11.1f}  {r['p99_us']:>11.1f}  {r['n']:>5}  {speed}  {r['note']}"
-        )
+        print(f"{r['name']:<{width}}  {r['median_us']:>11.1f}  {r['p99_us']:>11.1f}  {r['n']:>5}  {speed}  {r['note']}")
     full = next(r for r in rows if r["name"].startswith("full cycle"))
     scipy_rows = [r for r in rows if r["name"].startswith("scipy") and np.isfinite(r["median_us"])]
     solve = next(r for r in rows if "warm start" in r["name"])

@@ -1,7 +1,7 @@
 """Robust servo control law with saturation, anti-windup and bumpless start.
 
 Per tick, from the measurement ``y_m(t)`` and the reference ``y_r(t)``
-(ARSC_NOTES §4)::
+(docs/arsc.md §4)::
 
     u(t)   = Ky y_m(t) + Kε ε(t) + Kη η(t)          (applied at tick t+1)
     ε(t+1) = G0 ε(t) + G1 y_m(t) + G2 η(t)
@@ -21,8 +21,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from .errors import DimensionError, InvalidParameterError, NonFiniteError
+from .internal_model import InternalModel
 from .model import ModelStructure
-from .servo import InternalModel
 from .structure import GainStructure
 
 __all__ = ["ServoController"]
@@ -102,9 +102,10 @@ class ServoController:
         self.anti_windup = bool(anti_windup)
         self._compile_layout()
         initial = np.zeros(gain_structure.n_free) if gains is None else gains
-        self._gains = self._compile(initial)
-        if self._gains is None:
+        first = self._compile(initial)
+        if first is None:
             raise NonFiniteError("initial gains must be finite")
+        self._gains: _GainSet = first
         self._xs = [0.0] * (self._s + self._pr)  # [ε; η] as Python floats
         self._u = [0.0] * b
         self._saturated = False

@@ -36,9 +36,9 @@ import numpy as np
 
 from .checks import compensator_radius, robust_radius
 from .controller import ServoController
+from .internal_model import InternalModel
 from .model import ModelStructure, Regressor
 from .policy import AcceptancePolicy
-from .servo import InternalModel
 from .solver import desired_coefficients, place_poles_theta
 from .structure import ClosedLoop, GainStructure
 
@@ -384,7 +384,7 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
                  + 0.05 * max(0.0, cand.other_radius - 1.0) + 0.01 * w["rejected"])
 
 
-def _evaluate(spec: DesignSpec, fixed: Sequence[float], poles: Sequence[complex], *, simulate: bool = True,
+def _evaluate(spec: DesignSpec, fixed: Sequence[float] | np.ndarray, poles: Sequence[complex], *, simulate: bool = True,
               entry_ramp_s: float = 4.0) -> Candidate:
     cand = Candidate(tuple(float(v) for v in fixed), tuple(poles))
     _linear_checks(spec, cand)

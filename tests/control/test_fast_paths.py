@@ -1,17 +1,19 @@
 """The hot-path kernels of the control cycle against independent references.
 
 The cycle (RLS + next input + warm-started gain solve + acceptance) runs on
-specialised code paths: an unscaled power stack in a per-thread workspace, a
+specialised code paths: an unscaled power stack in the closed loop's workspace, a
 Jacobian of the opposite sign, singular values from the Gram matrix, LU and
-chord steps, a certified spectral radius, a shared covariance in RLS, a
+chord steps, a certified spectral radius, the stacked RLS update, a
 single matvec servo law.  Each is checked here against the straightforward
 computation it replaces.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
+import pickle
 import threading
 
 import numpy as np
@@ -19,23 +21,21 @@ import pytest
 
 from arsc_rt.control import (
     AdaptiveServo,
+    ClosedLoop,
     ControlStep,
+    DesiredCoefficients,
     ModelStructure,
     PlacementResult,
     RLSEstimator,
-    RLSUpdate,
     ServoController,
     charpoly_minors,
     desired_coefficients,
-    place_poles,
     place_poles_theta,
     realize,
 )
-from arsc_rt.control._fast import maker
 
 from .test_seed_vectors import (
     CUTTING_CASES,
-    ROBOT_CASES,
     ROBOT_ESTIMATE,
     cutting_setup,
     cutting_theta,
@@ -64,17 +64,23 @@ def test_workspace_coefficients_match_minors(M: int) -> None:
         np.testing.assert_allclose(ws.head[(M - 1) * M :], np.linalg.matrix_power(A, M - 1), rtol=1e-12, atol=1e-12)
 
 
-def test_newton_identities_are_the_loop_bit_for_bit() -> None:
+def test_newton_identities_sum_left_to_right_from_p_k() -> None:
+    # d_k = −(p_k + d_1 p_(k−1) + … + d_(k−1) p_1) / k, summed in exactly that order (the
+    # straight-line formula, bit for bit, signed zeros included).
     rng = np.random.default_rng(3)
-    for M in (1, 4, 7, 11):
-        p = rng.normal(size=M).tolist()
-        ch = [1.0]
-        for k in range(1, M + 1):
-            acc = 0.0
-            for j in range(k):
-                acc += ch[j] * p[k - 1 - j]
-            ch.append(-acc / k)
-        assert charpoly_mod.newton_identities_fn(M)(p) == ch
+    for _ in range(50):
+        p = rng.normal(size=4).tolist()
+        p1, p2, p3, p4 = p
+        d1 = -(p1) / 1
+        d2 = -(p2 + d1 * p1) / 2
+        d3 = -(p3 + d1 * p2 + d2 * p1) / 3
+        d4 = -(p4 + d1 * p3 + d2 * p2 + d3 * p1) / 4
+        assert charpoly_mod.newton_identities(p) == [1.0, d1, d2, d3, d4]
+    assert math.copysign(1.0, charpoly_mod.newton_identities([-0.0])[1]) == 1.0
+    for M in (1, 7, 11):
+        A = rng.normal(size=(M, M))
+        p = [float(np.trace(np.linalg.matrix_power(A, k))) for k in range(1, M + 1)]
+        np.testing.assert_allclose(charpoly_mod.newton_identities(p), charpoly_minors(A), atol=1e-9)
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
@@ -82,7 +88,7 @@ def test_overflowing_powers_fall_back_to_the_scaled_evaluation() -> None:
     # tr(A^7) = 7e308 overflows, d_7 = −1e308 does not: only the scaled evaluation gets it.
     M = 7
     A = np.diag(np.full(M, 1e44)) + np.triu(np.full((M, M), 1e43), 1)
-    ws = charpoly_mod.workspace(M)
+    ws = charpoly_mod.PowerWorkspace(M)
     ws.A[...] = A
     assert ws.coefficients() is None
     expected = np.poly(np.full(M, 1e44))
@@ -101,14 +107,14 @@ def test_stack_jacobian_is_minus_the_rank_one_jacobian() -> None:
         Phi, Gamma, _ = realize(structure, theta)
         A0, U = cl.base(Phi, Gamma)
         rng = np.random.default_rng(12)
-        ws = charpoly_mod.workspace(cl.M)
+        ws = cl.workspace
         for _ in range(5):
             A = cl.compose(A0, U, rng.normal(scale=2.0, size=cl.n_free))
             ws.A[...] = A
             ch = ws.coefficients()
             coeffs, powers = charpoly_mod.charpoly_with_powers(A)
             ref = charpoly_mod.rank_one_jacobian(powers, cl.columns, U)
-            fast = charpoly_mod.stack_jacobian(ws.head, ch, cl._jacobian_gather, U)
+            fast = charpoly_mod.stack_jacobian(ws, ch, cl._jacobian_gather, U)
             np.testing.assert_allclose(-fast, ref, rtol=0, atol=1e-12 * max(1.0, np.abs(ref).max()))
             np.testing.assert_allclose(ch, coeffs, rtol=0, atol=1e-12 * max(1.0, np.abs(coeffs).max()))
 
@@ -145,33 +151,55 @@ def test_gram_singular_values_agree_with_the_svd_or_defer_to_it() -> None:
     assert solver._singular_values(J) == np.linalg.svd(J, compute_uv=False).tolist()
 
 
-def test_public_linalg_for_every_kernel_gives_the_same_results(monkeypatch: pytest.MonkeyPatch) -> None:
-    cases = []
-    for setup, theta, table in (
-        (cutting_setup, cutting_theta(), CUTTING_CASES),
-        (robot_setup, robot_theta(*ROBOT_ESTIMATE), ROBOT_CASES),
-    ):
-        structure, _, _, cl = setup()
-        Phi, Gamma, _ = realize(structure, theta)
-        for poles, _ in table.values():
-            cases.append((cl, Phi, Gamma, desired_coefficients(poles)))
-        cases.append((cl, Phi, Gamma, np.poly(np.full(cl.M, 0.4))))  # unregistered target: eigvals path
-    fast = [place_poles(*c) for c in cases]
-    for name in ("svd", "svdvals", "solve", "eigvals", "eigvalsh"):
-        monkeypatch.setattr(solver, f"_{name}", getattr(solver, f"_{name}_public"))
-    for c, f in zip(cases, fast, strict=True):
-        p = place_poles(*c)
-        np.testing.assert_allclose(p.gains, f.gains, rtol=1e-12, atol=1e-12)
-        assert p.condition == pytest.approx(f.condition, rel=1e-9)
-        assert p.spectral_radius == pytest.approx(f.spectral_radius, abs=1e-12)
-        assert (p.rank, p.iterations, p.converged) == (f.rank, f.iterations, f.converged)
+def test_results_depend_on_the_arguments_only_not_on_call_history() -> None:
+    # The same solve, first in a fresh interpreter state for these coefficients, then after
+    # many other solves: every field of the result is the same (no cache changes an answer).
+    _structure, _, _, cl = cutting_setup()
+    rng = np.random.default_rng(31)
+    thetas = [cutting_theta() * (1 + rng.uniform(-0.05, 0.05, size=(2, 5))) for _ in range(4)]
+    poles = [[0.2 + 0.01 * i] * 7 for i in range(4)]
+    first = {}
+    for i, th in enumerate(thetas):
+        first[i] = place_poles_theta(ClosedLoop(*cutting_setup()[:3]), th, desired_coefficients(poles[i]))
+    for _ in range(3):
+        for th in thetas:
+            for i in range(len(poles)):
+                place_poles_theta(cl, th, desired_coefficients(poles[i]), np.ones(cl.n_free))
+    for i, th in enumerate(thetas):
+        again = place_poles_theta(cl, th, desired_coefficients(poles[i]))
+        np.testing.assert_array_equal(again.gains, first[i].gains)
+        assert again.spectral_radius == first[i].spectral_radius
+        assert (again.condition, again.rank, again.iterations) == (
+            first[i].condition,
+            first[i].rank,
+            first[i].iterations,
+        )
+
+
+def test_the_radius_travels_with_the_coefficients() -> None:
+    _structure, _, _, cl = cutting_setup()
+    d = desired_coefficients(CUTTING_CASES[1][0])
+    assert isinstance(d, DesiredCoefficients) and d.pole_radius == 0.21 and not d.flags.writeable
+    # Coefficients with the same values but no radius (a plain list, a copy, pickled and back):
+    # the radius comes from eigvals without the radius, from the poles with it.
+    plain = place_poles_theta(cl, cutting_theta(), d.tolist())
+    copied = place_poles_theta(cl, cutting_theta(), d.copy())
+    carried = place_poles_theta(cl, cutting_theta(), pickle.loads(pickle.dumps(d)))
+    known = place_poles_theta(cl, cutting_theta(), d)
+    assert known.spectral_radius == carried.spectral_radius == 0.21
+    eig = float(np.abs(np.linalg.eigvals(cl.assemble_theta(cutting_theta(), known.gains))).max())
+    assert plain.spectral_radius == copied.spectral_radius == pytest.approx(eig, abs=1e-12)
+    assert plain.spectral_radius != 0.21  # seven poles at 0.21 come back spread by eigvals
+    np.testing.assert_array_equal(plain.gains, known.gains)
+    assert d[1:].pole_radius is None and (d * 1.0).pole_radius is None
+    assert not pickle.loads(pickle.dumps(d)).flags.writeable
 
 
 def test_condition_is_the_two_norm_condition_of_the_jacobian() -> None:
     structure, _, _, cl = cutting_setup()
     Phi, Gamma, _ = realize(structure, cutting_theta())
     for poles, _ in CUTTING_CASES.values():
-        result = place_poles(cl, Phi, Gamma, desired_coefficients(poles), max_iter=0)
+        result = place_poles_theta(cl, cutting_theta(), desired_coefficients(poles), max_iter=0)
         J = solver.unit_perturbation_jacobian(cl, Phi, Gamma, np.zeros(cl.n_free))
         assert result.condition == pytest.approx(np.linalg.cond(J), rel=1e-9)
         np.testing.assert_allclose(result.singular_values, np.linalg.svd(J, compute_uv=False), rtol=1e-9)
@@ -181,7 +209,7 @@ def test_condition_is_the_two_norm_condition_of_the_jacobian() -> None:
 
 
 def test_warm_started_solves_match_cold_solves_and_use_chord_steps(monkeypatch: pytest.MonkeyPatch) -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     desired = desired_coefficients(CUTTING_CASES[1][0])
     rng = np.random.default_rng(21)
     jacobians: list[int] = []
@@ -214,7 +242,7 @@ def test_warm_started_solves_match_cold_solves_and_use_chord_steps(monkeypatch: 
 
 
 def test_max_iter_is_respected_and_the_jacobian_always_evaluated() -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     desired = desired_coefficients(CUTTING_CASES[3][0])
     for max_iter in (0, 1, 2):
         r = place_poles_theta(cl, cutting_theta(), desired, max_iter=max_iter)
@@ -231,7 +259,7 @@ def test_spectral_radius_is_the_desired_radius_when_certified() -> None:
     structure, _, _, cl = cutting_setup()
     Phi, Gamma, _ = realize(structure, cutting_theta())
     for poles, _ in CUTTING_CASES.values():
-        r = place_poles(cl, Phi, Gamma, desired_coefficients(poles))
+        r = place_poles_theta(cl, cutting_theta(), desired_coefficients(poles))
         assert r.converged
         rho_d = max(abs(complex(p)) for p in poles)
         assert r.spectral_radius == rho_d
@@ -246,12 +274,12 @@ def test_spectral_radius_uses_eigenvalues_without_a_certificate() -> None:
     Phi, Gamma, _ = realize(structure, robot_theta(*ROBOT_ESTIMATE))
     # Five poles at 0.995: (1 − ρ)^M / M is below the evaluation allowance, no certificate.
     for desired in (desired_coefficients([0.995] * 5), np.poly([0.5, 0.4, 0.3, 0.2, 0.1])):
-        r = place_poles(cl, Phi, Gamma, desired)
+        r = place_poles_theta(cl, robot_theta(*ROBOT_ESTIMATE), desired)
         assert r.converged
         eig = float(np.abs(np.linalg.eigvals(cl.assemble(Phi, Gamma, r.gains))).max())
         assert r.spectral_radius == pytest.approx(eig, abs=1e-12)
     # Not converged: eigenvalues too.
-    r = place_poles(cl, Phi, Gamma, desired_coefficients([0.5] * 5), max_iter=0)
+    r = place_poles_theta(cl, robot_theta(*ROBOT_ESTIMATE), desired_coefficients([0.5] * 5), max_iter=0)
     assert not r.converged
     assert r.spectral_radius == pytest.approx(np.abs(np.linalg.eigvals(cl.assemble(Phi, Gamma, r.gains))).max())
 
@@ -260,7 +288,7 @@ def test_spectral_radius_uses_eigenvalues_without_a_certificate() -> None:
 
 
 class _ReferenceRLS:
-    """The batched RLS written plainly (per output stack, no shared covariance)."""
+    """The batched RLS written plainly (per output, covariance and estimate apart)."""
 
     def __init__(
         self, a, p, theta0, *, dead_zone=0.0, k0=1.0, reset_period=0, forgetting=1.0, mask=None, trace_max=1e6
@@ -300,13 +328,13 @@ class _ReferenceRLS:
 
 
 RLS_CASES = {
-    "shared": {},
-    "forgetting per output": dict(forgetting=[0.98, 0.995], k0=1e-3),
-    "one forgetting": dict(forgetting=0.97),
-    "masks": dict(mask=[[True, True, True, True, False], [False, True, True, True, True]], k0=1e-2),
-    "dead zone": dict(dead_zone=0.02),
-    "reset period": dict(reset_period=37, k0=0.1),
-    "trace bound": dict(forgetting=0.5, trace_max=1e3),
+    "plain": {},
+    "forgetting per output": {"forgetting": [0.98, 0.995], "k0": 1e-3},
+    "one forgetting": {"forgetting": 0.97},
+    "masks": {"mask": [[True, True, True, True, False], [False, True, True, True, True]], "k0": 1e-2},
+    "dead zone": {"dead_zone": 0.02},
+    "reset period": {"reset_period": 37, "k0": 0.1},
+    "trace bound": {"forgetting": 0.5, "trace_max": 1e3},
 }
 
 
@@ -337,10 +365,10 @@ def test_rls_matches_the_plain_implementation(case: str) -> None:
         assert np.array_equal(P, P.T)
 
 
-def test_rls_state_round_trip_in_both_layouts() -> None:
+def test_rls_state_round_trip() -> None:
     structure = ModelStructure(n_outputs=2, n_inputs=1, n=2)
     rng = np.random.default_rng(5)
-    for kwargs in ({}, dict(forgetting=[0.9, 0.95])):
+    for kwargs in ({}, {"forgetting": [0.9, 0.95]}):
         est = RLSEstimator(structure, cutting_theta(), **kwargs)
         for _ in range(20):
             est.update(rng.normal(size=5), rng.normal(size=2))
@@ -406,23 +434,18 @@ def test_limits_can_be_changed_and_are_read_only() -> None:
 # --------------------------------------------------------------------------- plumbing
 
 
-def test_fast_constructors_build_the_same_objects() -> None:
-    step = maker(ControlStep)(np.ones(1), False, None, True)
-    assert repr(step) == repr(ControlStep(np.ones(1), False, None, True))
-    assert type(step) is ControlStep and vars(step).keys() == vars(ControlStep(np.ones(1), False, None)).keys()
-    upd = maker(RLSUpdate)(np.ones(2, dtype=bool), np.zeros(2), False, True)
-    assert repr(upd) == repr(RLSUpdate(np.ones(2, dtype=bool), np.zeros(2), False, True))
-    with pytest.raises(Exception):
-        step.u = np.zeros(1)  # still frozen
-    structure, _, _, cl = cutting_setup()
+def test_results_are_read_only_frozen_objects() -> None:
+    _structure, _, _, cl = cutting_setup()
     r = place_poles_theta(cl, cutting_theta(), desired_coefficients(CUTTING_CASES[1][0]))
     assert isinstance(r, PlacementResult)
     assert not r.gains.flags.writeable and not r.achieved.flags.writeable
     assert r.as_dict() == {n: float(v) for n, v in zip(r.names, r.gains, strict=True)}
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.residual = 0.0  # type: ignore[misc]  # frozen
 
 
 def test_solves_in_threads_use_their_own_workspaces() -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     rng = np.random.default_rng(2)
     thetas = [cutting_theta() * (1 + rng.uniform(-0.05, 0.05, size=(2, 5))) for _ in range(30)]
     targets = [desired_coefficients(CUTTING_CASES[c][0]) for c in (1, 3, 4)]
@@ -466,7 +489,7 @@ def test_adaptive_servo_cycle_keeps_its_contract() -> None:
 
 
 def test_a_solve_inside_a_solve_does_not_share_the_workspace(monkeypatch: pytest.MonkeyPatch) -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     d1, d3 = (desired_coefficients(CUTTING_CASES[c][0]) for c in (1, 3))
     expected_outer = place_poles_theta(cl, cutting_theta(), d1)
     expected_inner = place_poles_theta(cl, cutting_theta() * 1.01, d3)
@@ -485,4 +508,17 @@ def test_a_solve_inside_a_solve_does_not_share_the_workspace(monkeypatch: pytest
     outer = place_poles_theta(cl, cutting_theta(), d1)
     np.testing.assert_array_equal(outer.gains, expected_outer.gains)
     np.testing.assert_array_equal(inner[0].gains, expected_inner.gains)
-    assert not charpoly_mod.workspace(cl.M).busy
+    assert not cl.workspace.busy
+
+
+def test_a_closed_loop_pickles_and_solves_the_same() -> None:
+    # A request may cross a process boundary: the closed loop (with its workspace) and the
+    # desired coefficients (with their radius) survive pickling, and the copy solves alike.
+    *_, cl = cutting_setup()
+    d = desired_coefficients(CUTTING_CASES[3][0])
+    cl2, d2 = pickle.loads(pickle.dumps((cl, d)))
+    a = place_poles_theta(cl, cutting_theta(), d)
+    b = place_poles_theta(cl2, cutting_theta(), d2)
+    np.testing.assert_array_equal(a.gains, b.gains)
+    assert (a.spectral_radius, a.condition, a.iterations) == (b.spectral_radius, b.condition, b.iterations)
+    assert cl2.workspace is not cl.workspace and not cl2.workspace.busy

@@ -15,20 +15,22 @@ from arsc_rt.control import (
     ModelStructure,
     charpoly_minors,
     desired_coefficients,
-    place_poles,
     place_poles_theta,
-    realize,
 )
 
-from .test_seed_vectors import CUTTING_CASES, cutting_gains, cutting_setup, cutting_theta
+from .test_seed_vectors import (
+    CUTTING_CASES,
+    cutting_gains,
+    cutting_setup,
+    cutting_theta,
+)
 
 CASE2_POLES = [0.3] * 7
 
 
 def test_case2_is_reported_ill_conditioned() -> None:
-    structure, _, _, cl = cutting_setup()
-    Phi, Gamma, _ = realize(structure, cutting_theta())
-    result = place_poles(cl, Phi, Gamma, desired_coefficients(CASE2_POLES))
+    _structure, _, _, cl = cutting_setup()
+    result = place_poles_theta(cl, cutting_theta(), desired_coefficients(CASE2_POLES))
     policy = AcceptancePolicy()
     # γ01 = γ02 + γ03 = 0.6 is forced by d1*, where the gain equations are singular.
     assert result.gain("g01") == pytest.approx(0.6, abs=1e-5)
@@ -42,14 +44,13 @@ def test_case2_is_reported_ill_conditioned() -> None:
 @pytest.mark.parametrize("gamma01", [0.6, 1.0])
 def test_structural_singularities_of_eq32(gamma01: float) -> None:
     """At γ01 = γ02 + γ03 or γ01 = 1 the Jacobian loses rank whatever the estimates."""
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     rng = np.random.default_rng(int(gamma01 * 10))
     for _ in range(3):
         theta = cutting_theta() * (1 + rng.uniform(-0.3, 0.3, size=(2, 5)))
-        Phi, Gamma, _ = realize(structure, theta)
         k = rng.normal(size=cl.n_free)
         k[cl.free_names.index("g01")] = gamma01
-        result = place_poles(cl, Phi, Gamma, desired_coefficients([0.3] * 7), warm_start=k, max_iter=0)
+        result = place_poles_theta(cl, theta, desired_coefficients([0.3] * 7), warm_start=k, max_iter=0)
         assert result.rank < result.expected_rank
         assert math.isinf(result.condition)
 
@@ -74,7 +75,7 @@ def test_adaptive_servo_keeps_previous_gains_on_case2() -> None:
 
 
 def _structured_theta(depth: float = 0.5) -> np.ndarray:
-    """Seed plant 000 eq. 27-28 (ARSC_NOTES §6), outputs [f, v], first order per channel."""
+    """Seed plant 000 eq. 27-28 (docs/arsc.md §8), outputs [f, v], first order per channel."""
     T_s, Tv, Tf, Kvs, Cfs = 0.15, 0.25, 0.20, 1.0, 1.5
     a11 = -math.exp(-T_s / Tv)
     b11 = Kvs * (1 + a11)
@@ -114,26 +115,22 @@ def test_structured_model_without_pole_at_origin_is_rejected() -> None:
 
 
 def test_non_finite_model_never_raises() -> None:
-    structure, _, _, cl = cutting_setup()
+    _structure, _, _, cl = cutting_setup()
     theta = cutting_theta()
     theta[1, 0] = np.nan
-    Phi, Gamma, _ = realize(structure, theta)
-    result = place_poles(cl, Phi, Gamma, desired_coefficients([0.21] * 7), warm_start=[np.inf] * 7)
+    result = place_poles_theta(cl, theta, desired_coefficients([0.21] * 7), warm_start=[np.inf] * 7)
     assert not result.converged and math.isinf(result.residual)
     assert not AcceptancePolicy().judge(result).accepted
 
 
-def test_public_linalg_fallback_gives_the_same_gains(monkeypatch: pytest.MonkeyPatch) -> None:
-    import sys
-
-    solver = sys.modules["arsc_rt.control.solver"]
-    structure, _, _, cl = cutting_setup()
-    Phi, Gamma, _ = realize(structure, cutting_theta())
-    d = desired_coefficients(CUTTING_CASES[3][0])
-    fast = place_poles(cl, Phi, Gamma, d)
-    monkeypatch.setattr(solver, "_svd", solver._svd_public)
-    monkeypatch.setattr(solver, "_eigvals", solver._eigvals_public)
-    public = place_poles(cl, Phi, Gamma, d)
-    np.testing.assert_allclose(public.gains, fast.gains, rtol=1e-12, atol=1e-12)
-    assert public.spectral_radius == pytest.approx(fast.spectral_radius, abs=1e-12)
-    assert public.condition == pytest.approx(fast.condition, rel=1e-9)
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
+@pytest.mark.parametrize("value", [1e300, -1e300, 3e299])
+def test_an_overflowing_model_fails_the_design_instead_of_giving_zero_gains(value: float) -> None:
+    # The runtime's start-up turns this into "initial design ... fails" (exit 2): it must not
+    # become a rejected-but-harmless result that would start the job on zero gains.
+    structure, im, gains, cl = cutting_setup()
+    theta = np.full((2, 5), value)
+    with pytest.raises(OverflowError):
+        place_poles_theta(cl, theta, desired_coefficients(CUTTING_CASES[1][0]))
+    with pytest.raises(OverflowError):
+        AdaptiveServo(structure, im, gains, theta, CUTTING_CASES[1][0], u_min=-5.0, u_max=5.0)
