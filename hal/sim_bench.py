@@ -71,7 +71,8 @@ class SimBench(_SimBackend):
 
     def truth(self) -> dict[str, float]:
         p = self.plant
-        return {"depth_mm": p.depth_mm, "feed_true_mm_min": p.feed_mm_min, "force_true_n": p.force_n}
+        return {"depth_mm": p.depth_mm, "feed_true_mm_min": p.feed_mm_min, "force_true_n": p.force_n,
+                "coefficient_true": p.cut_coefficient, "cut_length_mm": p.cut_length_mm}
 
 
 class RobotSim(_SimBackend):

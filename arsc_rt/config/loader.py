@@ -434,5 +434,9 @@ def load_job(path: str | Path, overrides: Iterable[str] = ()) -> tuple[JobConfig
     The selected pole case's own settings (``control.pole_cases[N].set``) are applied under
     the command-line overrides.
     """
-    data = apply_case_settings(read_yaml(path), overrides)
-    return validate(data), data
+    from arsc_rt.config.tools import apply_tool_model, attach_table
+
+    data = apply_tool_model(apply_case_settings(read_yaml(path), overrides), path)
+    cfg = validate(data)
+    attach_table(cfg, path)
+    return cfg, data

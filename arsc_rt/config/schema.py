@@ -345,6 +345,11 @@ class CuttingSimSection(Strict):
     time_constant_s: PositiveFloat = 0.20
     #: Steady peak force per (depth × feed): N / (mm · mm/min).
     coefficient: PositiveFloat = 0.25
+    #: Tool wear: the coefficient rises by this fraction of itself per metre of cut
+    #: (path travelled with a depth of cut > 0); 0 = no wear.
+    wear_per_m: NonNegFloat = 0.0
+    #: Length the tool has already cut at the start of the job, mm (carries the wear across jobs).
+    initial_cut_length_mm: NonNegFloat = 0.0
 
 
 class RobotSimSection(Strict):
@@ -522,6 +527,8 @@ class JobConfig(Strict):
     service: ServiceSection = Field(default_factory=ServiceSection)
     run: RunSection = Field(default_factory=RunSection)
     commission: CommissionSection = Field(default_factory=CommissionSection)
+    #: The shop-floor supervision (tool table, overload reactions, wear, history); see arsc_rt.config.tools.
+    shop: "ShopSection | None" = None
 
     @property
     def safe_command_v(self) -> float:
@@ -533,3 +540,8 @@ class JobConfig(Strict):
 
     def model_dump_yaml_safe(self) -> dict[str, Any]:
         return self.model_dump(mode="json")
+
+
+from arsc_rt.config.tools import ShopSection  # noqa: E402 - the shop section builds on the types above
+
+JobConfig.model_rebuild()

@@ -187,6 +187,12 @@ class Job:
             on_fault=self._fault, on_row=self._on_row, safe_v=self.backend.safe_command()[0],
             entry_ramp_s=cfg.setpoint.entry_ramp_s,
         )
+        #: The shop-floor supervision (tool table, overload reactions, wear, history), if configured.
+        self.shop = None
+        if cfg.shop is not None:
+            from arsc_rt.shop.supervisor import ShopSupervisor
+
+            self.shop = ShopSupervisor.for_job(self)
         self.finished_reason: str | None = None
         self.wall_s = 0.0
         self.t_end_s = 0.0
@@ -326,6 +332,8 @@ class Job:
         """Why the run should end now (path finished, duration reached, fault), or None."""
         if self.lifecycle.faulted:
             return "fault"
+        if self.shop is not None and self.shop.stop_reason is not None:
+            return self.shop.stop_reason
         t = self.sampler.n * self.period_s
         run = self.cfg.run
         if run.duration_s > 0 and t >= run.duration_s - 1e-9:
@@ -434,6 +442,8 @@ class Job:
     def finish(self, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
         self.close_record()  # (a no-op after shutdown)
         summary = summarize(self, extra or {})
+        if self.shop is not None:
+            summary["shop"] = self.shop.finish(summary)
         if self.record is not None:
             self.record.write_summary(summary)
         return summary

@@ -18,6 +18,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import structlog
@@ -99,6 +100,8 @@ class EstimatorTask:
         #: A reload's new (poles, set point), handed over as one reference: applied whole,
         #: between two control steps.
         self._change = Mailbox()
+        #: The shop-floor supervision (arsc_rt.shop.supervisor.ShopSupervisor), or None.
+        self.shop: Any = None
 
     def request_change(self, *, poles: list[complex] | None = None,
                        setpoint: Callable[[float], float] | None = None) -> None:
@@ -162,6 +165,8 @@ class EstimatorTask:
                 log.info("setpoint_changed", step=j, value=self.reference(t))
         self._offer(j)
         y_phys = b.outputs
+        # The shop supervision first: a tool change applies its set point from this period on.
+        held = self.shop is not None and self.shop.period(t, y_phys)
         r_phys = self._ramped(t, self.reference(t))
         y = np.asarray(y_phys, dtype=float) / self.y_scales
         r = np.array([r_phys / self.y_scales[self.reg]])
@@ -175,6 +180,15 @@ class EstimatorTask:
             ceiling_v = min(ceiling_v, u_prev_v)
         self.law.cap(ceiling_v / self.u_scale_v)
 
+        if held:
+            # An overload reaction holds the feed: the law paused as in an air cut.
+            if np.all(np.isfinite(y)):
+                self.law.observe(y, u_applied)
+            self._set_mode(Mode.HOLD, t)
+            self.u_last_v = self.safe_v
+            self.slot.post(j + 1, (self.safe_v,))
+            self._row(b, t, r_phys, self.safe_v)
+            return
         if not np.all(np.isfinite(y)):
             self.nonfinite_periods += 1
             u_v = min(u_prev_v, applied_v)  # doubtful data: never faster
@@ -216,6 +230,8 @@ class EstimatorTask:
             # The supervisor clamped the law's command: re-align the law's integrator with what
             # is really applied (back-calculation), so that it does not wind up behind a clamp.
             self.law.track(y, np.array([u_cmd / self.u_scale_v]))
+        if self.shop is not None:
+            u_cmd = self.shop.command(t, j, self.mode.value, y_phys, r_phys, u_cmd)
         self.u_last_v = u_cmd
         self.slot.post(j + 1, (u_cmd,))
         self._row(b, t, r_phys, u_cmd)

@@ -5,6 +5,10 @@ Continuous-time versions of the seeds' plant (000 eq. 27–28), in physical unit
 - feed drive:  ``Tv dv/dt + v = Kv (V − Kr F)``: the motor voltage minus the cutting-force
   reaction drives the feed ``v`` (mm/min);
 - cutting:     ``Tf dF/dt + F = Kc δ(x) v``: the peak force follows depth × feed;
+- tool wear:   ``Kc = Kc0 (1 + w L)``: the cutting coefficient rises with the length ``L`` the
+  tool has cut (path travelled with a depth of cut > 0, from ``initial_cut_length_mm``);
+  ``w`` is ``wear_per_m`` per metre. :attr:`CuttingBench.cut_length_mm` is the tool's state
+  at the end of a job, to start the next job with the same tool from;
 - encoder:     ``dx/dt = v / 60`` (mm/s);
 - dynamometer: the tooth-passing shape of an end mill whose per-revolution (per-tooth mean)
   peak is the process force ``F``, with optional runout and seeded Gaussian noise.
@@ -104,7 +108,9 @@ class CuttingBench:
         self.servo_gain = float(servo["gain"])
         self.force_reaction_v_per_n = float(servo["force_reaction_v_per_n"])
         self.cut_tau_s = float(cut["time_constant_s"])
-        self.cut_coefficient = float(cut["coefficient"])
+        self.cut_coefficient0 = float(cut["coefficient"])
+        self.wear_per_mm = float(cut.get("wear_per_m", 0.0)) / 1000.0
+        self.initial_cut_length_mm = float(cut.get("initial_cut_length_mm", 0.0))
         self._a_v = math.exp(-self.dt_s / self.servo_tau_s)
         self._a_f = math.exp(-self.dt_s / self.cut_tau_s)
         self.depth = DepthProfile(sim["depth_profile"])
@@ -127,6 +133,12 @@ class CuttingBench:
         self.position_mm = 0.0
         self.depth_mm = self.depth(0.0)
         self._factor = 1.0
+        self.cut_length_mm = self.initial_cut_length_mm
+        self.cut_coefficient = self.coefficient_at(self.cut_length_mm)
+
+    def coefficient_at(self, cut_length_mm: float) -> float:
+        """The cutting coefficient of the tool after ``cut_length_mm`` of cut (the wear model)."""
+        return self.cut_coefficient0 * (1.0 + self.wear_per_mm * cut_length_mm)
 
     def step(self, command_v: float) -> tuple[float, float, float]:
         """Advance one sample period under ``command_v``; return (t_s, force_n, position_mm)."""
@@ -139,6 +151,9 @@ class CuttingBench:
             v = 0.0
         x = self.position_mm + v * self.dt_s / 60.0
         depth = self.depth(x)
+        if depth > 0.0 and self.wear_per_mm > 0.0:
+            self.cut_length_mm += x - self.position_mm
+            self.cut_coefficient = self.coefficient_at(self.cut_length_mm)
         factor = self.faults.coefficient_factor(self.t_s)
         if factor != self._factor:
             # A broken tooth stops cutting at once: the force drops within the sample.
