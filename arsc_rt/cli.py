@@ -79,6 +79,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     daqsim.add_arguments(p)
 
+    p = sub.add_parser("history", help="the savings and wear history of a record folder: a table, a PNG plot")
+    from arsc_rt.shop import cli as shop_cli
+
+    shop_cli.add_arguments(p)
+
     p = sub.add_parser("run", help="run the daemon in real time on the configured backend")
     _add_job(p)
     p.add_argument("--duration-s", type=float, default=None,
@@ -294,6 +299,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_history(args: argparse.Namespace) -> int:
+    from arsc_rt.shop import cli as shop_cli
+
+    return shop_cli.run(args)
+
+
 def cmd_daq_sim(args: argparse.Namespace) -> int:
     from arsc_rt import daqsim
 
@@ -310,6 +321,7 @@ COMMANDS = {
     "compare": cmd_compare,
     "report": cmd_report,
     "daq-sim": cmd_daq_sim,
+    "history": cmd_history,
 }
 
 

@@ -30,9 +30,11 @@ force row of θ, the sum of its feed coefficients over one minus the sum of its 
 autoregressive ones (the steady-state gain), in N per mm/min; divided by the declared depth
 of cut (``shop.engagement_mm``) it is the cutting coefficient, N/(mm · mm/min), which rises as
 the tool wears. Over the closed-loop periods at the set point after ``run.settle_s`` its
-mean, spread and count go to the history; its ratio to the tool's reference (the fresh tool's)
-is the wear fraction, and ``wear_warning`` / ``wear_limit`` fire (once per job each) when a
-running average of it stays over the tool's limits for ``persist_periods``.
+median, spread and count go to the history (the median: a local hard spot, whose depth the
+job does not declare, raises the process gain too, and must not look like wear); the ratio of
+the running median to the tool's reference (the fresh tool's) is the wear fraction, and
+``wear_warning`` / ``wear_limit`` fire (once per job each) when it reaches the tool's limits,
+judged from ``persist_periods`` periods on.
 
 Each reaction and each wear event is one structured log event and one row of ``events.csv``
 in the run record (written and synced at once).
@@ -63,8 +65,6 @@ log = structlog.get_logger("arsc_rt.shop")
 
 CLOSED_LOOP = ("AUTO", "FALLBACK")
 EVENT_COLUMNS = ["t_s", "step", "event", "tool", "fields"]
-#: Weight of a new period in the running wear average the events look at.
-WEAR_EMA = 0.1
 
 
 @dataclass
@@ -172,8 +172,7 @@ class ShopSupervisor:
         self._over_since: float | None = None
         self._armed = True
         self._closed_since: float | None = None
-        self._wear_ema = math.nan
-        self._wear_run = {"wear_warning": 0, "wear_limit": 0}
+        self._wear_median = math.nan
         self._wear_fired: set[str] = set()
         self._events_fh: Any = None
         self.history_path: Path | None = None
@@ -234,8 +233,7 @@ class ShopSupervisor:
         est.idle_v = g.idle_command_v(idle)
         est.entry_ramp_s = e.entry_ramp_s if e.entry_ramp_s is not None else cfg.setpoint.entry_ramp_s
         self._over_since, self._armed = None, True
-        self._wear_ema = math.nan
-        self._wear_run = {"wear_warning": 0, "wear_limit": 0}
+        self._wear_median = math.nan
         self._wear_fired = set()
         self.stats.append(ToolStats(self.tool, t_first_s=t_s, t_last_s=t_s))
 
@@ -335,19 +333,22 @@ class ShopSupervisor:
         kc = g / depth
         self.coefficient = kc
         st.wear_samples.append(kc)
-        self._wear_ema = kc if self._wear_ema != self._wear_ema else self._wear_ema + WEAR_EMA * (kc - self._wear_ema)
+        if len(st.wear_samples) < self.entry.wear.persist_periods:
+            return
+        # The median of this tool's periods so far: wear is slow, and a local hard spot (which
+        # also raises the process gain, the depth being hidden) must not look like it.
+        self._wear_median = float(np.median(st.wear_samples))
         ref = self.reference_coefficient()
         if ref is None:
             return
-        self.wear_fraction = self._wear_ema / ref
+        self.wear_fraction = self._wear_median / ref
         spec = self.entry.wear
         for name, bound in (("wear_warning", spec.warning), ("wear_limit", spec.limit)):
-            self._wear_run[name] = self._wear_run[name] + 1 if self.wear_fraction >= bound else 0
-            if self._wear_run[name] >= spec.persist_periods and name not in self._wear_fired:
+            if self.wear_fraction >= bound and name not in self._wear_fired:
                 self._wear_fired.add(name)
                 self._event(name, t_s, step, level="warning" if name == "wear_warning" else "error",
                             wear_fraction=round(self.wear_fraction, 4), bound=bound,
-                            coefficient=round(self._wear_ema, 6), reference_coefficient=ref)
+                            coefficient=round(self._wear_median, 6), reference_coefficient=ref)
 
     # -- events and figures --------------------------------------------------------------
     def _event(self, name: str, t_s: float, step: int, level: str = "info", **fields: Any) -> None:
@@ -397,8 +398,9 @@ class ShopSupervisor:
                 for k, v in s.reactions.items():
                     reactions[k] = reactions.get(k, 0) + v
             wear = [w for s in spells for w in s.wear_samples]
-            kc = float(np.mean(wear)) if wear else math.nan
-            kc_std = float(np.std(wear)) if len(wear) > 1 else math.nan
+            kc = float(np.median(wear)) if wear else math.nan
+            # A robust spread (the interquartile range of a normal distribution is 1.349 sd).
+            kc_std = float(np.subtract(*np.percentile(wear, [75, 25])) / 1.349) if len(wear) > 3 else math.nan
             ref = self.reference_coefficient(tool)
             out.append({
                 "tool": tool,
