@@ -1,13 +1,15 @@
 """The per-period shop-floor supervision of a job: tools, overload reactions, wear, savings.
 
 The input task calls :meth:`ShopSupervisor.period` at the start of every control period that
-is not a fault (tool changes; ``True`` = the feed is held by an overload reaction) and
+is not a fault (tool changes, the machine's operation; ``True`` = the feed is held by an
+overload reaction) and
 :meth:`ShopSupervisor.command` with the command it is about to post (the overload reaction,
 the wear estimate and the savings figures; it returns the command to post).
 
 **Tool changes.** The job's ``shop.tool`` is in the spindle at the start; ``shop.tool_changes``
 change it at points of the path (the position is the integral of the measured feed), and a
-backend that reports the tool calls :meth:`on_tool_change`. From the change on, the new tool's
+backend that reports the tool (``Operation.tool``, e.g. LinuxCNC's ``iocontrol.0.tool-number``)
+changes it through the input task's ``tool_change_hooks`` (:meth:`backend_tool`). From the change on, the new tool's
 set point, feed limits (floor, maximum), idle feed and soft entry apply.
 
 **Graded overload reactions.** The force above the set point by the tool's ``margin_pct`` for
@@ -176,6 +178,8 @@ class ShopSupervisor:
         self._wear_fired: set[str] = set()
         self._events_fh: Any = None
         self.history_path: Path | None = None
+        self._pending_tool: int | None = None
+        self._op_enabled: bool | None = None
         self._finished: dict[str, Any] | None = None
         #: The newest estimates (for the metrics): process gain N/(mm/min), cutting coefficient
         #: N/(mm·mm/min), and its ratio to the tool's reference.
@@ -203,6 +207,7 @@ class ShopSupervisor:
                    job_reference=build.reference_fn(cfg), out_dir=job.out_dir, reference_coefficients=refs)
         shop.history_path = db if cfg.shop is not None and cfg.shop.history else None
         job.estimator.shop = shop
+        job.estimator.tool_change_hooks.append(shop.backend_tool)
         return shop
 
     # -- tools ---------------------------------------------------------------------------
@@ -243,8 +248,24 @@ class ShopSupervisor:
         return ref if ref is not None else self.history_refs.get(tool)
 
     # -- the input task's hooks ----------------------------------------------------------
-    def period(self, t_s: float, y_phys: list[float]) -> bool:
-        """Start of a control period: advance the position, make a scheduled tool change; True = hold."""
+    def backend_tool(self, tool: int | None) -> None:
+        """The backend reported a tool change (the input task's ``tool_change_hooks``); applied next period."""
+        if tool is not None:
+            self._pending_tool = tool
+
+    def period(self, t_s: float, y_phys: list[float], op: Any = None) -> bool:
+        """Start of a control period: advance the position, make a tool change; True = hold the feed.
+
+        ``op`` is the machine's :class:`hal.base.Operation` of this period, if the backend
+        reports one: its re-enable after a disable is the operator's resume of a feed hold.
+        """
+        if self._pending_tool is not None:
+            tool, self._pending_tool = self._pending_tool, None
+            self.on_tool_change(tool, t_s)
+        if op is not None:
+            if self.holding and op.enabled and self._op_enabled is False:
+                self.resume(t_s)
+            self._op_enabled = bool(op.enabled)
         feed_i = self.gain.feed if self.gain.feed is not None else self.estimator.feed
         if feed_i is not None:
             feed = y_phys[feed_i]
