@@ -153,8 +153,11 @@ def load_checked(path: str | Path, overrides: Iterable[str] = ()) -> tuple[JobCo
     """
     overrides = list(overrides)
     written = read_yaml(path)
-    data = apply_case_settings(written, overrides)
+    from arsc_rt.config.tools import apply_tool_model, attach_table
+
+    data = apply_tool_model(apply_case_settings(written, overrides), path)
     cfg = validate(data)
+    attach_table(cfg, path)
     check_cases(written, overrides, selected=cfg.control.pole_case)
     initial_design(cfg)
     backend_checks(cfg)
