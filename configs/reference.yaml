@@ -264,6 +264,10 @@ backend:
     cutting:                 # Cutting process: Tf dF/dt + F = Kc depth(x) v.
       time_constant_s: 0.20  # Tf, s, > 0. default: 0.20
       coefficient: 0.25      # Kc, steady peak force per (depth x feed), N/(mm * mm/min), > 0. default: 0.25
+      wear_per_m: 0.0        # Tool wear: Kc rises by this fraction of itself per metre of cut (path travelled
+                             # with a depth of cut > 0), >= 0; 0 = no wear. default: 0.0
+      initial_cut_length_mm: 0.0  # Length the tool has already cut at the start of the job, mm, >= 0 (carries
+                             # the wear from one job to the next). default: 0.0
     robot:                   # Single-joint robot arm of paper 001 section 5 (plant: robot only).
       M_kg: 100.0            # Mass M at arm length l, kg, > 0. default: 100.0
       Mc_kg: 125.0           # Counter-mass Mc at length lc, kg, > 0. default: 125.0
@@ -374,3 +378,17 @@ commission:                  # The learning cut and the automatic robust design 
   learned_thetas: null       # The models fitted to the first and the deepest learning cut (written
                              # by `learn`): the plant family the design's simulations run on.
                              # default: null
+
+# ------------------------------------------------------------------------------ shop
+# Shop-floor supervision (optional; see configs/tools/table.yaml and configs/tools_job.yaml):
+# the per-tool table, graded overload reactions, wear tracking and the savings history.
+# shop:
+#   tools_file: tools/table.yaml  # The tool table (tools: keyed by tool number), relative to this file. Required.
+#   tool: 1                  # The tool in the spindle at the start of the job, 0..99999. Required.
+#   tool_changes:            # Tool changes along the path, x_mm strictly increasing (a backend that reports
+#                            # its tool changes it instead). default: []
+#     - {x_mm: 500.0, tool: 2}  # x_mm: position along the path (the integral of the measured feed), mm, >= 0.
+#   engagement_mm: 0.5       # Declared depth of cut, mm, > 0, or [[x_mm, depth_mm], ...] along the path:
+#                            # the wear estimate is the process gain divided by it. default: null (no estimate)
+#   history: true            # Append the job's savings and wear figures to record.dir/history.sqlite.
+#                            # default: true

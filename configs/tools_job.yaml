@@ -1,4 +1,4 @@
-# A bench job with the shop-floor supervision: the tool table configs/tools.yaml, tool 1 at the
+# A bench job with the shop-floor supervision: the tool table configs/tools/table.yaml, tool 1 at the
 # start, a change to tool 2 at x = 500 mm, the wear estimate normalised by the declared depth.
 #
 #     arsc-rt simulate configs/tools_job.yaml
@@ -54,7 +54,7 @@ record:
 run:
   settle_s: 5.0
 shop:
-  tools_file: tools.yaml       # The tool table, relative to this file.
+  tools_file: tools/table.yaml # The tool table, relative to this file.
   tool: 1                      # The tool in the spindle at the start.
   tool_changes:                # Tool changes along the path (a machine reports its tool instead).
     - {x_mm: 500.0, tool: 2}

@@ -13,11 +13,11 @@ from arsc_rt.runtime.engine import Job
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 JOB = CONFIGS / "tools_job.yaml"
-TOOLS = CONFIGS / "tools.yaml"
+TOOLS = CONFIGS / "tools" / "table.yaml"
 
 
 def tool_table(**edits: dict[str, Any]) -> dict[str, Any]:
-    """configs/tools.yaml with per-tool edits: ``tool_table(**{"1": {"overload": {...}}})``."""
+    """configs/tools/table.yaml with per-tool edits: ``tool_table(**{"1": {"overload": {...}}})``."""
     table = yaml.safe_load(TOOLS.read_text())
     for key, edit in edits.items():
         entry = table["tools"].setdefault(int(key), {})
@@ -37,6 +37,7 @@ def write_job(tmp: Path, table: dict[str, Any] | None = None, **sections: Any) -
         else:
             job[name] = value
     job.setdefault("record", {})["dir"] = str(tmp / "runs")
+    job["shop"]["tools_file"] = "tools.yaml"
     (tmp / "tools.yaml").write_text(yaml.safe_dump(table if table is not None else tool_table()))
     path = tmp / "job.yaml"
     path.write_text(yaml.safe_dump(job, sort_keys=False))
