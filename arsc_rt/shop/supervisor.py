@@ -180,6 +180,7 @@ class ShopSupervisor:
         self.history_path: Path | None = None
         self._pending_tool: int | None = None
         self._op_enabled: bool | None = None
+        self._op_setpoint: float | None = None
         self._finished: dict[str, Any] | None = None
         #: The newest estimates (for the metrics): process gain N/(mm/min), cutting coefficient
         #: N/(mm·mm/min), and its ratio to the tool's reference.
@@ -262,6 +263,7 @@ class ShopSupervisor:
         if self._pending_tool is not None:
             tool, self._pending_tool = self._pending_tool, None
             self.on_tool_change(tool, t_s)
+        self._op_setpoint = op.setpoint if op is not None else None
         if op is not None:
             if self.holding and op.enabled and self._op_enabled is False:
                 self.resume(t_s)
@@ -305,7 +307,8 @@ class ShopSupervisor:
         st.add_force(force)
         if feed == feed:
             st.cut_mm += max(feed, 0.0) * self.period_s / 60.0
-        sp = float(self.estimator.reference(t_s))
+        # The set point in force: the program's (the machine's operation) while it gives one.
+        sp = float(self._op_setpoint) if self._op_setpoint is not None else float(self.estimator.reference(t_s))
         at_setpoint = abs(r_phys - sp) <= 1e-9 * max(1.0, abs(sp))
         if at_setpoint and feed == feed:
             st.add_feed(feed)

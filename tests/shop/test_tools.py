@@ -16,7 +16,8 @@ from tests.runtime.test_operation import ScheduledOperation
 from tests.shop.helpers import JOB, TOOLS, run, tool_table, write_job
 
 #: Tool 2 regulates a lower force under a feed ceiling below what that force needs at this depth.
-TWO_TOOLS = {"2": {"setpoint_n": 100.0, "feed_min_mm_min": 300.0, "feed_max_mm_min": 700.0}}
+TWO_TOOLS = {"1": {"setpoint_n": 140.0},
+             "2": {"setpoint_n": 100.0, "feed_min_mm_min": 300.0, "feed_max_mm_min": 700.0}}
 FEED_PER_V = 450.0
 
 
@@ -80,11 +81,13 @@ def test_the_learned_model_of_the_first_tool_is_the_jobs_model(tmp_path: Path) -
 
 
 def _check_two_tools(job: Job, t_change: float) -> None:
+    t_change -= 1e-6  # (the event's time is rounded to 0.1 ms)
     before = [r for r in job.rows if r.t_s < t_change and r.mode == "AUTO"]
     after = [r for r in job.rows if r.t_s >= t_change and r.mode == "AUTO"]
     assert before and after
-    # Tool 1: set point 150 N and a feed floor of 1200 mm/min (nominal) on the command.
-    assert all(r.reference == 150.0 for r in before)
+    # Tool 1 from the start: its set point 140 N (the job's is 150 N) and its feed floor of
+    # 1200 mm/min (nominal) on the command.
+    assert all(r.reference == 140.0 for r in before), sorted({r.reference for r in before})
     assert all(r.u >= 1200.0 / FEED_PER_V - 1e-9 for r in before)
     # Tool 2, from the change on: set point 100 N, floor 300 mm/min, ceiling 700 mm/min.
     assert all(r.reference == 100.0 for r in after)
