@@ -13,7 +13,7 @@ from arsc_rt.runtime import build
 from arsc_rt.runtime.engine import Job
 from hal.base import Backend, Operation
 from tests.runtime.test_operation import ScheduledOperation
-from tests.shop.helpers import JOB, TOOLS, run, tool_table, write_job
+from tests.shop.helpers import JOB, run, tool_table, write_job
 
 #: Tool 2 regulates a lower force under a feed ceiling below what that force needs at this depth.
 TWO_TOOLS = {"1": {"setpoint_n": 140.0},
