@@ -50,8 +50,9 @@ class WearSpec(Strict):
     reference_coefficient: PositiveFloat | None = None
     warning: Annotated[float, Field(gt=1.0, le=100.0)] = 1.3
     limit: Annotated[float, Field(gt=1.0, le=100.0)] = 1.5
-    #: Control periods in a row over a limit before its event fires (noise immunity).
-    persist_periods: Annotated[int, Field(ge=1, le=10000)] = 10
+    #: Wear estimates (control periods at the set point) of the tool in the job before its wear
+    #: is judged: the running median of at least this many resists a local hard spot.
+    min_periods: Annotated[int, Field(ge=1, le=100000)] = 100
 
     @model_validator(mode="after")
     def _order(self) -> "WearSpec":

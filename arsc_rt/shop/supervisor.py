@@ -36,7 +36,7 @@ median, spread and count go to the history (the median: a local hard spot, whose
 job does not declare, raises the process gain too, and must not look like wear); the ratio of
 the running median to the tool's reference (the fresh tool's) is the wear fraction, and
 ``wear_warning`` / ``wear_limit`` fire (once per job each) when it reaches the tool's limits,
-judged from ``persist_periods`` periods on.
+judged once the tool has ``min_periods`` estimates in the job.
 
 Each reaction and each wear event is one structured log event and one row of ``events.csv``
 in the run record (written and synced at once).
@@ -360,7 +360,7 @@ class ShopSupervisor:
         kc = g / depth
         self.coefficient = kc
         st.wear_samples.append(kc)
-        if len(st.wear_samples) < self.entry.wear.persist_periods:
+        if len(st.wear_samples) < self.entry.wear.min_periods:
             return
         # The median of this tool's periods so far: wear is slow, and a local hard spot (which
         # also raises the process gain, the depth being hidden) must not look like it.

@@ -22,7 +22,8 @@ tools:
       reference_coefficient: 0.25  # The fresh tool's, N/(mm·mm/min); absent = its first job's estimate.
       warning: 1.3             # wear_warning at this multiple of the reference, > 1.
       limit: 1.5               # wear_limit at this multiple, > warning.
-      persist_periods: 10      # Control periods in a row over a bound before its event fires.
+      min_periods: 100         # Wear estimates (control periods at the set point) of the tool in this job
+                               # before its wear is judged: their running median resists a hard spot.
     learned_model: null        # A fragment of `arsc-rt learn --out`, relative to this file: the model
                                # of a job that starts with this tool.
   2:

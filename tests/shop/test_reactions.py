@@ -61,6 +61,8 @@ def test_the_hard_spot_fires_the_tools_reaction_exactly_once(tmp_path: Path, rea
         assert s["finished_reason"] == "overload_stop" and s["final_state"] == "FINALIZED"
         assert len(later) <= 1 and s["last_command_v"] == [0.0]
     assert s["fault"] is None
+    # The hard spot raises the process gain for a while: that is not wear.
+    assert not [e for e in s["shop"]["events"] if e["event"].startswith("wear_")]
 
 
 @pytest.mark.parametrize("seed", [1, 2])
