@@ -275,9 +275,11 @@ class ShopSupervisor:
                 self.x_mm += feed * self.period_s / 60.0
         while self._changes and self.x_mm >= self._changes[0].x_mm:
             self.on_tool_change(self._changes.pop(0).tool, t_s)
-        if self.holding and self.guard.force_output is not None:
-            # The force decays under the hold: that is not a breakage on resuming.
-            self.guard.last_force_n = y_phys[self.guard.force_output]
+        if self.holding:
+            self.stats[-1].t_last_s = t_s + self.period_s  # the tool is in the spindle while held
+            if self.guard.force_output is not None:
+                # The force decays under the hold: that is not a breakage on resuming.
+                self.guard.last_force_n = y_phys[self.guard.force_output]
         return self.holding
 
     def resume(self, t_s: float) -> None:

@@ -57,6 +57,10 @@ def test_the_hard_spot_fires_the_tools_reaction_exactly_once(tmp_path: Path, rea
         assert later and all(r.u == 0.0 and r.mode == "HOLD" for r in later)
         assert s["finished_reason"] == "duration" and s["final_state"] == "FINALIZED"
         assert s["shop"]["holding"] is True
+        # The held time is the tool's machining time too, not time under control.
+        tool = s["shop"]["tools"][0]
+        assert tool["machining_time_s"] == pytest.approx(s["machining_time_s"], abs=0.2)
+        assert tool["control_time_s"] < fired["t_s"]
     else:
         assert s["finished_reason"] == "overload_stop" and s["final_state"] == "FINALIZED"
         assert len(later) <= 1 and s["last_command_v"] == [0.0]
