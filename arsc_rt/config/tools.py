@@ -138,9 +138,22 @@ class ShopSection(Strict):
 def _validation_message(where: str, err: ValidationError, data: Any) -> str:
     from arsc_rt.config.loader import _format_error
 
-    errors = err.errors()
+    # An unknown (misspelt) key first: it usually explains the missing one.
+    errors = sorted(err.errors(), key=lambda e: e.get("type") != "extra_forbidden")
     more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
-    return f"{where}{_format_error(errors[0], data)}{more}"
+    first = errors[0]
+    loc = first.get("loc", ())
+    if first.get("type") == "extra_forbidden" and len(loc) == 1:
+        return f"{where}{loc[0]}: unknown key; expected the one top-level key tools{more}"
+    if first.get("type") == "extra_forbidden" and len(loc) >= 3 and loc[0] == "tools":
+        model: Any = ToolEntry
+        for name in loc[2:-1]:
+            model = {"overload": OverloadSpec, "wear": WearSpec}.get(str(name), model)
+        from arsc_rt.config.bounded import dotted
+
+        keys = ", ".join(model.model_fields)
+        return f"{where}{dotted(loc)}: unknown key; expected one of {keys}{more}"
+    return f"{where}{_format_error(first, data)}{more}"
 
 
 def load_table(path: str | Path) -> ToolTable:
@@ -149,6 +162,9 @@ def load_table(path: str | Path) -> ToolTable:
     from arsc_rt.config.loader import read_yaml
 
     p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"shop.tools_file: got {str(p)!r}, which is not a file; expected a tool table "
+                          f"(tools: keyed by tool number), relative to the job file")
     data = read_yaml(p)
     check_numbers(data, where=f"{p}: ")
     try:

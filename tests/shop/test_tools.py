@@ -31,7 +31,8 @@ def test_the_shipped_table_and_job_load() -> None:
 @pytest.mark.parametrize(
     "edit,needle",
     [
-        ({"1": {"overlaod": {"reaction": "alarm"}}}, "overlaod"),
+        ({"1": {"overlaod": {"reaction": "alarm"}}}, "tools[1].overlaod: unknown key; expected one of description"),
+        ({"1": {"wear": {"limt": 2.0}}}, "tools[1].wear.limt: unknown key; expected one of reference_coefficient"),
         ({"1": {"setpoint_n": float("nan")}}, "setpoint_n"),
         ({"1": {"feed_min_mm_min": "1200"}}, "feed_min_mm_min"),
         ({"1": {"overload": {"reaction": "retract"}}}, "reaction"),
@@ -59,6 +60,12 @@ def test_a_duplicate_key_and_an_unknown_tool_are_refused(tmp_path: Path) -> None
         load_job(path)
     with pytest.raises(ConfigError, match="shop.tools_fle"):
         load_job(write_job(tmp_path, shop={"tools_fle": "x.yaml"}))
+    (tmp_path / "tools.yaml").write_text("tool:\n  1: {setpoint_n: 150.0}\n")
+    with pytest.raises(ConfigError, match=r"tools.yaml: tool: unknown key; expected the one top-level key tools"):
+        load_job(path)
+    (tmp_path / "tools.yaml").unlink()
+    with pytest.raises(ConfigError, match="shop.tools_file: got .*tools.yaml'?, which is not a file"):
+        load_job(path)
 
 
 def test_the_cli_check_exits_2_on_a_bad_table(tmp_path: Path, cli) -> None:
