@@ -62,6 +62,8 @@ def test_a_series_of_jobs_gives_one_row_per_job_and_tool_and_the_cli_prints_and_
     assert proc.returncode == 0, proc.stderr
     assert len(proc.stdout.strip().splitlines()) == 1 + 3 + 1
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+    as_json = cli("history", str(folder / "history.sqlite"), "--json")
+    assert as_json.returncode == 0 and len(json.loads(as_json.stdout)) == 6
     missing = cli("history", str(tmp_path / "nothing"))
     assert missing.returncode == 2 and len(missing.stderr.strip().splitlines()) == 1
 

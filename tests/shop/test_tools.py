@@ -135,6 +135,23 @@ def test_a_tool_change_the_backend_reports_applies_from_then_on(tmp_path: Path) 
     _check_two_tools(job, change[0]["t_s"])
 
 
+def test_an_unknown_reported_tool_keeps_the_values_in_force(tmp_path: Path) -> None:
+    path = write_job(tmp_path, tool_table(**TWO_TOOLS), shop={"tool_changes": []}, run={"duration_s": 25.0},
+                     timing={"sampler": "thread"})
+    cfg, raw = load_job(path)
+
+    def factory() -> Backend:
+        b = ScheduledOperation(build.backend_section(cfg), sample_period_s=1.0 / cfg.timing.sample_rate_hz)
+        b.schedule = ((0.0, Operation(tool=1)), (12.0, Operation(tool=9)))
+        return b
+
+    job = Job(cfg, raw, None, backend_factory=factory)
+    s = job.run_virtual()
+    names = [e["event"] for e in s["shop"]["events"]]
+    assert names == ["unknown_tool"] and s["shop"]["tool"] == 1
+    assert all(r.reference == 140.0 for r in job.rows if r.mode == "AUTO")
+
+
 def test_a_feed_hold_is_resumed_by_the_machines_re_enable(tmp_path: Path) -> None:
     from tests.shop.test_reactions import HARD_SPOT
 
