@@ -87,6 +87,18 @@ def test_the_learned_model_of_the_first_tool_is_the_jobs_model(tmp_path: Path) -
         load_job(path)
 
 
+def scheduled_job(path: Path, schedule: tuple) -> Job:
+    """The job on the bench whose backend reports the machine's operation on ``schedule``."""
+    cfg, raw = load_job(path)
+
+    def factory() -> Backend:
+        b = ScheduledOperation(build.backend_section(cfg), sample_period_s=1.0 / cfg.timing.sample_rate_hz)
+        b.schedule = schedule
+        return b
+
+    return Job(cfg, raw, None, backend_factory=factory)
+
+
 def _check_two_tools(job: Job, t_change: float) -> None:
     t_change -= 1e-6  # (the event's time is rounded to 0.1 ms)
     before = [r for r in job.rows if r.t_s < t_change and r.mode == "AUTO"]
@@ -121,14 +133,7 @@ def test_a_scheduled_tool_change_applies_the_new_tools_limits_and_set_point(tmp_
 def test_a_tool_change_the_backend_reports_applies_from_then_on(tmp_path: Path) -> None:
     path = write_job(tmp_path, tool_table(**TWO_TOOLS), shop={"tool_changes": []}, run={"duration_s": 40.0},
                      timing={"sampler": "thread"})
-    cfg, raw = load_job(path)
-
-    def factory() -> Backend:
-        b = ScheduledOperation(build.backend_section(cfg), sample_period_s=1.0 / cfg.timing.sample_rate_hz)
-        b.schedule = ((0.0, Operation(tool=1)), (15.0, Operation(tool=2)))
-        return b
-
-    job = Job(cfg, raw, None, backend_factory=factory)
+    job = scheduled_job(path, ((0.0, Operation(tool=1)), (15.0, Operation(tool=2))))
     s = job.run_virtual()
     change = [e for e in s["shop"]["events"] if e["event"] == "tool_change"]
     assert len(change) == 1 and 15.0 <= change[0]["t_s"] <= 15.0 + 2 * job.control_period_s
@@ -138,14 +143,7 @@ def test_a_tool_change_the_backend_reports_applies_from_then_on(tmp_path: Path) 
 def test_an_unknown_reported_tool_keeps_the_values_in_force(tmp_path: Path) -> None:
     path = write_job(tmp_path, tool_table(**TWO_TOOLS), shop={"tool_changes": []}, run={"duration_s": 25.0},
                      timing={"sampler": "thread"})
-    cfg, raw = load_job(path)
-
-    def factory() -> Backend:
-        b = ScheduledOperation(build.backend_section(cfg), sample_period_s=1.0 / cfg.timing.sample_rate_hz)
-        b.schedule = ((0.0, Operation(tool=1)), (12.0, Operation(tool=9)))
-        return b
-
-    job = Job(cfg, raw, None, backend_factory=factory)
+    job = scheduled_job(path, ((0.0, Operation(tool=1)), (12.0, Operation(tool=9))))
     s = job.run_virtual()
     names = [e["event"] for e in s["shop"]["events"]]
     assert names == ["unknown_tool"] and s["shop"]["tool"] == 1
@@ -158,14 +156,7 @@ def test_a_feed_hold_is_resumed_by_the_machines_re_enable(tmp_path: Path) -> Non
     table = tool_table(**{"1": {"overload": {"reaction": "feed_hold"}}})
     path = write_job(tmp_path, table, shop={"tool_changes": []}, run={"duration_s": 45.0},
                      timing={"sampler": "thread"}, backend={"name": "sim", "sim": {"depth_profile": HARD_SPOT}})
-    cfg, raw = load_job(path)
-
-    def factory() -> Backend:
-        b = ScheduledOperation(build.backend_section(cfg), sample_period_s=1.0 / cfg.timing.sample_rate_hz)
-        b.schedule = ((0.0, Operation()), (30.0, Operation(enabled=False)), (31.0, Operation()))
-        return b
-
-    job = Job(cfg, raw, None, backend_factory=factory)
+    job = scheduled_job(path, ((0.0, Operation()), (30.0, Operation(enabled=False)), (31.0, Operation())))
     s = job.run_virtual()
     fired = [e for e in s["shop"]["events"] if e["event"] == "overload_reaction"]
     assert fired and fired[0]["t_s"] < 30.0
