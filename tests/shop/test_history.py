@@ -76,28 +76,32 @@ from arsc_rt.runtime.engine import Job
 i = 0
 while True:
     cfg, raw = load_job({path!r}, [f"backend.sim.seed={{i + 1}}"])
-    Job(cfg, raw, {runs!r} + f"/run{{i}}").run_virtual()
+    job = Job(cfg, raw, {runs!r} + f"/run{{i}}")
+    print("start", i, flush=True)
+    job.run_virtual()
     i += 1
 """
 
 
-@pytest.mark.parametrize("delay_s", [0.15, 0.55])
-def test_sigkill_during_a_job_leaves_the_database_consistent(tmp_path: Path, delay_s: float) -> None:
+@pytest.mark.parametrize("fraction", [0.2, 0.7])
+def test_sigkill_during_a_job_leaves_the_database_consistent(tmp_path: Path, fraction: float) -> None:
     path = write_job(tmp_path, job={"name": "killed", "path_length_mm": 400.0},
                      shop={"tool_changes": [{"x_mm": 200.0, "tool": 2}]}, backend=SHORT)
     runs = tmp_path / "runs"
     db = runs / "history.sqlite"
     script = JOB_LOOP.format(root=str(ROOT), path=str(path), runs=str(runs))
-    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
     try:
-        deadline = time.monotonic() + 120.0
-        while time.monotonic() < deadline:
-            if db.exists() and History(db).rows() and len({r["job_id"] for r in History(db).rows()}) >= 2:
-                break
-            time.sleep(0.05)
-        else:
-            pytest.fail("the job loop wrote no history")
-        time.sleep(delay_s)  # into the next job
+        assert proc.stdout is not None
+        starts: list[float] = []
+        while len(starts) < 4:  # jobs 0..2 run whole; job 3 has started
+            line = proc.stdout.readline()
+            assert line, "the job loop ended"
+            if line.startswith("start "):  # (the other lines are the jobs' logs)
+                starts.append(time.monotonic())
+        # Into job 3, by a fraction of the duration of job 2.
+        time.sleep(fraction * (starts[3] - starts[2]))
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
@@ -105,7 +109,7 @@ def test_sigkill_during_a_job_leaves_the_database_consistent(tmp_path: Path, del
             proc.kill()
     assert proc.returncode == -signal.SIGKILL
     jobs, _ = consistent(db, 2)
-    assert jobs >= 2
+    assert jobs == 3
     # The killed job's run folder exists but is not in the history (no summary, no row).
     finished = {r["run_dir"] for r in History(db).rows()}
     unfinished = [p for p in runs.iterdir() if p.is_dir() and str(p) not in finished]
