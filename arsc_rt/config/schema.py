@@ -19,7 +19,7 @@ from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, Field, create_model, field_validator, model_validator
 
-from hal.config import FEED_STOP_V, NonNegFloat, Pair, PositiveFloat, Range, Strict
+from hal.config import FEED_STOP_V, NonNegFloat, Pair, PositiveFloat, Strict
 
 GainEntry = Union[float, str]
 
@@ -124,7 +124,7 @@ class ModelSection(Strict):
     inputs: Annotated[int, Field(ge=1, le=8)] = 1
     #: Indices (into measurement.outputs) of the regulated outputs.
     regulated: list[Annotated[int, Field(ge=0)]] = Field(default_factory=lambda: [0])
-    #: Initial estimates: one row per output, [-A1 … -An, B0 … Bm] flattened (ARSC_NOTES §1).
+    #: Initial estimates: one row per output, [-A1 … -An, B0 … Bm] flattened (the notation of docs/arsc.md).
     theta0: list[list[float]]
     #: Per-parameter adaptation mask (same shape as theta0): true = adapted, false = fixed.
     adapt: list[list[bool]] | None = None
@@ -510,6 +510,6 @@ from arsc_rt.config.tools import ShopSection  # noqa: E402 - the shop section bu
 
 JobConfig.model_rebuild()
 
-# Backend section models, where they were before the backends owned them.
-from hal.can_bus import CanSection, SignalSpec  # noqa: E402
-from hal.serial_daq import SerialSection  # noqa: E402
+# Backend section models, importable from here as before the backends owned them.
+from hal.can_bus import CanSection, SignalSpec  # noqa: F401
+from hal.serial_daq import SerialSection  # noqa: F401

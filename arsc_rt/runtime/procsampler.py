@@ -1,8 +1,8 @@
 """The sampler in its own process (``timing.sampler: process``).
 
 Why a process: a sampler thread shares the interpreter with the estimator and gain
-threads, and a deadline that falls while one of them computes waits for the GIL (issue 4;
-``bench/bench_sampler.py`` measures it in its ``gain+5ms`` rows). A child process has its
+threads, and a deadline that falls while one of them computes waits for the GIL
+(``bench/bench_sampler.py`` measures it in its ``gain+5ms`` rows). A child process has its
 own interpreter, so nothing the parent computes can delay the sampler or its hard force
 limit.
 
@@ -70,7 +70,7 @@ import structlog
 
 from arsc_rt.config.schema import JobConfig
 from arsc_rt.errors import ConfigError
-from arsc_rt.runtime import build, rt
+from arsc_rt.runtime import build, scheduling
 from arsc_rt.runtime.clock import MonotonicClock
 from arsc_rt.runtime.engine import Job, sampler_channels, sampler_checks
 from arsc_rt.runtime.ring import RingBuffer
@@ -724,11 +724,11 @@ class _Child:
         cfg = self.cfg.timing.realtime
         results = []
         if cfg.sched_fifo:
-            results.append(rt.set_fifo(cfg.sampler_priority))
+            results.append(scheduling.set_fifo(cfg.sampler_priority))
         if cfg.sampler_cpu >= 0:
-            results.append(rt.pin_cpu(cfg.sampler_cpu))
+            results.append(scheduling.pin_cpu(cfg.sampler_cpu))
         if cfg.mlockall:
-            results.append(rt.mlockall())
+            results.append(scheduling.mlockall())
         self.send(RtReport([why for ok, why in results if ok], [why for ok, why in results if not ok]))
 
     def _drain(self) -> None:
