@@ -312,6 +312,11 @@ class CuttingSimSection(Strict):
     time_constant_s: PositiveFloat = 0.20
     #: Steady peak force per (depth × feed): N / (mm · mm/min).
     coefficient: PositiveFloat = 0.25
+    #: Tool wear: the coefficient rises by this fraction of itself per metre of cut
+    #: (path travelled with a depth of cut > 0); 0 = no wear.
+    wear_per_m: NonNegFloat = 0.0
+    #: Length the tool has already cut at the start of the job, mm (carries the wear across jobs).
+    initial_cut_length_mm: NonNegFloat = 0.0
 
 
 class RobotSimSection(Strict):
@@ -424,6 +429,8 @@ class JobConfig(Strict):
     service: ServiceSection = Field(default_factory=ServiceSection)
     run: RunSection = Field(default_factory=RunSection)
     commission: CommissionSection = Field(default_factory=CommissionSection)
+    #: The shop-floor supervision (tool table, overload reactions, wear, history); see arsc_rt.config.tools.
+    shop: "ShopSection | None" = None
 
     @property
     def safe_command_v(self) -> float:
@@ -498,6 +505,9 @@ def backend_section_model() -> type[_BackendSectionBase]:
 
 
 BackendSection = backend_section_model()
+
+from arsc_rt.config.tools import ShopSection  # noqa: E402 - the shop section builds on the types above
+
 JobConfig.model_rebuild()
 
 # Backend section models, importable from here as before the backends owned them.

@@ -23,6 +23,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import structlog
@@ -106,6 +107,8 @@ class InputTask:
         #: A reload's new (poles, set point), handed over as one reference: applied whole,
         #: between two control steps.
         self._change = Mailbox()
+        #: The shop-floor supervision (arsc_rt.shop.supervisor.ShopSupervisor), or None.
+        self.shop: Any = None
         #: Subscribers to tool changes reported by the backend's operation, called in order
         #: from the input task with the new tool (``None``: unknown).
         self.tool_change_hooks: list[Callable[[int | None], None]] = []
@@ -190,11 +193,16 @@ class InputTask:
         self._take_operation(op, j)
         applied_v = b.command_v[0] if b.command_v else self.safe_v
         y_phys = b.outputs
+        # The shop supervision first: a tool change applies its set point from this period on.
+        held = self.shop is not None and self.shop.period(t, y_phys, op)
         r_phys = self._ramped(t, self._reference_at(t, op))
         y = np.asarray(y_phys, dtype=float) / self.y_scales
         u_applied = np.array([applied_v / self.u_scale_v])
         u_prev_v = self.u_last_v
         self._cap_law(y_phys, u_prev_v, b.bad_samples)
+        if held:
+            self._shop_hold(b, t, y, r_phys, u_applied)
+            return
         if not np.all(np.isfinite(y)):
             u_v = min(u_prev_v, applied_v)  # doubtful data: never faster
         elif self.guard.breakage(y_phys) and b.bad_samples == 0:
@@ -226,6 +234,15 @@ class InputTask:
         if bad_samples:
             ceiling_v = min(ceiling_v, u_prev_v)
         self.law.cap(ceiling_v / self.u_scale_v)
+
+    def _shop_hold(self, b: Boundary, t: float, y: np.ndarray, r_phys: float, u_applied: np.ndarray) -> None:
+        """An overload reaction of the shop supervision holds the feed: the law paused as in an air cut."""
+        if np.all(np.isfinite(y)):
+            self.law.observe(y, u_applied)
+        self._set_mode(Mode.HOLD, t)
+        self.u_last_v = self.safe_v
+        self.slot.post(b.index + 1, (self.safe_v,))
+        self._row(b, t, r_phys, self.safe_v)
 
     def _tool_breakage(self, b: Boundary, t: float, r_phys: float) -> None:
         """Tool breakage: alarm, FAULT, and the safe command for the next boundary."""
@@ -278,6 +295,8 @@ class InputTask:
             # The supervisor clamped the law's command: re-align the law's integrator with what
             # is really applied (back-calculation), so that it does not wind up behind a clamp.
             self.law.track(y, np.array([u_cmd / self.u_scale_v]))
+        if self.shop is not None:
+            u_cmd = self.shop.command(t, j, self.mode.value, b.outputs, r_phys, u_cmd)
         self.u_last_v = u_cmd
         self.slot.post(j + 1, (u_cmd,))
         self._row(b, t, r_phys, u_cmd)
