@@ -13,6 +13,33 @@ EXIT_FAULT = 3  # the unit's RestartPreventExitStatus: a fault is not restarted 
 EXIT_CONFIG = 2
 
 
+#: Commands whose result is a report on stdout: their progress events are not logged (warnings are).
+QUIET_COMMANDS = frozenset({"check", "design", "learn", "tune", "compare", "report"})
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("arsc-rt")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        from arsc_rt import __version__
+
+        return __version__
+
+
+def _log_options() -> argparse.ArgumentParser:
+    """``--log``, shared by every command."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument(
+        "--log",
+        default="auto",
+        choices=["auto", "json", "console"],
+        help="log format on stderr: short lines on a terminal, JSON lines otherwise (auto; the service uses json)",
+    )
+    return p
+
+
 def _add_job(p: argparse.ArgumentParser, *, overrides: bool = True) -> None:
     p.add_argument("job", help="the job YAML file")
     if overrides:
@@ -31,21 +58,23 @@ def build_parser() -> argparse.ArgumentParser:
         prog="arsc-rt",
         description="Adaptive Robust Servocontroller: cutting-force regulation by on-line feed adaptation.",
     )
+    parser.add_argument("--version", action="version", version=f"arsc-rt {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
+    common = [_log_options()]
 
-    p = sub.add_parser("check", help="validate a job config and start nothing")
+    p = sub.add_parser("check", parents=common, help="validate a job config and start nothing")
     _add_job(p)
 
-    p = sub.add_parser("simulate", help="run a job on the virtual clock and write a run record")
+    p = sub.add_parser("simulate", parents=common, help="run a job on the virtual clock and write a run record")
     _add_job(p)
-    p.add_argument("--fast", action="store_true", help="run as fast as possible (virtual clock; the default)")
+    # The virtual clock always runs as fast as the CPU; --fast is accepted for old scripts.
+    p.add_argument("--fast", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--out", default=None, help="run directory (default: record.dir/<job name>)")
     p.add_argument("--law", default="arsc", choices=["arsc", "fixed_servo", "pi", "constant_feed", "oracle"],
                    help="control law (baselines for comparison)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.add_argument("--log", default="auto", choices=["auto", "json", "console"], help="log format")
 
-    p = sub.add_parser("design", help="offline preparation: assumption checks, initial gains, closed-loop poles")
+    p = sub.add_parser("design", parents=common, help="offline preparation: assumption checks, initial gains, closed-loop poles")
     _add_job(p)
     p.add_argument("--json", action="store_true", help="print the design as JSON")
     p.add_argument("--auto", action="store_true",
@@ -53,39 +82,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="with --auto: a fragment written by `arsc-rt learn --out` to use")
     p.add_argument("--out", default=None, help="with --auto: write the designed job YAML to this file")
 
-    p = sub.add_parser("learn", help="learning cut(s): bounded excitation at the entry feed, a fit of the model")
+    p = sub.add_parser("learn", parents=common, help="learning cut(s): bounded excitation at the entry feed, a fit of the model")
     _add_job(p)
     p.add_argument("--steps", type=int, default=None, help="control periods of excitation per cut (commission.steps)")
     p.add_argument("--seed", type=int, default=None, help="seed of the excitation sequence (commission.seed)")
     p.add_argument("--out", default=None, help="write the model fragment (YAML) to this file")
 
-    p = sub.add_parser("tune", help="commission a job: learning cut(s), then the automatic robust design of every pole case")
+    p = sub.add_parser("tune", parents=common, help="commission a job: learning cut(s), then the automatic robust design of every pole case")
     _add_job(p)
     p.add_argument("--out", required=True, help="write the commissioned job YAML to this file")
     p.add_argument("--case", type=int, action="append", default=None,
                    help="design only this pole case (repeatable; default: every case)")
     p.add_argument("--json", action="store_true", help="print the learning and design reports as JSON")
 
-    p = sub.add_parser("compare", help="ARSC against the baselines on the simulated bench: one table")
+    p = sub.add_parser("compare", parents=common, help="ARSC against the baselines on the simulated bench: one table")
     _add_job(p)
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
-    p.add_argument("--log", default="auto", choices=["auto", "json", "console"], help="log format")
 
-    p = sub.add_parser("report", help="write the figures of a run directory")
+    p = sub.add_parser("report", parents=common, help="write the figures of a run directory")
     p.add_argument("run_dir", help="a run directory holding steps.csv")
 
-    p = sub.add_parser("daq-sim", help="DAQ emulator: the simulated bench behind the serial or CAN protocol")
+    p = sub.add_parser("daq-sim", parents=common, help="DAQ emulator: the simulated bench behind the serial or CAN protocol")
     from arsc_rt import daqsim
 
     daqsim.add_arguments(p)
 
-    p = sub.add_parser("run", help="run the daemon in real time on the configured backend")
+    p = sub.add_parser("run", parents=common, help="run the daemon in real time on the configured backend")
     _add_job(p)
     p.add_argument("--duration-s", type=float, default=None,
                    help="stop after this many seconds of wall time from the start of sampling")
     p.add_argument("--out", default=None, help="run directory (default: record.dir/<job name>-<UTC time>)")
     p.add_argument("--law", default="arsc", choices=["arsc", "fixed_servo", "pi", "constant_feed", "oracle"], help=argparse.SUPPRESS)
-    p.add_argument("--log", default="auto", choices=["auto", "json", "console"], help="log format")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures (record.figures)")
     return parser
 
 
@@ -99,15 +127,37 @@ def cmd_check(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _fault_text(fault: dict) -> str:
+    """``nan_sensor (t_s=2.02, sample=808, …)``: the fault's reason, then what it recorded."""
+    fields = {k: v for k, v in fault.items() if k != "reason"}
+    detail = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
+    return f"{fault.get('reason', 'fault')} ({detail})" if detail else str(fault.get("reason", "fault"))
+
+
 def _print_summary(summary: dict) -> None:
     keys = ["job", "law", "pole_case", "error_max_pct", "error_rms_pct", "error_rms_all_pct", "entry_peak_pct",
-            "saturated_fraction", "machining_time_s",
+            "saturated_fraction", "machining_time_s" if "machining_time_s" in summary else "run_time_s",
             "gain_updates_accepted", "gain_updates_rejected", "final_state", "realtime_factor"]
     for key in keys:
         if key in summary:
             value = summary[key]
             text = f"{value:.4g}" if isinstance(value, float) else str(value)
             print(f"{key:>24}: {text}")
+    if summary.get("fault"):
+        print(f"{'fault':>24}: {_fault_text(summary['fault'])}")
+    for note in summary.get("notes", []):
+        print(f"{'note':>24}: {note}")
+
+
+def _draw_figures(out: object) -> None:
+    """The run's figures; without matplotlib (the ``plot`` extra) one warning line, and the run stands."""
+    from arsc_rt.report import FiguresUnavailable, write_figures
+    from arsc_rt.service.logs import get_logger
+
+    try:
+        write_figures(out)  # type: ignore[arg-type]
+    except FiguresUnavailable as err:
+        get_logger("arsc_rt.cli").warning("figures_skipped", reason=str(err))
 
 
 def _progress_bar(job: object) -> object:
@@ -153,9 +203,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if sys.stderr.isatty():
         sys.stderr.write("\n")
     if cfg.record.figures and not args.no_figures:
-        from arsc_rt.report import write_figures
-
-        write_figures(out)
+        _draw_figures(out)
     _print_summary(summary)
     print(f"{'record':>24}: {out}")
     return EXIT_OK if summary["final_state"] != "FAULT" else EXIT_FAULT
@@ -213,6 +261,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         if runner is None or not runner.started:
             job.discard_record()  # a run that never started leaves no run folder
         raise
+    if cfg.record.figures and not args.no_figures and (out / "steps.csv").is_file():
+        _draw_figures(out)
     _print_summary(summary)
     print(f"{'record':>24}: {out}")
     # A fault after a clean stop (the record failing to close, say) is still a runtime fault.
@@ -287,9 +337,22 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from arsc_rt.report import write_figures
+    from pathlib import Path
 
-    for path in write_figures(args.run_dir):
+    from arsc_rt.report import FiguresUnavailable, write_figures
+
+    steps = Path(args.run_dir) / "steps.csv"
+    if not steps.is_file():
+        what = "does not exist" if not Path(args.run_dir).is_dir() else "holds no steps.csv"
+        print(f"arsc-rt: report: {args.run_dir!r} {what}; expected a run directory written by "
+              "`arsc-rt simulate` or `arsc-rt run`", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        paths = write_figures(args.run_dir)
+    except FiguresUnavailable as err:
+        print(f"arsc-rt: report: {err}", file=sys.stderr)
+        return EXIT_CONFIG
+    for path in paths:
         print(path)
     return EXIT_OK
 
@@ -316,10 +379,17 @@ COMMANDS = {
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from arsc_rt.service.logs import configure_logging
+    from arsc_rt.service.logs import configure_logging, emit_warning_summary
 
     # Logs go to stderr (JSON lines under systemd or when piped), results to stdout.
-    configure_logging(getattr(args, "log", None) or "auto")
+    configure_logging(args.log, level="warning" if args.command in QUIET_COMMANDS else "info")
+    try:
+        return _dispatch(args)
+    finally:
+        emit_warning_summary()
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     from arsc_rt.errors import RuntimeFault
     from hal.base import BackendUnavailable, HalConfigError, HalError
 

@@ -4,7 +4,11 @@ Every event is a structlog event with key=value fields, e.g.
 ``log.warning("overrun", missed=3, period_s=0.0025)``. In ``json`` mode each event is one
 JSON object on one line, with ``timestamp`` (ISO 8601, UTC), ``level``, ``event``,
 ``logger`` and the fields, so journald and log shippers can parse it. In ``console`` mode
-the same event is rendered for a human.
+the same event is one short line for a human, ``HH:MM:SS [level] event key=value …`` (the
+level only when it is not ``info``); a warning that repeats is shown the first
+:data:`SHOW_FIRST` times, and :func:`warning_summary` (printed by the CLI as it exits) gives
+the count of every warning, e.g. ``warnings: overrun ×120 (3 shown)``. JSON mode drops
+nothing: a log shipper counts for itself.
 
 ``auto`` picks ``json`` when running under systemd (``$INVOCATION_ID`` or
 ``$JOURNAL_STREAM`` is set) or when the output stream is not a terminal, and ``console``
@@ -39,6 +43,73 @@ LEVELS = {
 
 #: Marks the stdlib handler this module installs, so reconfiguring replaces it.
 _HANDLER_MARK = "_arsc_rt_handler"
+
+#: In console mode, how many times a repeated warning is shown before it is only counted.
+SHOW_FIRST = 3
+
+
+class WarningTally:
+    """Counts warnings by event; in console mode, hides the repeats past ``show_first``.
+
+    A structlog processor for structlog events and a :class:`logging.Filter` for the
+    records of other libraries (keyed by logger name and message template).
+    """
+
+    def __init__(self, *, hide_repeats: bool, show_first: int = SHOW_FIRST) -> None:
+        self.hide_repeats = hide_repeats
+        self.show_first = show_first
+        #: (level, event) → how many times it was logged, for warnings and above.
+        self.counts: dict[tuple[str, str], int] = {}
+
+    def _count(self, key: str, level_no: int) -> bool:
+        """Count one event; True when it is to be shown."""
+        if level_no < logging.WARNING:
+            return True
+        level = "warnings" if level_no == logging.WARNING else "errors"
+        n = self.counts.get((level, key), 0) + 1
+        self.counts[(level, key)] = n
+        # Errors are always shown: each one matters.
+        return not (self.hide_repeats and level_no == logging.WARNING and n > self.show_first)
+
+    def __call__(self, _logger: Any, method: str, event_dict: MutableMapping[str, Any]) -> MutableMapping[str, Any]:
+        level_no = LEVELS.get(str(event_dict.get("level", method)).lower(), logging.INFO)
+        if not self._count(str(event_dict.get("event", "")), level_no):
+            raise structlog.DropEvent
+        return event_dict
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return self._count(f"{record.name}: {record.msg}", record.levelno)
+
+    def summary(self) -> str | None:
+        """``warnings: overrun ×120 (3 shown), …; errors: fault ×1`` or None when there was none."""
+        groups = []
+        for level in ("warnings", "errors"):
+            items = sorted(((k, n) for (lv, k), n in self.counts.items() if lv == level), key=lambda kv: -kv[1])
+            parts = []
+            for key, n in items:
+                hidden = self.hide_repeats and level == "warnings" and n > self.show_first
+                parts.append(f"{key} ×{n}" + (f" ({self.show_first} shown)" if hidden else ""))
+            if parts:
+                groups.append(f"{level}: " + ", ".join(parts))
+        return "; ".join(groups) or None
+
+
+_tally = WarningTally(hide_repeats=False)
+_tally_stream: TextIO | None = None
+
+
+def warning_summary() -> str | None:
+    """The count of every warning and error since the last :func:`configure_logging`."""
+    return _tally.summary()
+
+
+def emit_warning_summary() -> None:
+    """In console mode, write :func:`warning_summary` as the last line of the log (once)."""
+    text = _tally.summary()
+    if text and _tally.hide_repeats and _tally_stream is not None:
+        _tally_stream.write(text + "\n")
+        _tally_stream.flush()
+    _tally.counts.clear()
 
 
 def under_systemd(environ: Mapping[str, str] | None = None) -> bool:
@@ -120,19 +191,39 @@ def _shared_processors() -> list[Any]:
     ]
 
 
-def _renderer(mode: Literal["json", "console"], stream: TextIO) -> list[Any]:
+def _short(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(_short(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ",".join(f"{k}={_short(v)}" for k, v in value.items()) + "}"
+    return str(value)
+
+
+def _console_line(_logger: Any, _method: str, event_dict: MutableMapping[str, Any]) -> str:
+    """``HH:MM:SS [level] event key=value …``: one short line per event."""
+    fields = dict(event_dict)
+    stamp = str(fields.pop("timestamp", ""))
+    level = str(fields.pop("level", "info"))
+    event = str(fields.pop("event", ""))
+    fields.pop("logger", None)
+    exc = fields.pop("exception", None)
+    head = [stamp[11:19]] if len(stamp) >= 19 else []
+    if level != "info":
+        head.append(level)
+    line = " ".join([*head, event, *(f"{k}={_short(v)}" for k, v in fields.items())])
+    return f"{line}\n{exc}" if exc else line
+
+
+def _renderer(mode: Literal["json", "console"]) -> list[Any]:
     if mode == "json":
         return [
             structlog.processors.format_exc_info,
             _json_order,
             structlog.processors.JSONRenderer(ensure_ascii=False),
         ]
-    isatty = getattr(stream, "isatty", None)
-    try:
-        colors = bool(isatty()) if callable(isatty) else False
-    except (OSError, ValueError):
-        colors = False
-    return [structlog.dev.ConsoleRenderer(colors=colors)]
+    return [structlog.processors.format_exc_info, _console_line]
 
 
 def configure_logging(mode: LogMode = "auto", level: str = "info", stream: TextIO | None = None) -> str:
@@ -157,10 +248,13 @@ def configure_logging(mode: LogMode = "auto", level: str = "info", stream: TextI
         raise ValueError(f"log level: got {level!r}; expected one of {', '.join(LEVELS)}")
     out = sys.stderr if stream is None else stream
     resolved = resolve_mode(mode, out)
+    global _tally, _tally_stream
+    _tally = WarningTally(hide_repeats=resolved == "console")
+    _tally_stream = out
     shared = _shared_processors()
-    renderer = _renderer(resolved, out)
+    renderer = _renderer(resolved)
     structlog.configure(
-        processors=[*shared, *renderer],
+        processors=[*shared, _tally, *renderer],
         wrapper_class=structlog.make_filtering_bound_logger(level_no),
         context_class=dict,
         logger_factory=_NamedWriteLoggerFactory(out),
@@ -174,6 +268,7 @@ def configure_logging(mode: LogMode = "auto", level: str = "info", stream: TextI
     )
     handler = logging.StreamHandler(out)
     handler.setFormatter(formatter)
+    handler.addFilter(_tally)
     setattr(handler, _HANDLER_MARK, True)
     root = logging.getLogger()
     for old in [h for h in root.handlers if getattr(h, _HANDLER_MARK, False)]:
