@@ -13,8 +13,10 @@ EXIT_FAULT = 3  # the unit's RestartPreventExitStatus: a fault is not restarted 
 EXIT_CONFIG = 2
 
 
-#: Commands whose result is a report on stdout: their progress events are not logged (warnings are).
-QUIET_COMMANDS = frozenset({"check", "design", "learn", "tune", "compare", "report"})
+#: The lowest level logged by commands whose result is a report on stdout (the others: info).
+#: ``compare`` logs nothing below critical: the faults of its runs are rows of its table.
+LOG_LEVELS = {"check": "warning", "design": "warning", "learn": "warning", "tune": "warning",
+              "report": "warning", "compare": "critical"}
 
 
 def _version() -> str:
@@ -382,7 +384,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from arsc_rt.service.logs import configure_logging, emit_warning_summary
 
     # Logs go to stderr (JSON lines under systemd or when piped), results to stdout.
-    configure_logging(args.log, level="warning" if args.command in QUIET_COMMANDS else "info")
+    configure_logging(args.log, level=LOG_LEVELS.get(args.command, "info"))
     try:
         return _dispatch(args)
     finally:

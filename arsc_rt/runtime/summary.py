@@ -15,6 +15,33 @@ if TYPE_CHECKING:
 
 CLOSED_LOOP_MODES = ("AUTO", "FALLBACK")
 
+#: Why a figure that needs samples is NaN when the run recorded none of them.
+_NO_SAMPLE_NOTES = {
+    "peak_output": "no finite regulated output was recorded",
+    "u_min_v": "no finite drive command was recorded",
+    "u_max_v": "no finite drive command was recorded",
+    "feed_mean_mm_min": "no finite feed was recorded",
+    "realtime_factor": "no wall time was measured (the run did not start sampling)",
+}
+
+
+def is_machining(job: "Job") -> bool:
+    """A cutting job (a force output): only such a job has a machining time."""
+    return any(o.kind == "force_peak" for o in job.cfg.measurement.outputs)
+
+
+def _explain_nans(summary: dict[str, Any], finished_reason: str) -> None:
+    """Give every NaN figure of ``summary`` a note, the specific reason where one is known."""
+    notes: list[str] = summary["notes"]
+    for key, value in list(summary.items()):
+        if not (isinstance(value, float) and math.isnan(value)):
+            continue
+        if any(key in note.split(":", 1)[0] for note in notes):
+            continue
+        notes.append(
+            f"{key}: {_NO_SAMPLE_NOTES.get(key, 'not measured in this run')} (the run ended: {finished_reason})"
+        )
+
 
 def error_stats(job: "Job") -> dict[str, Any]:
     """Error max/rms in % of the set point (or amplitude), after ``settle_s`` of closed loop."""
@@ -22,8 +49,7 @@ def error_stats(job: "Job") -> dict[str, Any]:
     start = job.estimator.closed_loop_start_s
     scale = build.error_scale(cfg)
     if start is None:
-        return {"error_max_pct": math.nan, "error_rms_pct": math.nan, "closed_loop_start_s": None,
-                "error_samples": 0}
+        return {"error_max_pct": math.nan, "error_rms_pct": math.nan, "closed_loop_start_s": None, "error_samples": 0}
     t0 = start + cfg.run.settle_s
     rows = job.rows
     if job.finished_reason == "path_finished" and rows:
@@ -35,8 +61,7 @@ def error_stats(job: "Job") -> dict[str, Any]:
         if r.t_s >= t0 and r.mode in CLOSED_LOOP_MODES and r.output == r.output
     ]
     if not errs:
-        return {"error_max_pct": math.nan, "error_rms_pct": math.nan, "closed_loop_start_s": start,
-                "error_samples": 0}
+        return {"error_max_pct": math.nan, "error_rms_pct": math.nan, "closed_loop_start_s": start, "error_samples": 0}
     e = np.asarray(errs)
     return {
         "error_max_pct": float(np.max(np.abs(e))),
@@ -63,8 +88,13 @@ def closed_loop_stats(job: "Job") -> dict[str, Any]:
     scale = build.error_scale(cfg)
     notes: list[str] = []
     nan = math.nan
-    out: dict[str, Any] = {"error_max_all_pct": nan, "error_rms_all_pct": nan, "entry_peak_n": nan,
-                           "entry_peak_pct": nan, "saturated_fraction": nan}
+    out: dict[str, Any] = {
+        "error_max_all_pct": nan,
+        "error_rms_all_pct": nan,
+        "entry_peak_n": nan,
+        "entry_peak_pct": nan,
+        "saturated_fraction": nan,
+    }
     if start is None:
         notes.append("no closed-loop period: every closed-loop figure is NaN")
         out["notes"] = notes
@@ -100,8 +130,10 @@ def closed_loop_stats(job: "Job") -> dict[str, Any]:
         notes.append("saturated_fraction: no closed-loop period")
     t_end = rows[-1].t_s if rows else start
     if t_end < start + cfg.run.settle_s:
-        notes.append(f"error_max_pct, error_rms_pct: the closed loop lasted {t_end - start:.3g} s, shorter than "
-                     f"run.settle_s = {cfg.run.settle_s:g} s")
+        notes.append(
+            f"error_max_pct, error_rms_pct: the closed loop lasted {t_end - start:.3g} s, shorter than "
+            f"run.settle_s = {cfg.run.settle_s:g} s"
+        )
     out["notes"] = notes
     return out
 
@@ -121,7 +153,9 @@ def summarize(job: "Job", extra: Mapping[str, Any]) -> dict[str, Any]:
         "pole_case": cfg.control.pole_case if cfg.control.poles is None else None,
         **error_stats(job),
         **closed_loop_stats(job),
-        "machining_time_s": job.t_end_s,
+        # The robot arm (no force output) machines nothing: it has a run time only.
+        **({"machining_time_s": job.t_end_s} if is_machining(job) else {}),
+        "run_time_s": job.t_end_s,
         "finished_reason": job.finished_reason,
         "final_state": job.lifecycle.state.value,
         "fault": job.fault_fields or None,
@@ -150,7 +184,8 @@ def summarize(job: "Job", extra: Mapping[str, Any]) -> dict[str, Any]:
     if math.isnan(summary["error_max_pct"]) and not any(n.startswith("error_max_pct") for n in summary["notes"]):
         summary["notes"].append(
             f"error_max_pct, error_rms_pct: no closed-loop period after settle_s = {cfg.run.settle_s:g} s "
-            f"(the run ended: {job.finished_reason})")
+            f"(the run ended: {job.finished_reason})"
+        )
     if isinstance(job.law, build.ArscLaw):
         summary["initial_design"] = job.law.initial_design_reason
     summary.update(job.estimator.stats.summary("estimator"))
@@ -158,4 +193,5 @@ def summarize(job: "Job", extra: Mapping[str, Any]) -> dict[str, Any]:
         summary.update(job.gain_task.stats.summary("gain"))
         summary["gain_jobs_dropped"] = job.gain_task.dropped_jobs
     summary.update(extra)
+    _explain_nans(summary, job.finished_reason)
     return summary
