@@ -1,6 +1,6 @@
 """DAQ emulator: the simulated bench plant behind the serial protocol or CAN, in real time.
 
-``arsc-rt daq-sim [JOB.yaml] (--serial | --can INTERFACE:CHANNEL) [--duration-s S] [--set k=v …]``
+``arsc-rt daq-sim [JOB.yaml] (--serial | --can INTERFACE:CHANNEL) [--duration-s S] [--peer-timeout-s S] [--set k=v …]``
 
 Every sample period (``timing.sample_rate_hz``, on absolute ``time.monotonic`` deadlines
 slept with ``time.sleep``) the emulator applies the newest command received, advances the
@@ -25,8 +25,15 @@ A ``disconnect`` fault in ``backend.sim.faults`` closes the link at its ``at_s``
     ``virtual`` interface is in-process only, so for it use :class:`CanDaqSim` in the
     same process as the daemon (``start()``/``stop()`` run it in a thread).
 
-It stops on SIGTERM/SIGINT, after ``--duration-s`` or when it closes the link
-(``--close-after-s``), then prints one summary line. Fault hooks (per-frame
+It stops on SIGTERM/SIGINT, after ``--duration-s``, when it closes the link
+(``--close-after-s``) or when its peer has gone, then prints one summary line.
+
+**The peer has gone** when no command frame has arrived for ``--peer-timeout-s`` (default
+5 s; 0 = never) after the first one. A host sends one command every control period, so
+this is how either link tells that the daemon exited, crashed or closed the port: a
+pseudo-terminal reports a closed slave only as EIO, the same as before the host first
+opened it, and a CAN bus has no notion of a peer at all. A host that never commands (a
+reader only) is served until another stop. Fault hooks (per-frame
 probabilities, seeded by ``--fault-seed``): ``--garbage-rate``, ``--crc-error-rate``,
 ``--truncate-rate`` (serial only), ``--error-frame-rate`` (CAN only), ``--out-of-range-rate``
 and ``--drop-rate`` (both).
@@ -61,6 +68,8 @@ from hal.protocol import HEADER_LEN, SEQ_MODULO, FrameDecoder, FrameType, encode
 
 EXIT_OK, EXIT_FAULT, EXIT_CONFIG = 0, 1, 2  # the same codes as arsc_rt.cli
 DEFAULT_JOB = "configs/hil_serial.yaml"
+#: A host commands every control period (150 ms in the shipped jobs): 5 s of silence is a peer gone.
+DEFAULT_PEER_TIMEOUT_S = 5.0
 #: Most bytes read from the pty per period (the host sends one 18-byte command per sample).
 _RX_CHUNK_BYTES = 4096
 _PLANT_CHANNELS = ("force_n", "position_mm")
@@ -146,6 +155,9 @@ class DaqSim(ABC):
     clock:
         The deadline clock: :class:`MonotonicClock` (``time.monotonic`` and ``time.sleep``
         to absolute deadlines) by default; a virtual clock runs the loop as fast as the CPU.
+    peer_timeout_s:
+        Stop (``"peer gone"``) when no command has arrived for this long after the first
+        one (``None``: never).
     """
 
     channels: tuple[str, ...] = _PLANT_CHANNELS
@@ -157,8 +169,13 @@ class DaqSim(ABC):
         faults: LinkFaults | None = None,
         duration_s: float | None = None,
         clock: Clock | None = None,
+        peer_timeout_s: float | None = None,
     ) -> None:
         self.clock = clock or MonotonicClock()
+        if peer_timeout_s is not None and not peer_timeout_s > 0:
+            raise ValueError(f"peer_timeout_s: got {peer_timeout_s}; expected seconds > 0 or None")
+        self.peer_timeout_s = peer_timeout_s
+        self._last_command_s: float | None = None
         self.spec = cfg if isinstance(cfg, PlantSpec) else PlantSpec.from_job(cfg)
         self.period_s = 1.0 / self.spec.sample_rate_hz
         self.plant = CuttingBench(
@@ -221,6 +238,9 @@ class DaqSim(ABC):
                 self.close_link()
                 return "disconnect fault"
             self._poll_commands()
+            if self._peer_gone(clock.now()):
+                self.close_link()
+                return "peer gone"
             _, force_n, position_mm = self.plant.step(self.command_v)
             self._send(self.plant.k, self.channel_values(force_n, position_mm))
             k += 1
@@ -231,6 +251,11 @@ class DaqSim(ABC):
                 k += missed
             clock.sleep_until(start_s + k * self.period_s)
         return "stopped"
+
+    def _peer_gone(self, now_s: float) -> bool:
+        """True when the host commanded once and has been silent for ``peer_timeout_s`` since."""
+        last = self._last_command_s
+        return self.peer_timeout_s is not None and last is not None and now_s - last >= self.peer_timeout_s
 
     def _run_thread(self) -> None:
         try:
@@ -290,6 +315,7 @@ class DaqSim(ABC):
         return False
 
     def _record_command(self, values: Sequence[float]) -> None:
+        self._last_command_s = self.clock.now()
         self.command_v = float(values[0])
         self.commands.append(self.command_v)
         self.commands_received += 1
@@ -310,8 +336,9 @@ class SerialDaqSim(DaqSim):
         faults: LinkFaults | None = None,
         duration_s: float | None = None,
         clock: Clock | None = None,
+        peer_timeout_s: float | None = None,
     ) -> None:
-        super().__init__(cfg, faults=faults, duration_s=duration_s, clock=clock)
+        super().__init__(cfg, faults=faults, duration_s=duration_s, clock=clock, peer_timeout_s=peer_timeout_s)
         section = self.spec.serial_section()
         self.channels = tuple(section.channels)
         _check_channels(self.channels, "backend.serial.channels")
@@ -437,8 +464,9 @@ class CanDaqSim(DaqSim):
         faults: LinkFaults | None = None,
         duration_s: float | None = None,
         clock: Clock | None = None,
+        peer_timeout_s: float | None = None,
     ) -> None:
-        super().__init__(cfg, faults=faults, duration_s=duration_s, clock=clock)
+        super().__init__(cfg, faults=faults, duration_s=duration_s, clock=clock, peer_timeout_s=peer_timeout_s)
         section = self.spec.can_section().model_copy(update={"interface": interface, "channel": channel})
         self.section = section
         self.channels = tuple(section.channels)
@@ -520,6 +548,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--duration-s", type=_seconds, default=0.0, metavar="S", help="stop after this long (0 = until SIGTERM/SIGINT)"
     )
     parser.add_argument(
+        "--peer-timeout-s", type=_seconds, default=DEFAULT_PEER_TIMEOUT_S, metavar="S",
+        help=f"exit when no command frame has come for this long after the first one (default {DEFAULT_PEER_TIMEOUT_S:g}; 0 = never)",
+    )
+    parser.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
         help="override a config key, e.g. --set timing.sample_rate_hz=200 (repeatable)",
     )
@@ -555,17 +587,20 @@ def run(args: argparse.Namespace) -> int:
         seed=args.fault_seed,
     )
     duration_s = args.duration_s or None
+    peer_timeout_s = args.peer_timeout_s or None
     sim: DaqSim
     try:
         if args.serial:
-            sim = SerialDaqSim(cfg, faults=faults, duration_s=duration_s)
+            sim = SerialDaqSim(cfg, faults=faults, duration_s=duration_s, peer_timeout_s=peer_timeout_s)
             sim.open()
             print(f"port: {sim.port}", flush=True)
         else:
             interface, _, channel = str(args.can).partition(":")
             if not interface or not channel:
                 raise ConfigError(f"--can: got {args.can!r}; expected INTERFACE:CHANNEL, e.g. virtual:arsc0")
-            sim = CanDaqSim(cfg, channel, interface=interface, faults=faults, duration_s=duration_s)
+            sim = CanDaqSim(
+                cfg, channel, interface=interface, faults=faults, duration_s=duration_s, peer_timeout_s=peer_timeout_s
+            )
             sim.open()
             print(f"can: {interface}:{channel}", flush=True)
     except HalError as err:
