@@ -63,18 +63,6 @@ def parse_section(section: Mapping[str, Any]) -> SerialSection:
     return base_parse_section(SerialSection, section, "backend.serial")
 
 
-def _is_terminal(path: str) -> bool:
-    """True when ``path`` opens as a terminal (a serial port or a pseudo-terminal)."""
-    try:
-        fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-    except OSError:
-        return True  # cannot tell here: the open that follows names the error
-    try:
-        return os.isatty(fd)
-    finally:
-        os.close(fd)
-
-
 class SerialBackend(StreamingBackend):
     """A DAQ streaming sample frames over a serial port and taking command frames."""
 
@@ -113,10 +101,6 @@ class SerialBackend(StreamingBackend):
             # a reconnect, the same absence is a link failure (HalError).
             raise HalConfigError(f"backend.serial.port: {port!r} does not exist; expected a serial device "
                                  f"such as /dev/ttyUSB0 or a pyserial URL")
-        if "://" not in port and not _is_terminal(port):
-            # A file or a device that is no terminal (/dev/null, say) is as wrong a port as a missing one.
-            raise HalConfigError(f"backend.serial.port: {port!r} is not a serial device (not a terminal); expected "
-                                 f"a serial device such as /dev/ttyUSB0 or a pyserial URL")
         self._port = self._open()
 
     def _activate(self) -> None:
