@@ -6,21 +6,31 @@ STAMP := $(VENV)/.installed
 OUT ?= runs/default
 JOB ?= configs/end_milling_al2024.yaml
 
-.PHONY: run test bench check clean presets
+.PHONY: run test quick lint bench check clean presets
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e '.[plot,test]'
 	touch $(STAMP)
 
-## Simulate the default cutting job on the simulated bench and print its summary.
+## Simulate the default cutting job on the simulated bench, draw its figures and print its summary.
 run: $(STAMP)
-	$(BIN)/arsc-rt simulate $(JOB) --fast --out $(OUT)
+	$(BIN)/arsc-rt simulate $(JOB) --out $(OUT)
 
-## Install what the tests need and run them.
-test: $(STAMP)
+## Install what the tests need, lint, and run every test.
+test: lint
 	$(BIN)/python -m pytest -q
+
+## The quick loop while editing: every test not marked slow (under a minute).
+quick: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+## ruff (lint and format) on the repository, mypy on the control core and the backend contract.
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy arsc_rt/control hal/base.py
 
 ## Run every benchmark in bench/ and print one table.
 bench: $(STAMP)

@@ -130,7 +130,12 @@ class LinkFaults:
 
     def __post_init__(self) -> None:
         for name in (
-            "garbage_rate", "crc_error_rate", "truncate_rate", "out_of_range_rate", "drop_rate", "error_frame_rate"
+            "garbage_rate",
+            "crc_error_rate",
+            "truncate_rate",
+            "out_of_range_rate",
+            "drop_rate",
+            "error_frame_rate",
         ):
             rate = getattr(self, name)
             if not 0.0 <= rate <= 1.0:
@@ -548,11 +553,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--duration-s", type=_seconds, default=0.0, metavar="S", help="stop after this long (0 = until SIGTERM/SIGINT)"
     )
     parser.add_argument(
-        "--peer-timeout-s", type=_seconds, default=DEFAULT_PEER_TIMEOUT_S, metavar="S",
+        "--peer-timeout-s",
+        type=_seconds,
+        default=DEFAULT_PEER_TIMEOUT_S,
+        metavar="S",
         help=f"exit when no command frame has come for this long after the first one (default {DEFAULT_PEER_TIMEOUT_S:g}; 0 = never)",
     )
     parser.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
         help="override a config key, e.g. --set timing.sample_rate_hz=200 (repeatable)",
     )
     faults = parser.add_argument_group("fault injection (per-frame probabilities)")

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from arsc_rt.config.schema import JobConfig
 from arsc_rt.control import ClosedLoop, InternalModel, assumption_report, desired_coefficients, place_poles_theta
 from arsc_rt.runtime import build
+
+if TYPE_CHECKING:
+    from arsc_rt.control.tuning import DesignSpec
 
 
 def _c(z: complex) -> list[float]:
@@ -58,7 +61,8 @@ def design(cfg: JobConfig) -> dict[str, Any]:
             "expected_rank": int(report.expected_rank),
             "theta0_nonzero": bool(report.theta0_nonzero),
             "measured_ge_regulated": bool(report.measured_ge_regulated),
-            "transmission_zeros": None if report.transmission_zeros is None
+            "transmission_zeros": None
+            if report.transmission_zeros is None
             else [_c(z) for z in report.transmission_zeros],
         },
     }
@@ -70,13 +74,19 @@ def format_design(rep: dict[str, Any]) -> str:
     lines.append(f"  assumptions: {'ok' if a['ok'] else 'PROBLEMS'}")
     for p in a["problems"]:
         lines.append(f"    - {p}")
-    lines.append(f"  plant spectral radius {a['plant_spectral_radius']:.4g} (Jury {'stable' if a['jury_stable'] else 'unstable'}),"
-                 f" ctrb rank {a['controllability_rank']}/{a['expected_rank']}, obsv rank {a['observability_rank']}/{a['expected_rank']}")
+    lines.append(
+        f"  plant spectral radius {a['plant_spectral_radius']:.4g} (Jury {'stable' if a['jury_stable'] else 'unstable'}),"
+        f" ctrb rank {a['controllability_rank']}/{a['expected_rank']}, obsv rank {a['observability_rank']}/{a['expected_rank']}"
+    )
     lines.append("  gains: " + ", ".join(f"{k} = {v:.6g}" for k, v in rep["free_gains"].items()))
-    lines.append(f"  residual {rep['residual']:.3g}, condition {rep['condition']:.3g}, rank {rep['rank']}/{rep['expected_rank']},"
-                 f" fixed modes at 0: {rep['fixed_modes_at_origin']}, iterations {rep['iterations']}")
-    lines.append("  closed-loop poles: " + ", ".join(
-        f"{re:+.4f}{im:+.4f}j" if abs(im) > 1e-12 else f"{re:+.4f}" for re, im in rep["closed_loop_poles"]))
+    lines.append(
+        f"  residual {rep['residual']:.3g}, condition {rep['condition']:.3g}, rank {rep['rank']}/{rep['expected_rank']},"
+        f" fixed modes at 0: {rep['fixed_modes_at_origin']}, iterations {rep['iterations']}"
+    )
+    lines.append(
+        "  closed-loop poles: "
+        + ", ".join(f"{re:+.4f}{im:+.4f}j" if abs(im) > 1e-12 else f"{re:+.4f}" for re, im in rep["closed_loop_poles"])
+    )
     v = rep["verdict"]
     lines.append(f"  verdict: {'ACCEPTED' if v['accepted'] else 'REJECTED'} ({v['reason']})")
     return "\n".join(lines)
@@ -151,14 +161,24 @@ def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSp
     tmp = ClosedLoop(structure, im, _template_structure())
     lo, hi = build.u_limits_nd(cfg)
     return DesignSpec(
-        structure=structure, internal_model=im, theta0=theta0, direction=direction, lam_range=_lam_range(cfg),
+        structure=structure,
+        internal_model=im,
+        theta0=theta0,
+        direction=direction,
+        lam_range=_lam_range(cfg),
         poles=tuple(pad_poles(poles if poles is not None else cfg.control.pole_list(), tmp.M)),
-        u_min=lo, u_max=hi, y_ref=sp / y_scale, u_entry=min(max(v_entry, act.min_v), act.max_v) / act.scale_v,
-        noise_sd=noise_n / y_scale, period_s=cfg.control.period_s,
+        u_min=lo,
+        u_max=hi,
+        y_ref=sp / y_scale,
+        u_entry=min(max(v_entry, act.min_v), act.max_v) / act.scale_v,
+        noise_sd=noise_n / y_scale,
+        period_s=cfg.control.period_s,
         parameter_uncertainty=cfg.commission.parameter_uncertainty,
         max_compensator_radius=min(cfg.control.acceptance.max_compensator_radius, 0.95),
         plant_thetas=_plant_thetas(cfg),
-        policy=build.policy(cfg), lam_double=_lam_double(cfg), forgetting=_forgetting(cfg, structure.n_outputs),
+        policy=build.policy(cfg),
+        lam_double=_lam_double(cfg),
+        forgetting=_forgetting(cfg, structure.n_outputs),
     )
 
 
@@ -234,25 +254,31 @@ def auto_design(cfg: JobConfig, poles: list[complex] | None = None) -> dict[str,
 
 def format_auto(rep: dict[str, Any]) -> str:
     d = rep["design"]
-    lines = [f"automatic robust design of {rep['job']}: {'ACCEPTED' if rep['accepted'] else 'REFUSED'}"
-             + ("" if rep["accepted"] else f" ({rep['reason']})"),
-             f"  process-gain range λ ∈ [{rep['lambda_range'][0]:.3g}, {rep['lambda_range'][1]:.3g}] along the "
-             f"adaptation direction; {rep['candidates_evaluated']} candidates evaluated",
-             "  fixed entries: " + ", ".join(f"{k} = {v:.4g}" for k, v in d["fixed"].items()),
-             f"  compensator radius {d['compensator_radius']:.3g}, closed-loop radius at ±gain error "
-             f"{d['robust_radius']:.3g}, at ±error on every parameter {d['other_parameters_radius']:.3g}, "
-             f"max |gain| {d['max_abs_gain']:.3g}",
-             "  simulated on the learned model: " + ", ".join(f"{k} {v:.3g}" for k, v in d["simulated"].items())
-             + f", soft entry {d['entry_ramp_s']:g} s"]
+    lines = [
+        f"automatic robust design of {rep['job']}: {'ACCEPTED' if rep['accepted'] else 'REFUSED'}"
+        + ("" if rep["accepted"] else f" ({rep['reason']})"),
+        f"  process-gain range λ ∈ [{rep['lambda_range'][0]:.3g}, {rep['lambda_range'][1]:.3g}] along the "
+        f"adaptation direction; {rep['candidates_evaluated']} candidates evaluated",
+        "  fixed entries: " + ", ".join(f"{k} = {v:.4g}" for k, v in d["fixed"].items()),
+        f"  compensator radius {d['compensator_radius']:.3g}, closed-loop radius at ±gain error "
+        f"{d['robust_radius']:.3g}, at ±error on every parameter {d['other_parameters_radius']:.3g}, "
+        f"max |gain| {d['max_abs_gain']:.3g}",
+        "  simulated on the learned model: "
+        + ", ".join(f"{k} {v:.3g}" for k, v in d["simulated"].items())
+        + f", soft entry {d['entry_ramp_s']:g} s",
+    ]
     s = rep["seeds_fixed_gains"]
-    lines.append(f"  the seeds' fixed gains (000 eq. 32): {'feasible' if s['feasible'] else 'infeasible: ' + s['reason']}")
+    lines.append(
+        f"  the seeds' fixed gains (000 eq. 32): {'feasible' if s['feasible'] else 'infeasible: ' + s['reason']}"
+    )
     for n in rep["notes"]:
         lines.append(f"  note: {n}")
     return "\n".join(lines)
 
 
-def merge_learned(raw: dict[str, Any], model: dict[str, Any], noise_n: float | None,
-                  learned_thetas: list[Any] | None = None) -> dict[str, Any]:
+def merge_learned(
+    raw: dict[str, Any], model: dict[str, Any], noise_n: float | None, learned_thetas: list[Any] | None = None
+) -> dict[str, Any]:
     """The job mapping with a learned ``model:`` block, its pole cases padded to the new order.
 
     The poles of every case keep their non-zero values; poles at z = 0 fill up to the closed-loop
@@ -261,9 +287,9 @@ def merge_learned(raw: dict[str, Any], model: dict[str, Any], noise_n: float | N
     """
     import copy
 
+    from arsc_rt.config.schema import PoleSpec
     from arsc_rt.control import ModelStructure
     from arsc_rt.control.tuning import pad_poles
-    from arsc_rt.config.schema import PoleSpec
 
     out = copy.deepcopy(raw)
     out["model"] = {**(out.get("model") or {}), **model}
@@ -273,9 +299,15 @@ def merge_learned(raw: dict[str, Any], model: dict[str, Any], noise_n: float | N
     if learned_thetas is not None:
         out.setdefault("commission", {})
         out["commission"] = {**(out["commission"] or {}), "learned_thetas": learned_thetas}
-    st = ModelStructure(n_outputs=len(out["measurement"]["outputs"]), n_inputs=model.get("inputs", 1),
-                        n=model["n"], m=model["m"], d=model["d"], comp_delay=model.get("computational_delay", 1),
-                        regulated=tuple(model.get("regulated", [0])))
+    st = ModelStructure(
+        n_outputs=len(out["measurement"]["outputs"]),
+        n_inputs=model.get("inputs", 1),
+        n=model["n"],
+        m=model["m"],
+        d=model["d"],
+        comp_delay=model.get("computational_delay", 1),
+        regulated=tuple(model.get("regulated", [0])),
+    )
     M = ClosedLoop(st, InternalModel.constant(), _template_structure()).M
     control = out["control"]
     control["structure"] = {k: v for k, v in _template_config().items()}

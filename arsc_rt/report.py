@@ -60,7 +60,8 @@ class Panel:
     legend_outside: bool = False
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
+    """matplotlib's pyplot on the Agg backend, or :class:`FiguresUnavailable`."""
     try:
         import matplotlib
     except ImportError:
@@ -188,6 +189,38 @@ def _plot(ax: Any, t: np.ndarray, rows: list[dict[str, float | str]], panel: Pan
         ax.legend(loc="best", fontsize=8)
 
 
+def panel_figure(plt: Any, panel: Panel, t: np.ndarray, rows: list[dict[str, float | str]], info: RunInfo) -> Any:
+    """One panel as its own titled figure (``fig_<name>.png``)."""
+    fig, ax = plt.subplots(figsize=(9 if panel.legend_outside else 8, 3.4), layout="constrained")
+    _plot(ax, t, rows, panel, lw=1.2)
+    ax.set_xlabel("time [s]")
+    ax.set_title(info.title, fontsize=10)
+    return fig
+
+
+def overview_figure(
+    plt: Any, panels: list[Panel], t: np.ndarray, rows: list[dict[str, float | str]], info: RunInfo
+) -> Any:
+    """Every panel, one above the other, under one title (``fig_overview.png``)."""
+    fig, axes = plt.subplots(len(panels), 1, figsize=(10, 2.3 * len(panels)), sharex=True, layout="constrained")
+    for ax, panel in zip(np.atleast_1d(axes), panels):
+        _plot(ax, t, rows, panel, lw=1.0)
+        ax.yaxis.label.set_fontsize(8)
+    np.atleast_1d(axes)[-1].set_xlabel("time [s]")
+    fig.suptitle(info.title, fontsize=11)
+    return fig
+
+
+def load_run(run_dir: str | Path) -> tuple[RunInfo, np.ndarray, list[dict[str, float | str]], list[Panel]]:
+    """The run's title, time axis, rows and the panels it has data for."""
+    run = Path(run_dir)
+    header, rows = read_steps(run / "steps.csv")
+    info = run_info(run, header)
+    t = _columns(rows, "t_s")
+    panels = [p for p in panels_for(header, info) if p.series and not all(np.isnan(_columns(rows, p.series[0][0])))]
+    return info, t, rows, panels
+
+
 def write_figures(run_dir: str | Path) -> list[Path]:
     """Write the figures of ``run_dir`` and return their paths (none for an empty record).
 
@@ -198,30 +231,19 @@ def write_figures(run_dir: str | Path) -> list[Path]:
     FileNotFoundError
         ``run_dir`` holds no ``steps.csv``.
     """
-    plt = _pyplot()
+    plt = pyplot()
     run = Path(run_dir)
-    header, rows = read_steps(run / "steps.csv")
+    info, t, rows, panels = load_run(run)
     if not rows:
         return []
-    info = run_info(run, header)
-    t = _columns(rows, "t_s")
-    panels = [p for p in panels_for(header, info) if p.series and not all(np.isnan(_columns(rows, p.series[0][0])))]
     written: list[Path] = []
     for panel in panels:
-        fig, ax = plt.subplots(figsize=(9 if panel.legend_outside else 8, 3.4), layout="constrained")
-        _plot(ax, t, rows, panel, lw=1.2)
-        ax.set_xlabel("time [s]")
-        ax.set_title(info.title, fontsize=10)
+        fig = panel_figure(plt, panel, t, rows, info)
         path = run / f"fig_{panel.name}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)
         written.append(path)
-    fig, axes = plt.subplots(len(panels), 1, figsize=(10, 2.3 * len(panels)), sharex=True, layout="constrained")
-    for ax, panel in zip(np.atleast_1d(axes), panels):
-        _plot(ax, t, rows, panel, lw=1.0)
-        ax.yaxis.label.set_fontsize(8)
-    np.atleast_1d(axes)[-1].set_xlabel("time [s]")
-    fig.suptitle(info.title, fontsize=11)
+    fig = overview_figure(plt, panels, t, rows, info)
     path = run / "fig_overview.png"
     fig.savefig(path, dpi=100)
     plt.close(fig)

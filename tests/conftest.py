@@ -42,7 +42,13 @@ def cli():
     import subprocess
 
     def run(*args: str, timeout: float = 120, **kw):
-        return subprocess.run([sys.executable, "-m", "arsc_rt", *args], capture_output=True, text=True,
-                              timeout=timeout, cwd=kw.pop("cwd", ROOT), **kw)
+        return subprocess.run(
+            [sys.executable, "-m", "arsc_rt", *args],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            cwd=kw.pop("cwd", ROOT),
+            **kw,
+        )
 
     return run

@@ -52,8 +52,16 @@ def test_learn_writes_a_model_fragment_with_the_fit_report(cli, tmp_path):
 
 def test_learn_stops_on_a_fault_with_one_line(cli):
     # A dead force sensor (NaN samples) half a second into the cut.
-    proc = cli("learn", str(CUTTING), "--steps", "60", "--set", "backend.sim.faults=[{kind: nan, at_s: 0.5}]",
-               "--set", "commission.depths_mm=[]")  # one cut on the job's own path, faults included
+    proc = cli(
+        "learn",
+        str(CUTTING),
+        "--steps",
+        "60",
+        "--set",
+        "backend.sim.faults=[{kind: nan, at_s: 0.5}]",
+        "--set",
+        "commission.depths_mm=[]",
+    )  # one cut on the job's own path, faults included
     assert proc.returncode == 3
     assert "learning cut failed" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -76,8 +84,9 @@ def test_report_redraws_figures(cli, tmp_path):
 
 
 def test_logs_go_to_stderr_and_results_to_stdout(cli, tmp_path):
-    proc = cli("simulate", str(CUTTING), "--set", "run.duration_s=2", "--no-figures", "--log", "json",
-               "--out", str(tmp_path))
+    proc = cli(
+        "simulate", str(CUTTING), "--set", "run.duration_s=2", "--no-figures", "--log", "json", "--out", str(tmp_path)
+    )
     assert proc.returncode == 0
     assert "state_change" not in proc.stdout
     assert any(json.loads(line)["event"] == "state_change" for line in proc.stderr.splitlines() if line.startswith("{"))
@@ -92,7 +101,9 @@ def test_a_job_check_accepts_starts(cli, tmp_path):
         assert proc.returncode == 0 and proc.stderr == "", proc.stderr
         assert list(tmp_path.iterdir()) == []  # the record-folder probe leaves nothing behind
         out = tmp_path / config.stem
-        proc = cli("simulate", str(config), "--set", "run.duration_s=1", "--no-figures", "--out", str(out), cwd=tmp_path)
+        proc = cli(
+            "simulate", str(config), "--set", "run.duration_s=1", "--no-figures", "--out", str(out), cwd=tmp_path
+        )
         assert proc.returncode == 0, proc.stderr
         assert (out / "steps.csv").is_file()
         for p in out.iterdir():
