@@ -1,4 +1,10 @@
-"""Shared fixtures: the shipped configs, loaded and overridden, and a structlog capture."""
+"""Shared fixtures (the shipped configs, loaded and overridden; the CLI in a subprocess) and the slow marker.
+
+``pytest -m "not slow"`` is the quick loop (under a minute): it leaves out the tests listed in
+:data:`SLOW`, each of which takes seconds (an end-to-end run in real time, a learning cut and
+design, a compare of six controllers, …). Measured with ``pytest --durations``; a test file or
+folder named there is slow as a whole, a ``file::test`` entry only that test (every parameter).
+"""
 
 from __future__ import annotations
 
@@ -12,6 +18,65 @@ CONFIGS = ROOT / "configs"
 CUTTING = CONFIGS / "end_milling_al2024.yaml"
 ROBOT = CONFIGS / "robot_arm_tracking.yaml"
 SEEDS = CONFIGS / "end_milling_al2024_seeds.yaml"
+
+
+#: Folders, files and tests (``file::name``, every parametrization) that the quick loop leaves out.
+SLOW = (
+    # Real time, real processes, real pseudo-terminals: every test takes seconds.
+    "tests/faults/",
+    "tests/hil/",
+    "tests/linuxcnc/",
+    "tests/runtime/test_daemon.py",
+    "tests/runtime/test_procsampler.py",
+    # Learning cuts and the automatic design, end to end.
+    "tests/sim/test_commission.py",
+    "tests/test_cli.py::test_learn_writes_a_model_fragment_with_the_fit_report",
+    # Six controllers, each a full simulated job.
+    "tests/sim/test_presets.py::test_compare_table_lists_every_controller",
+    "tests/test_cli.py::test_compare_prints_one_table",
+    "tests/test_user_surface.py::test_compare_prints_no_log_and_no_bare_nan",
+    # The README's full default job, and a job in real time next to its simulation.
+    "tests/test_readme.py::test_the_run_command_simulates_the_default_job_and_prints_the_summary",
+    "tests/test_user_surface.py::test_run_on_the_sim_backend_writes_the_same_figures_as_simulate",
+    # One CLI process per bad config (the acceptance test runs every case in one process, also slow).
+    "tests/config/test_bad_configs.py::test_bad_config_is_rejected_with_one_clear_line",
+    "tests/config/test_bad_configs.py::test_acceptance_every_bad_config_exits_2_with_one_line_within_bounds",
+    "tests/config/test_paths.py::test_job_name_cannot_write_outside_record_dir",
+    # Over a second each on an idle machine (several CLI processes, figures, or seconds of real time).
+    "tests/test_cli.py::test_a_job_check_accepts_starts",
+    "tests/test_cli.py::test_report_redraws_figures",
+    "tests/test_cli.py::test_config_errors_are_one_line_and_exit_2_for_every_command",
+    "tests/test_cli.py::test_design_json_reports_gains_coefficients_residual_and_verdict",
+    "tests/test_user_surface.py::test_a_terminal_gets_short_lines_and_a_pipe_or_log_json_gets_json",
+    "tests/test_user_surface.py::test_figures_have_units_titles_and_legends_beside_the_data",
+    "tests/test_user_surface.py::test_version_and_the_old_fast_flag",
+    "tests/test_user_surface.py::test_without_matplotlib_the_daemon_runs_and_skips_the_figures_with_one_warning",
+    "tests/test_user_surface.py::test_daq_sim_process_exits_after_its_host_closed_the_port",
+    "tests/test_errors_cli.py::test_an_unwritable_record_folder_is_one_line_and_exit_2",
+    "tests/test_errors_cli.py::test_report_on_a_folder_without_a_record_is_one_line_and_exit_2",
+    "tests/test_errors_cli.py::test_a_can_interface_that_does_not_exist_is_one_line_and_exit_2",
+    "tests/sim/test_presets.py::test_robot_case3_tracks_with_adaptation",
+    "tests/runtime/test_supervisor.py::test_sched_fifo_refused_falls_back_with_one_warning",
+    "tests/hal/test_serial_backend.py::test_hil_sanity_two_seconds_at_400_hz_without_crc_errors_or_lost_frames",
+)
+
+
+def _is_slow(nodeid: str) -> bool:
+    path, _, name = nodeid.partition("::")
+    test = name.split("[", 1)[0]
+    for entry in SLOW:
+        if entry.endswith("/") and path.startswith(entry):
+            return True
+        file, _, slow_test = entry.partition("::")
+        if path == file and (not slow_test or slow_test == test):
+            return True
+    return False
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if _is_slow(item.nodeid):
+            item.add_marker(pytest.mark.slow)
 
 
 def edited(text: str, edit) -> str:

@@ -357,3 +357,14 @@ def test_daq_sim_process_exits_after_its_host_closed_the_port() -> None:
     assert proc.returncode == 0
     summary = out.splitlines()[-1]
     assert summary.startswith("daq-sim: peer gone;") and "commands_received=5" in summary, summary
+
+
+def test_every_slow_entry_names_a_test_that_exists() -> None:
+    from tests.conftest import SLOW
+
+    for entry in SLOW:
+        file, _, name = entry.partition("::")
+        if entry.endswith("/"):
+            continue  # a folder another part of the suite may not have yet
+        text = (ROOT / file).read_text()
+        assert not name or re.search(rf"^def {re.escape(name)}\(", text, re.M), entry
