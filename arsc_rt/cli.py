@@ -163,19 +163,26 @@ def _draw_figures(out: object) -> None:
 
 
 def _progress_bar(job: object) -> object:
-    """A one-line progress bar on stderr, for long jobs on a terminal."""
+    """A one-line progress bar on stderr, for long jobs on a terminal.
+
+    The fraction done is the time over ``run.duration_s`` when one is set, else the distance
+    fed (the measured feed integrated over the recorded control periods) over the path length.
+    """
     import time
 
     cfg = job.cfg  # type: ignore[attr-defined]
-    state = {"last": 0.0}
+    rows = job.rows  # type: ignore[attr-defined]
+    state = {"last": 0.0, "seen": 0, "t_s": 0.0, "fed_mm": 0.0}
 
     def fraction(t_s: float) -> float:
-        plant = getattr(job.backend, "plant", None)  # type: ignore[attr-defined]
         if cfg.run.duration_s > 0:
             return t_s / cfg.run.duration_s
-        if plant is not None and hasattr(plant, "position_mm"):
-            return plant.position_mm / cfg.job.path_length_mm
-        return t_s / cfg.run.max_time_s
+        for row in rows[state["seen"] :]:
+            if row.feed_mm_min == row.feed_mm_min:  # a NaN feed (a dead sensor) adds nothing
+                state["fed_mm"] += max(row.feed_mm_min, 0.0) / 60.0 * (row.t_s - state["t_s"])
+            state["t_s"] = row.t_s
+        state["seen"] = len(rows)
+        return state["fed_mm"] / cfg.job.path_length_mm
 
     def show(t_s: float) -> None:
         now = time.monotonic()
