@@ -52,6 +52,7 @@ SLOW = (
     "tests/test_user_surface.py::test_version_and_the_old_fast_flag",
     "tests/test_user_surface.py::test_without_matplotlib_the_daemon_runs_and_skips_the_figures_with_one_warning",
     "tests/test_user_surface.py::test_daq_sim_process_exits_after_its_host_closed_the_port",
+    "tests/test_user_surface.py::test_building_the_package_gives_no_setuptools_warning",
     "tests/test_errors_cli.py::test_an_unwritable_record_folder_is_one_line_and_exit_2",
     "tests/test_errors_cli.py::test_report_on_a_folder_without_a_record_is_one_line_and_exit_2",
     "tests/test_errors_cli.py::test_a_can_interface_that_does_not_exist_is_one_line_and_exit_2",

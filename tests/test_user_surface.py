@@ -368,3 +368,21 @@ def test_every_slow_entry_names_a_test_that_exists() -> None:
             continue  # a folder another part of the suite may not have yet
         text = (ROOT / file).read_text()
         assert not name or re.search(rf"^def {re.escape(name)}\(", text, re.M), entry
+
+
+def test_building_the_package_gives_no_setuptools_warning(tmp_path: Path) -> None:
+    # The same build as `pip install .` (isolated, with the build-system requirements), into a wheel.
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "-w", str(tmp_path), "-v"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    text = proc.stdout + proc.stderr
+    assert "Running setup" in text or "build_wheel" in text or "Building wheel" in text  # the backend's output is shown
+    for marker in ("Warning", "deprecated", "!!"):
+        assert marker not in text.replace("WARNING: Location", ""), [
+            line for line in text.splitlines() if marker in line
+        ][:5]
+    assert [p.name for p in tmp_path.glob("*.whl")] == ["arsc_rt-0.1.0-py3-none-any.whl"]

@@ -6,7 +6,7 @@ JSON object on one line, with ``timestamp`` (ISO 8601, UTC), ``level``, ``event`
 ``logger`` and the fields, so journald and log shippers can parse it. In ``console`` mode
 the same event is one short line for a human, ``HH:MM:SS [level] event key=value …`` (the
 level only when it is not ``info``); a warning that repeats is shown the first
-:data:`SHOW_FIRST` times, and :func:`warning_summary` (printed by the CLI as it exits) gives
+:data:`SHOW_FIRST` times, and :func:`emit_warning_summary` (called by the CLI as it exits) gives
 the count of every warning, e.g. ``warnings: overrun ×120 (3 shown)``. JSON mode drops
 nothing: a log shipper counts for itself.
 
@@ -98,13 +98,8 @@ _tally = WarningTally(hide_repeats=False)
 _tally_stream: TextIO | None = None
 
 
-def warning_summary() -> str | None:
-    """The count of every warning and error since the last :func:`configure_logging`."""
-    return _tally.summary()
-
-
 def emit_warning_summary() -> None:
-    """In console mode, write :func:`warning_summary` as the last line of the log (once)."""
+    """In console mode, write the count of every warning and error as the last line of the log (once)."""
     text = _tally.summary()
     if text and _tally.hide_repeats and _tally_stream is not None:
         _tally_stream.write(text + "\n")
