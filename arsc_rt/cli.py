@@ -394,6 +394,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     configure_logging(args.log, level=LOG_LEVELS.get(args.command, "info"))
     try:
         return _dispatch(args)
+    except BrokenPipeError:
+        # The reader of stdout has gone (`| head`): it has what it wanted; no traceback at exit.
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
     finally:
         emit_warning_summary()
 

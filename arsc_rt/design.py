@@ -54,6 +54,8 @@ def design(cfg: JobConfig) -> dict[str, Any]:
         "assumptions": {
             "ok": report.ok,
             "problems": list(report.problems),
+            # What departs from the textbook assumptions only through intended fixed modes (z = 0).
+            "notes": list(getattr(report, "notes", ())),
             "plant_spectral_radius": float(report.spectral_radius),
             "jury_stable": bool(report.jury_stable),
             "controllability_rank": int(report.controllability_rank),
@@ -74,6 +76,8 @@ def format_design(rep: dict[str, Any]) -> str:
     lines.append(f"  assumptions: {'ok' if a['ok'] else 'PROBLEMS'}")
     for p in a["problems"]:
         lines.append(f"    - {p}")
+    for n in a["notes"]:
+        lines.append(f"    - {n}")
     lines.append(
         f"  plant spectral radius {a['plant_spectral_radius']:.4g} (Jury {'stable' if a['jury_stable'] else 'unstable'}),"
         f" ctrb rank {a['controllability_rank']}/{a['expected_rank']}, obsv rank {a['observability_rank']}/{a['expected_rank']}"

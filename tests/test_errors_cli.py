@@ -71,3 +71,26 @@ def test_report_on_a_folder_without_a_record_is_one_line_and_exit_2(cli, tmp_pat
     line = _one_line_exit_2(cli("report", str(tmp_path / "nowhere")), names="nowhere")
     assert "does not exist" in line
     assert sorted(p.name for p in empty.iterdir()) == ["summary.json"]  # nothing drawn, nothing written
+
+
+def test_a_reader_that_went_away_is_no_traceback(tmp_path: Path) -> None:
+    """`arsc-rt design JOB | head -1`: stdout's reader has gone before the report is printed."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    for command in (("design", str(CUTTING)), ("check", str(CUTTING))):
+        read_end, write_end = os.pipe()
+        os.close(read_end)  # every write to stdout now fails with EPIPE
+        proc = subprocess.run(
+            [sys.executable, "-m", "arsc_rt", *command],
+            stdout=write_end,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+            timeout=120,
+        )
+        os.close(write_end)
+        assert proc.returncode == 0 and proc.stderr == "", (command, proc.stderr)
