@@ -152,7 +152,7 @@ def _print_summary(summary: dict) -> None:
 
 
 def _draw_figures(out: object) -> None:
-    """The run's figures; without matplotlib (the ``plot`` extra) one warning line, and the run stands."""
+    """The run's figures; without matplotlib (the ``plot`` extra) or room for them, one warning line."""
     from arsc_rt.report import FiguresUnavailable, write_figures
     from arsc_rt.service.logs import get_logger
 
@@ -160,6 +160,8 @@ def _draw_figures(out: object) -> None:
         write_figures(out)  # type: ignore[arg-type]
     except FiguresUnavailable as err:
         get_logger("arsc_rt.cli").warning("figures_skipped", reason=str(err))
+    except OSError as err:  # a full disk, say: the record is complete; only the figures are missing
+        get_logger("arsc_rt.cli").warning("figures_failed", error=f"{err.strerror or err}", run_dir=str(out))
 
 
 def _progress_bar(job: object) -> object:

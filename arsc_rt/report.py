@@ -15,6 +15,7 @@ matplotlib is the ``plot`` extra: without it :class:`FiguresUnavailable` names w
 from __future__ import annotations
 
 import json
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -221,6 +222,17 @@ def load_run(run_dir: str | Path) -> tuple[RunInfo, np.ndarray, list[dict[str, f
     return info, t, rows, panels
 
 
+def _save(fig: Any, path: Path, dpi: int) -> None:
+    """Write one PNG whole or not at all (a full disk leaves no torn figure)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        fig.savefig(tmp, dpi=dpi, format="png")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def write_figures(run_dir: str | Path) -> list[Path]:
     """Write the figures of ``run_dir`` and return their paths (none for an empty record).
 
@@ -230,6 +242,8 @@ def write_figures(run_dir: str | Path) -> list[Path]:
         matplotlib is not installed.
     FileNotFoundError
         ``run_dir`` holds no ``steps.csv``.
+    OSError
+        A figure could not be written (it is then not there at all).
     """
     plt = pyplot()
     run = Path(run_dir)
@@ -240,12 +254,16 @@ def write_figures(run_dir: str | Path) -> list[Path]:
     for panel in panels:
         fig = panel_figure(plt, panel, t, rows, info)
         path = run / f"fig_{panel.name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        try:
+            _save(fig, path, dpi=110)
+        finally:
+            plt.close(fig)
         written.append(path)
     fig = overview_figure(plt, panels, t, rows, info)
     path = run / "fig_overview.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    try:
+        _save(fig, path, dpi=100)
+    finally:
+        plt.close(fig)
     written.append(path)
     return written

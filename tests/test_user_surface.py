@@ -386,3 +386,30 @@ def test_building_the_package_gives_no_setuptools_warning(tmp_path: Path) -> Non
             line for line in text.splitlines() if marker in line
         ][:5]
     assert [p.name for p in tmp_path.glob("*.whl")] == ["arsc_rt-0.1.0-py3-none-any.whl"]
+
+
+def test_figures_that_do_not_fit_on_the_disk_are_one_warning_and_leave_no_torn_png(cli, tmp_path: Path) -> None:
+    import shutil
+
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("needs root and mount for a real small disk")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    # Room for the record of a 3 s run (steps.csv, summary.json, config.yaml), not for its figures.
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("tmpfs cannot be mounted here")
+    try:
+        out = disk / "run"
+        proc = cli("simulate", str(CUTTING), *SHORT, "--out", str(out))
+        assert proc.returncode == 0, proc.stderr
+        failed = [json.loads(line) for line in proc.stderr.splitlines() if "figures_failed" in line]
+        assert len(failed) == 1 and "No space left on device" in failed[0]["error"], proc.stderr
+        summary = json.loads((out / "summary.json").read_text())  # the record is whole
+        assert summary["final_state"] == "FINALIZED"
+        for png in out.iterdir():
+            if png.suffix == ".png":  # a figure that was written is whole
+                assert png.read_bytes().endswith(b"IEND\xaeB`\x82"), png
+        assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+        assert "fig_overview.png" not in {p.name for p in out.iterdir()}
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
