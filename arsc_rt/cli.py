@@ -353,8 +353,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     from arsc_rt.report import FiguresUnavailable, write_figures
 
     steps = Path(args.run_dir) / "steps.csv"
-    if not steps.is_file():
+    if not steps.is_file() or steps.stat().st_size == 0:
         what = "does not exist" if not Path(args.run_dir).is_dir() else "holds no steps.csv"
+        what = "holds an empty steps.csv" if steps.is_file() else what
         print(f"arsc-rt: report: {args.run_dir!r} {what}; expected a run directory written by "
               "`arsc-rt simulate` or `arsc-rt run`", file=sys.stderr)
         return EXIT_CONFIG
@@ -362,6 +363,9 @@ def cmd_report(args: argparse.Namespace) -> int:
         paths = write_figures(args.run_dir)
     except FiguresUnavailable as err:
         print(f"arsc-rt: report: {err}", file=sys.stderr)
+        return EXIT_CONFIG
+    except OSError as err:  # a read-only or full run directory
+        print(f"arsc-rt: report: cannot write the figures in {args.run_dir!r} ({err.strerror or err})", file=sys.stderr)
         return EXIT_CONFIG
     for path in paths:
         print(path)

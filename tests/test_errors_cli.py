@@ -70,6 +70,10 @@ def test_report_on_a_folder_without_a_record_is_one_line_and_exit_2(cli, tmp_pat
     assert "no steps.csv" in line
     line = _one_line_exit_2(cli("report", str(tmp_path / "nowhere")), names="nowhere")
     assert "does not exist" in line
+    torn = tmp_path / "torn"
+    torn.mkdir()
+    (torn / "steps.csv").write_text("")  # a crash before the header was flushed
+    assert "empty steps.csv" in _one_line_exit_2(cli("report", str(torn)), names=str(torn))
     assert sorted(p.name for p in empty.iterdir()) == ["summary.json"]  # nothing drawn, nothing written
 
 
