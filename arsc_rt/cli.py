@@ -61,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Adaptive Robust Servocontroller: cutting-force regulation by on-line feed adaptation.",
     )
     parser.add_argument("--version", action="version", version=f"arsc-rt {_version()}")
+    parser.set_defaults(log="auto")  # a command added without the shared options logs as `--log auto`
     sub = parser.add_subparsers(dest="command", required=True)
     common = [_log_options()]
 
