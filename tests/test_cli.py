@@ -69,6 +69,7 @@ def test_learn_stops_on_a_fault_with_one_line(cli):
 def test_compare_prints_one_table(cli):
     proc = cli("compare", str(CUTTING), "--set", "run.duration_s=15")
     assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""  # the table alone: the runs' events are not logged
     lines = proc.stdout.splitlines()
     assert lines[1].split()[:3] == ["controller", "err", "max"]
     assert sum(1 for line in lines if "FINALIZED" in line or "FAULT" in line) == 6
