@@ -31,8 +31,8 @@ SLOW = (
     # Learning cuts and the automatic design, end to end.
     "tests/sim/test_commission.py",
     "tests/test_cli.py::test_learn_writes_a_model_fragment_with_the_fit_report",
-    # Six controllers, each a full simulated job.
-    "tests/sim/test_presets.py::test_compare_table_lists_every_controller",
+    # Full 60 s simulated jobs of the shipped presets (several seeds and cases each), and compares of six.
+    "tests/sim/test_presets.py",
     "tests/test_cli.py::test_compare_prints_one_table",
     "tests/test_user_surface.py::test_compare_prints_no_log_and_no_bare_nan",
     # The README's full default job, and a job in real time next to its simulation.
@@ -56,7 +56,6 @@ SLOW = (
     "tests/test_errors_cli.py::test_an_unwritable_record_folder_is_one_line_and_exit_2",
     "tests/test_errors_cli.py::test_report_on_a_folder_without_a_record_is_one_line_and_exit_2",
     "tests/test_errors_cli.py::test_a_can_interface_that_does_not_exist_is_one_line_and_exit_2",
-    "tests/sim/test_presets.py::test_robot_case3_tracks_with_adaptation",
     "tests/runtime/test_supervisor.py::test_sched_fifo_refused_falls_back_with_one_warning",
     "tests/hal/test_serial_backend.py::test_hil_sanity_two_seconds_at_400_hz_without_crc_errors_or_lost_frames",
 )
