@@ -114,16 +114,18 @@ def _why_no_saving(row: dict[str, Any], base: float | None) -> str:
     return f"time_saved_pct: the run ended ({row['finished_reason']}) before the end of the path"
 
 
-#: The figures the table shows, as the notes name them (a note starts with "KEY[, KEY]: ").
-TABLE_NOTE_KEYS = {
-    "error_max_pct, error_rms_pct",
-    "entry_peak_pct",
-    "entry_peak_n, entry_peak_pct",
-    "saturated_fraction",
-    "peak_output",
-    "time_saved_pct",
-    "machining_time_s",
-}
+#: The figures the table shows; a note (``"KEY[, KEY…]: why"``) about any of them is printed under it.
+TABLE_KEYS = frozenset(
+    {
+        "error_max_pct",
+        "error_rms_pct",
+        "entry_peak_pct",
+        "saturated_fraction",
+        "peak_output",
+        "time_saved_pct",
+        "machining_time_s",
+    }
+)
 
 
 def _cell(value: float, width: int, digits: int) -> str:
@@ -154,7 +156,7 @@ def format_table(cfg: JobConfig, rows: list[dict[str, Any]], params: dict[str, f
             f" ki={params['pi_ki']:.3g} tuned at {params['pi_tuning_depth_mm']:.2f} mm)"
         )
     # Only the notes of the columns shown; a note every row shares is printed once.
-    shown = [(r["label"], n) for r in rows for n in r["notes"] if n.split(":", 1)[0].strip() in TABLE_NOTE_KEYS]
+    shown = [(r["label"], n) for r in rows for n in r["notes"] if TABLE_KEYS & set(n.split(":", 1)[0].split(", "))]
     if shown:
         out.append("notes (— in the table):")
         for note in dict.fromkeys(n for _, n in shown):

@@ -28,7 +28,7 @@ def _nan_keys(summary: dict) -> list[str]:
 
 
 def _explained(summary: dict, key: str) -> bool:
-    return any(key in note.split(":", 1)[0] for note in summary["notes"])
+    return any(key in note.split(":", 1)[0].split(", ") for note in summary["notes"])
 
 
 # -- --version, --fast ------------------------------------------------------------------------------

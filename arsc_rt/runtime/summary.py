@@ -36,7 +36,7 @@ def _explain_nans(summary: dict[str, Any], finished_reason: str) -> None:
     for key, value in list(summary.items()):
         if not (isinstance(value, float) and math.isnan(value)):
             continue
-        if any(key in note.split(":", 1)[0] for note in notes):
+        if any(key in note.split(":", 1)[0].split(", ") for note in notes):
             continue
         notes.append(
             f"{key}: {_NO_SAMPLE_NOTES.get(key, 'not measured in this run')} (the run ended: {finished_reason})"
@@ -96,7 +96,7 @@ def closed_loop_stats(job: "Job") -> dict[str, Any]:
         "saturated_fraction": nan,
     }
     if start is None:
-        notes.append("no closed-loop period: every closed-loop figure is NaN")
+        notes.append(f"{', '.join(out)}: no closed-loop period (the run ended before the closed loop started)")
         out["notes"] = notes
         return out
     rows = job.rows
