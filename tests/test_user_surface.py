@@ -109,6 +109,9 @@ def test_a_terminal_gets_short_lines_and_a_pipe_or_log_json_gets_json(cli, tmp_p
     assert lines and not any(line.lstrip().startswith("{") for line in lines), text
     assert any(re.match(r"\d\d:\d\d:\d\d error fault reason=nan_sensor", line) for line in lines), text
     assert lines[-1].startswith("errors: fault ×1"), lines[-1]
+    # Every event starts on a cleared line, never after the progress bar's text on the same row.
+    events = list(re.finditer(r"\d\d:\d\d:\d\d (error |warning )?[a-z_]+ ", text))
+    assert len(events) >= 5 and all(text[m.start() - 4 : m.start()] == "\r\x1b[K" for m in events), text
     rc, text = _stderr_on_a_terminal(*args, "--log", "json", "--out", str(tmp_path / "json"))
     events = [json.loads(line) for line in text.splitlines() if line.startswith("{")]
     assert rc == 3 and any(e["event"] == "fault" for e in events)

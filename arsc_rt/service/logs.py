@@ -122,12 +122,15 @@ def resolve_mode(
     if mode != "auto":
         raise ValueError(f"log mode: got {mode!r}; expected one of 'auto', 'json', 'console'")
     out = sys.stderr if stream is None else stream
-    isatty = getattr(out, "isatty", None)
+    return "json" if under_systemd(environ) or not _is_terminal(out) else "console"
+
+
+def _is_terminal(stream: TextIO) -> bool:
+    isatty = getattr(stream, "isatty", None)
     try:
-        tty = bool(isatty()) if callable(isatty) else False
+        return bool(isatty()) if callable(isatty) else False
     except (OSError, ValueError):  # a closed or detached stream is not a terminal
-        tty = False
-    return "json" if under_systemd(environ) or not tty else "console"
+        return False
 
 
 class _NamedWriteLogger(structlog.WriteLogger):
@@ -211,14 +214,20 @@ def _console_line(_logger: Any, _method: str, event_dict: MutableMapping[str, An
     return f"{line}\n{exc}" if exc else line
 
 
-def _renderer(mode: Literal["json", "console"]) -> list[Any]:
+def _on_a_fresh_line(_logger: Any, _method: str, line: str) -> str:
+    """On a terminal, a line starts at the left edge over a cleared line (a progress bar may be there)."""
+    return "\r\x1b[K" + line
+
+
+def _renderer(mode: Literal["json", "console"], stream: TextIO) -> list[Any]:
     if mode == "json":
         return [
             structlog.processors.format_exc_info,
             _json_order,
             structlog.processors.JSONRenderer(ensure_ascii=False),
         ]
-    return [structlog.processors.format_exc_info, _console_line]
+    renderer = [structlog.processors.format_exc_info, _console_line]
+    return [*renderer, _on_a_fresh_line] if _is_terminal(stream) else renderer
 
 
 def configure_logging(mode: LogMode = "auto", level: str = "info", stream: TextIO | None = None) -> str:
@@ -247,7 +256,7 @@ def configure_logging(mode: LogMode = "auto", level: str = "info", stream: TextI
     _tally = WarningTally(hide_repeats=resolved == "console")
     _tally_stream = out
     shared = _shared_processors()
-    renderer = _renderer(resolved)
+    renderer = _renderer(resolved, out)
     structlog.configure(
         processors=[*shared, _tally, *renderer],
         wrapper_class=structlog.make_filtering_bound_logger(level_no),
