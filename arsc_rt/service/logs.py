@@ -102,7 +102,7 @@ def emit_warning_summary() -> None:
     """In console mode, write the count of every warning and error as the last line of the log (once)."""
     text = _tally.summary()
     if text and _tally.hide_repeats and _tally_stream is not None:
-        _tally_stream.write(text + "\n")
+        _tally_stream.write(("\r\x1b[K" if _is_terminal(_tally_stream) else "") + text + "\n")
         _tally_stream.flush()
     _tally.counts.clear()
 
