@@ -75,7 +75,10 @@ from arsc_rt.config import load_job
 from arsc_rt.runtime.engine import Job
 i = 0
 while True:
-    cfg, raw = load_job({path!r}, [f"backend.sim.seed={{i + 1}}"])
+    # From job 3 on, the path is ten times longer, so that the kill always lands inside job 3
+    # however fast the machine runs it.
+    sets = [f"backend.sim.seed={{i + 1}}"] + (["job.path_length_mm=4000.0"] if i >= 3 else [])
+    cfg, raw = load_job({path!r}, sets)
     job = Job(cfg, raw, {runs!r} + f"/run{{i}}")
     print("start", i, flush=True)
     job.run_virtual()
