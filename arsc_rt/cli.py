@@ -255,10 +255,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         notifier = SdNotifier.from_env()
         timeout = notifier.watchdog_interval_s()
         period = timeout / 2 if timeout else (cfg.service.watchdog_s / 2 if notifier.enabled else None)
-        runner = RealtimeRunner(job, duration_s=args.duration_s, notifier=notifier, watchdog_period_s=period,
-                                status_every_s=cfg.service.status_every_s, stop=stop)
-        runner.reload_requested = reload_requested
-
         def reload() -> None:
             try:
                 new_cfg, _ = load_checked(args.job, args.overrides)
@@ -272,7 +268,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             else:
                 log.warning("reload_refused", **fields, note="the running job keeps its config")
 
-        runner.on_reload = reload
+        runner = RealtimeRunner(job, duration_s=args.duration_s, notifier=notifier, watchdog_period_s=period,
+                                status_every_s=cfg.service.status_every_s, stop=stop,
+                                on_reload=reload, reload_requested=reload_requested)
         summary = runner.run()
     except BaseException:
         if runner is None or not runner.started:
