@@ -59,6 +59,18 @@ log = structlog.get_logger(__name__)
 _MAX_DRAIN_BYTES = 1 << 16
 
 
+
+def _is_terminal(path: str) -> bool:
+    """Whether ``path`` opens as a terminal (a serial port or a pseudo-terminal)."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError:
+        return True  # it exists but can't be opened (busy, permissions): a link matter, not the job's
+    try:
+        return os.isatty(fd)
+    finally:
+        os.close(fd)
+
 class SerialSection(Strict):
     port: str = "/dev/ttyUSB0"
     baudrate: Annotated[int, Field(gt=0)] = 921600
@@ -122,7 +134,17 @@ class SerialBackend(StreamingBackend):
             # a reconnect, the same absence is a link failure (HalError).
             raise HalConfigError(f"backend.serial.port: {port!r} does not exist; expected a serial device "
                                  f"such as /dev/ttyUSB0 or a pyserial URL")
-        self._port = self._open()
+        try:
+            self._port = self._open()
+        except HalConfigError:
+            raise
+        except HalError as err:
+            if "://" not in port and os.path.exists(port) and not _is_terminal(port):
+                # A path that exists but is no serial device (/dev/null, a plain file) is a wrong
+                # port in the job, not a link that failed: bad input at start-up.
+                raise HalConfigError(f"backend.serial.port: {port!r} cannot open; expected a serial device "
+                                     f"such as /dev/ttyUSB0 ({err.__cause__})") from err.__cause__
+            raise
 
     def _activate(self) -> None:
         if self._port is None:

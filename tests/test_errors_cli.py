@@ -22,11 +22,15 @@ def _one_line_exit_2(proc, *, names: str) -> str:
 
 @pytest.mark.parametrize(
     "port",
-    [None, "/dev/pts/99", "/dev/ttyUSB97"],
-    ids=["placeholder", "no-such-pty", "no-such-usb"],
+    [None, "/dev/pts/99", "/dev/ttyUSB97", "/dev/null", "FILE"],
+    ids=["placeholder", "no-such-pty", "no-such-usb", "not-a-tty-device", "plain-file"],
 )
-def test_a_missing_serial_port_is_one_line_and_exit_2(cli, tmp_path: Path, port: str | None) -> None:
+def test_a_missing_or_wrong_serial_port_is_one_line_and_exit_2(cli, tmp_path: Path, port: str | None) -> None:
     out = tmp_path / "run"
+    if port == "FILE":  # a path that exists but is no serial device
+        plain = tmp_path.parent / f"{tmp_path.name}-not-a-port.txt"
+        plain.write_text("")
+        port = str(plain)
     extra = ["--set", f"backend.serial.port={port}"] if port else []
     proc = cli("run", str(HIL_SERIAL), *extra, "--duration-s", "1", "--out", str(out), cwd=tmp_path)
     line = _one_line_exit_2(proc, names="backend.serial.port")
