@@ -470,6 +470,62 @@ class ServiceSection(Strict):
     status_every_s: PositiveFloat = 1.0
 
 
+class MetricsLabels(Strict):
+    """Labels on every exported metric, to tell the daemons of a fleet apart."""
+
+    #: The machine this daemon runs on; None = the host name.
+    machine: str | None = None
+    #: The job; None = job.name.
+    job: str | None = None
+
+    @field_validator("machine", "job")
+    @classmethod
+    def _label(cls, v: str | None) -> str | None:
+        if v is not None and (not v.strip() or len(v) > 128 or not v.isprintable()):
+            raise ValueError("a label value must be 1 to 128 printable characters")
+        return v
+
+
+class MetricsSection(Strict):
+    """Prometheus metrics of the daemon (``arsc-rt run``); needs the ``metrics`` extra."""
+
+    enabled: bool = False
+    #: The address the HTTP endpoint listens on (an IP address; 127.0.0.1 keeps it on the host).
+    address: str = "127.0.0.1"
+    #: The TCP port of the endpoint; 0 = any free port (the ``metrics_serving`` event names it).
+    port: Annotated[int, Field(ge=0, le=65535)] = 9732
+    #: Also write the metrics to this file for node_exporter's textfile collector (a ``.prom``
+    #: file in an existing directory), every ``textfile_every_s`` and at stop; None = no file.
+    textfile: str | None = None
+    textfile_every_s: Annotated[float, Field(ge=0.1, le=3600.0)] = 10.0
+    labels: MetricsLabels = Field(default_factory=MetricsLabels)
+
+    @field_validator("address")
+    @classmethod
+    def _address(cls, v: str) -> str:
+        import ipaddress
+
+        try:
+            ipaddress.ip_address(v)
+        except ValueError:
+            raise ValueError(f"{v!r} is not an IP address (e.g. 127.0.0.1, 0.0.0.0, ::1)") from None
+        return v
+
+    @field_validator("textfile")
+    @classmethod
+    def _textfile(cls, v: str | None) -> str | None:
+        import os
+
+        if v is None:
+            return v
+        if not v.endswith(".prom"):
+            raise ValueError(f"{v!r} does not end in .prom (node_exporter's textfile collector reads only *.prom)")
+        folder = os.path.dirname(v) or "."
+        if not os.path.isdir(folder):
+            raise ValueError(f"the directory {folder!r} does not exist")
+        return v
+
+
 class RunSection(Strict):
     #: Duration of the run in seconds; 0 = until the path is finished.
     duration_s: NonNegFloat = 0.0
@@ -522,6 +578,7 @@ class JobConfig(Strict):
     service: ServiceSection = Field(default_factory=ServiceSection)
     run: RunSection = Field(default_factory=RunSection)
     commission: CommissionSection = Field(default_factory=CommissionSection)
+    metrics: MetricsSection = Field(default_factory=MetricsSection)
 
     @property
     def safe_command_v(self) -> float:
