@@ -208,7 +208,14 @@ def cmd_run(args: argparse.Namespace) -> int:
                 log.warning("reload_refused", **fields, note="the running job keeps its config")
 
         runner.on_reload = reload
-        summary = runner.run()
+        from arsc_rt.service.metrics import start_metrics
+
+        metrics = start_metrics(job, runner)  # None unless metrics.enabled
+        try:
+            summary = runner.run()
+        finally:
+            if metrics is not None:
+                metrics.close()  # the final drain and text file hold every cycle of the run
     except BaseException:
         if runner is None or not runner.started:
             job.discard_record()  # a run that never started leaves no run folder

@@ -69,6 +69,7 @@ from arsc_rt.errors import ConfigError
 from arsc_rt.runtime import build, rt
 from arsc_rt.runtime.clock import MonotonicClock
 from arsc_rt.runtime.engine import Job, sampler_channels, sampler_checks
+from arsc_rt.runtime.loopstats import LoopRecorder
 from arsc_rt.runtime.ring import RingBuffer
 from arsc_rt.runtime.sampler import Boundary, CommandSlot, JitterStats, Sampler, SamplerLoop
 from hal import backend_class, create_backend
@@ -213,6 +214,8 @@ class SamplerProcess:
         self._send_lock = threading.Lock()
         self._running = False
         self._closed = False
+        #: Shared-memory name of a LoopRecorder for the child's sampler loop (None: none).
+        self.loop_recorder: str | None = None
 
     # -- start-up ------------------------------------------------------------------
     def start(self) -> None:
@@ -223,7 +226,7 @@ class SamplerProcess:
         self._status = self._ctx.RawArray("d", 3)
         self._conn, child_conn = self._ctx.Pipe(duplex=True)
         self._process = self._ctx.Process(
-            target=child_main, args=(child_conn, job.cfg.model_dump(mode="json"), name, self._status),
+            target=child_main, args=(child_conn, job.cfg.model_dump(mode="json"), name, self._status, self.loop_recorder),
             name="arsc-sampler", daemon=True,  # daemon: multiprocessing's atexit ends it if the parent dies
         )
         try:
@@ -475,7 +478,8 @@ class _ChildSampler(Sampler):
 class _Child:
     """Everything of the sampler process: built from the config, driven by the parent's messages."""
 
-    def __init__(self, conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double]) -> None:
+    def __init__(self, conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double],
+                 loop_recorder: str | None = None) -> None:
         self.conn = conn
         # One poll object for the life of the process: Connection.poll builds a selector per call.
         self._poller = select.poll()
@@ -498,6 +502,8 @@ class _Child:
             self.sampler, MonotonicClock(spin_s=cfg.timing.realtime.spin_us * 1e-6), period_s, self._send_boundary,
             busy=lambda: status[ESTIMATOR_BUSY] != 0.0 or status[GAIN_BUSY] != 0.0, on_start=self._realtime,
         )
+        if loop_recorder is not None:
+            self.loop.recorder = LoopRecorder.attach("sampler", loop_recorder)
 
     def terminated(self, signame: str) -> None:
         """The child was sent a termination signal: feed hold now, reported as a fault."""
@@ -622,6 +628,8 @@ class _Child:
             "parent_lost": self.parent_lost,
         }))
         self.ring.close()
+        if self.loop.recorder is not None:
+            self.loop.recorder.close()
         self.conn.close()
 
 
@@ -656,12 +664,13 @@ def _forward_logs(child: _Child) -> None:
     logging.getLogger().addHandler(_ForwardLogs(child))
 
 
-def child_main(conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double]) -> None:
+def child_main(conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double],
+               loop_recorder: str | None = None) -> None:
     """Entry point of the sampler process (spawned; see the module docstring)."""
     # Ctrl-C reaches the whole process group: the parent drives the stop, the child follows.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        child = _Child(conn, cfg_data, ring_name, status)
+        child = _Child(conn, cfg_data, ring_name, status, loop_recorder)
     except BaseException as err:
         try:
             conn.send(("error", "build", type(err).__name__, str(err)))

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import structlog
 
 from arsc_rt.runtime.clock import Clock
+from arsc_rt.runtime.loopstats import LoopRecorder
 from arsc_rt.runtime.measure import MeasurementChain
 from arsc_rt.runtime.ring import RingBuffer
 from arsc_rt.runtime.supervisor import QUIET_K, SampleGuard
@@ -281,6 +282,8 @@ class SamplerLoop:
         self.stop = threading.Event()
         self.stats = JitterStats()
         self.overrun_log = RateLimitedLog("overrun", task="sampler")
+        #: Per-cycle timings for the metrics (None: not recorded).
+        self.recorder: LoopRecorder | None = None
 
     def run(self) -> None:
         try:
@@ -296,6 +299,7 @@ class SamplerLoop:
             self.on_start()
         clock, period, sampler, stats = self.clock, self.period_s, self.sampler, self.stats
         late_append = stats.late_us.append
+        rec = self.recorder
         deadline = clock.now() + period
         window_s = max(OVERRUN_WINDOW_S, 2 * getattr(sampler, "spc", 1) * period)
         window_end, window_skipped = deadline + window_s, 0
@@ -321,6 +325,8 @@ class SamplerLoop:
                 window_end, window_skipped = now + window_s, 0
             boundary = sampler.tick()
             sampler.last_tick_s = now
+            if rec is not None:
+                rec.record(now, clock.now() - now, late)
             if boundary is not None:
                 self.on_boundary(boundary)
                 if boundary.fault is not None:

@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import structlog
 
+from arsc_rt.runtime.loopstats import LoopRecorder
+
 log = structlog.get_logger("arsc_rt.tasks")
 
 
@@ -67,9 +69,13 @@ class ExecStats:
         self.times_s = array("d")
         self.overruns = 0
         self.overrun_log = RateLimitedLog("overrun", task=task)
+        #: Per-cycle timings for the metrics (None: not recorded).
+        self.recorder: LoopRecorder | None = None
 
     def add(self, seconds: float, task: str = "") -> None:
         self.times_s.append(seconds)
+        if self.recorder is not None:
+            self.recorder.record_end(seconds)
         if seconds > self.budget_s:
             self.overruns += 1
             self.overrun_log.hit(exec_us=round(seconds * 1e6, 1), budget_us=round(self.budget_s * 1e6, 1))

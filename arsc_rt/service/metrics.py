@@ -1,0 +1,385 @@
+"""Prometheus metrics of the daemon: an HTTP endpoint and a node_exporter text file.
+
+What is exported (every metric carries the labels ``machine`` and ``job``):
+
+- per task (``task`` = ``sampler``, ``estimator``, ``gain``), the way ros2_control's
+  controller manager keeps an execution-time and a periodicity statistic per controller:
+  ``arsc_task_execution_seconds`` and ``arsc_task_period_seconds`` histograms (the period
+  is the measured interval between two cycle starts; ros2_control reports its inverse, the
+  rate), and for the sampler ``arsc_sampler_wake_lateness_seconds`` (its jitter);
+- counters: ``arsc_overruns_total{task}``, ``arsc_late_commands_total``,
+  ``arsc_gain_rejections_total``, ``arsc_faults_total{reason}``,
+  ``arsc_reactions_total{kind}``, ``arsc_backend_counter_total{counter}`` (the backend's
+  ``stats()``: CRC errors, lost frames, ...), ``arsc_control_steps_total``;
+- gauges: the regulated force, its set point, the feed, the feed scale (the commanded feed
+  over ``limits.feed_max_mm_min``), the command, the lifecycle state and the control mode
+  (one series per value, 1 for the present one), the tool, the process-gain estimate and
+  the wear fraction.
+
+Timing is recorded in the tasks by :class:`~arsc_rt.runtime.loopstats.LoopRecorder` (a few
+stores per cycle) and aggregated here, off the hot path, by a drain every ``DRAIN_S`` and
+at each scrape. In process mode (``timing.sampler: process``) the sampler's recorder is in
+shared memory, so its histograms are live as in thread mode; the backend's counters come
+from the sampler process's final report, so during the run they are exported only in
+thread mode. Everything else is read from the parent's objects at scrape time.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+from collections.abc import Iterator, Mapping
+from typing import Any, Protocol
+
+import numpy as np
+import structlog
+
+from arsc_rt.errors import ConfigError
+from arsc_rt.runtime.loopstats import LoopReader, LoopRecorder
+from arsc_rt.runtime.supervisor import Mode, State
+
+log = structlog.get_logger("arsc_rt.metrics")
+
+#: Seconds between two drains of the recorders (also the exporter thread's tick).
+DRAIN_S = 0.5
+EXEC_BUCKETS_S = (1e-5, 2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+LATENESS_BUCKETS_S = (1e-5, 2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 0.01, 0.025, 0.1)
+#: Period buckets, as multiples of the task's nominal period.
+PERIOD_FACTORS = (0.5, 0.8, 0.9, 0.95, 0.98, 0.99, 1.01, 1.02, 1.05, 1.1, 1.2, 1.5, 2.0, 5.0, 10.0)
+
+
+class ShopProvider(Protocol):
+    """What the shop-floor supervision tells the metrics; any value may be absent (None/{})."""
+
+    def reaction_counts(self) -> Mapping[str, int]: ...
+    def process_gain(self) -> float | None: ...
+    def wear_fraction(self) -> float | None: ...
+    def tool(self) -> int | None: ...
+
+
+def static_process_gain(theta: Any, cfg: Any) -> float | None:
+    """The model's steady-state force per feed, in N per (mm/min), from its θ.
+
+    θ row i is ``[-A1[i,:], …, -An[i,:], B0[i,:], …, Bm[i,:]]`` (nondimensional); the steady
+    state is ``y = (I − Σ −Ak)⁻¹ (Σ Bj) u``. With a feed output the gain is the ratio of the
+    force's to the feed's steady-state response; without one, the force per commanded feed
+    (``actuator.feed_per_volt_mm_min`` per volt). None when the model has no finite gain.
+    """
+    outs = cfg.measurement.outputs
+    alpha, n, beta = len(outs), cfg.model.n, cfg.model.inputs
+    th = np.asarray(theta, dtype=float)
+    if th.size != alpha * (alpha * n + beta * (cfg.model.m + 1)):
+        return None
+    th = th.reshape(alpha, -1)
+    p = sum(th[:, k * alpha:(k + 1) * alpha] for k in range(n))
+    b = sum(th[:, alpha * n + j * beta:alpha * n + (j + 1) * beta] for j in range(cfg.model.m + 1))
+    try:
+        g = np.linalg.solve(np.eye(alpha) - p, b)[:, 0]
+    except np.linalg.LinAlgError:
+        return None
+    reg = cfg.model.regulated[0]
+    force = g[reg] * outs[reg].scale
+    feed = [i for i, o in enumerate(outs) if o.kind == "feed"]
+    per = g[feed[0]] * outs[feed[0]].scale if feed else cfg.actuator.scale_v * cfg.actuator.feed_per_volt_mm_min
+    value = float(force / per) if per != 0 else math.nan
+    return value if math.isfinite(value) else None
+
+
+class LawProvider:
+    """The default provider: the process gain from the law's θ; no reactions, wear or tool."""
+
+    def __init__(self, job: Any) -> None:
+        self.job = job
+
+    def reaction_counts(self) -> Mapping[str, int]:
+        return {}
+
+    def process_gain(self) -> float | None:
+        theta = self.job.law.theta()
+        return static_process_gain(theta, self.job.cfg) if theta else None
+
+    def wear_fraction(self) -> float | None:
+        return None
+
+    def tool(self) -> int | None:
+        return None
+
+
+class _Histogram:
+    """Bucket counts of one histogram, added to in bulk (numpy) by the drain."""
+
+    def __init__(self, bounds: tuple[float, ...]) -> None:
+        self.bounds = np.asarray(bounds, dtype=float)
+        self.counts = np.zeros(len(bounds) + 1, dtype=np.int64)
+        self.sum = 0.0
+
+    def add(self, values: np.ndarray) -> None:
+        if values.size:
+            idx = np.searchsorted(self.bounds, values, side="left")  # le: value <= bound
+            self.counts += np.bincount(idx, minlength=self.counts.size)
+            self.sum += float(values.sum())
+
+    def buckets(self) -> list[tuple[str, float]]:
+        cum = np.cumsum(self.counts)
+        out = [(repr(float(b)), float(c)) for b, c in zip(self.bounds, cum)]
+        out.append(("+Inf", float(cum[-1])))
+        return out
+
+
+class _Task:
+    def __init__(self, name: str, rec: LoopRecorder, period_s: float) -> None:
+        self.name = name
+        self.rec = rec
+        self.reader: LoopReader = rec.reader()
+        self.period_s = period_s
+        self.exec = _Histogram(EXEC_BUCKETS_S)
+        self.period = _Histogram(tuple(f * period_s for f in PERIOD_FACTORS))
+        self.late = _Histogram(LATENESS_BUCKETS_S)
+        self.skipped = 0  # whole periods skipped after late wakes (the sampler's overruns)
+
+    def drain(self) -> None:
+        periods, exec_s, late, _ = self.reader.drain()
+        self.exec.add(exec_s)
+        self.period.add(periods)
+        if self.name == "sampler":
+            self.late.add(late)
+            over = late[late >= self.period_s]
+            self.skipped += int((over // self.period_s).sum())
+
+
+class MetricsExporter:
+    """The metrics of one real-time run: recorders in the tasks, a collector, the endpoint.
+
+    Build it after the :class:`~arsc_rt.runtime.realtime.RealtimeRunner` and before
+    ``runner.run()`` (it attaches the recorders), :meth:`start` it, and :meth:`close` it
+    after the run: the final drain and text file then hold every cycle of the run.
+    """
+
+    def __init__(self, cfg: Any, job: Any, runner: Any, *, provider: ShopProvider | None = None) -> None:
+        self.cfg = cfg
+        self.job = job
+        self.runner = runner
+        #: The shop-floor supervision's view (tool table, reactions, wear); replace to wire it.
+        self.provider: ShopProvider = provider or LawProvider(job)
+        self.machine = cfg.labels.machine or socket.gethostname()
+        self.job_label = cfg.labels.job or job.cfg.job.name
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._server: Any = None
+        self._server_thread: threading.Thread | None = None
+        self.registry: Any = None
+        self.port: int | None = None
+        self.tasks: list[_Task] = []
+        if runner.process is not None:
+            rec = LoopRecorder.shared("sampler")
+            runner.process.loop_recorder = rec.shm_name
+        else:
+            rec = LoopRecorder("sampler")
+            runner.loop.recorder = rec
+        self.tasks.append(_Task("sampler", rec, job.period_s))
+        est = LoopRecorder("estimator")
+        job.estimator.stats.recorder = est
+        self.tasks.append(_Task("estimator", est, job.control_period_s))
+        if job.gain_task is not None:
+            gain = LoopRecorder("gain")
+            job.gain_task.stats.recorder = gain
+            self.tasks.append(_Task("gain", gain, job.control_period_s * job.cfg.control.gain_update_every))
+
+    # -- lifecycle -------------------------------------------------------------------
+    def start(self) -> None:
+        """Register the collector, listen on ``address:port``, start the exporter thread."""
+        try:
+            from prometheus_client import CollectorRegistry, start_http_server
+        except ImportError:
+            raise ConfigError("metrics.enabled: got true, but the prometheus_client package is not installed; "
+                              "expected it installed (pip install 'arsc-rt[metrics]') or metrics.enabled: false"
+                              ) from None
+        self.registry = CollectorRegistry(auto_describe=False)
+        self.registry.register(self)
+        cfg = self.cfg
+        try:
+            self._server, self._server_thread = start_http_server(cfg.port, addr=cfg.address, registry=self.registry)
+        except OSError as err:
+            raise ConfigError(f"metrics.port: cannot listen on {cfg.address}:{cfg.port} ({err.strerror or err}); "
+                              f"expected a free port (0 = any)") from None
+        self.port = int(self._server.server_address[1])
+        log.info("metrics_serving", address=cfg.address, port=self.port, textfile=cfg.textfile,
+                 machine=self.machine, job=self.job_label)
+        self._thread = threading.Thread(target=self._run, name="arsc-metrics", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        every = self.cfg.textfile_every_s
+        ticks = max(1, round(every / DRAIN_S))
+        i = 0
+        while not self._stop.wait(DRAIN_S):
+            try:
+                self.drain()
+                i += 1
+                if self.cfg.textfile is not None and i % ticks == 0:
+                    self.write_textfile()
+            except Exception as err:  # noqa: BLE001 - metrics must never stop the daemon
+                log.error("metrics_failed", error=f"{type(err).__name__}: {err}")
+
+    def close(self) -> None:
+        """Final drain and text file, then stop serving and free the recorders (idempotent)."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        try:
+            self.drain()
+            if self.cfg.textfile is not None and self.registry is not None:
+                self.write_textfile()
+        except Exception as err:  # noqa: BLE001 - the run's own results stand
+            log.error("metrics_failed", error=f"{type(err).__name__}: {err}", stage="stop")
+        if self._server is not None:
+            self._server.shutdown()
+            self._server.server_close()
+            if self._server_thread is not None:
+                self._server_thread.join(timeout=2.0)
+        self._detach()
+        for task in self.tasks:
+            task.rec.close()
+
+    def _detach(self) -> None:
+        if self.runner.process is None:
+            self.runner.loop.recorder = None
+        self.job.estimator.stats.recorder = None
+        if self.job.gain_task is not None:
+            self.job.gain_task.stats.recorder = None
+
+    def write_textfile(self) -> None:
+        """The metrics for node_exporter: written to a temporary file, then renamed over it."""
+        from prometheus_client import write_to_textfile
+
+        assert self.cfg.textfile is not None
+        write_to_textfile(self.cfg.textfile, self.registry)
+
+    def drain(self) -> None:
+        with self._lock:
+            for task in self.tasks:
+                task.drain()
+
+    # -- the collector ---------------------------------------------------------------
+    def collect(self) -> Iterator[Any]:
+        from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
+
+        self.drain()
+        base = [self.machine, self.job_label]
+        lab = ["machine", "job"]
+        job = self.job
+
+        def family(kind: Any, name: str, doc: str, extra: tuple[str, ...] = (), unit: str = "") -> Any:
+            return kind(name, doc, labels=lab + list(extra), unit=unit)
+
+        hists = {
+            "execution": family(HistogramMetricFamily, "arsc_task_execution_seconds",
+                                "Execution time of each task cycle", ("task",)),
+            "period": family(HistogramMetricFamily, "arsc_task_period_seconds",
+                             "Measured interval between two starts of a task's cycle", ("task",)),
+        }
+        late = family(HistogramMetricFamily, "arsc_sampler_wake_lateness_seconds",
+                      "How late the sampler woke after its absolute deadline")
+        overruns = family(CounterMetricFamily, "arsc_overruns", "Task overruns (the sampler: skipped periods)",
+                          ("task",))
+        dropped = family(CounterMetricFamily, "arsc_task_records_dropped",
+                         "Task cycles the exporter read too late to aggregate", ("task",))
+        with self._lock:
+            for t in self.tasks:
+                for key, h in (("execution", t.exec), ("period", t.period)):
+                    hists[key].add_metric(base + [t.name], h.buckets(), h.sum)
+                dropped.add_metric(base + [t.name], float(t.reader.dropped))
+                if t.name == "sampler":
+                    late.add_metric(base, t.late.buckets(), t.late.sum)
+                    overruns.add_metric(base + ["sampler"], float(t.skipped))
+        yield from hists.values()
+        yield late
+        yield dropped
+        overruns.add_metric(base + ["estimator"], float(job.estimator.stats.overruns))
+        if job.gain_task is not None:
+            overruns.add_metric(base + ["gain"], float(job.gain_task.stats.overruns))
+        yield overruns
+
+        def counter(name: str, doc: str, value: float) -> Any:
+            c = family(CounterMetricFamily, name, doc)
+            c.add_metric(base, float(value))
+            return c
+
+        yield counter("arsc_late_commands", "Control boundaries that held the previous command",
+                      job.sampler.late_commands)
+        yield counter("arsc_gain_rejections", "Gain updates refused by the acceptance policy",
+                      job.estimator.gain_rejected)
+        yield counter("arsc_control_steps", "Control steps of the input task", len(job.rows))
+        faults = family(CounterMetricFamily, "arsc_faults", "Faults of this run (feed hold)", ("reason",))
+        reason = job.fault_fields.get("reason") if job.fault_fields else None
+        if reason is not None:
+            faults.add_metric(base + [str(reason)], 1.0)
+        yield faults
+        reactions = family(CounterMetricFamily, "arsc_reactions", "Overload reactions fired", ("kind",))
+        for kind, n in sorted(self.provider.reaction_counts().items()):
+            reactions.add_metric(base + [str(kind)], float(n))
+        yield reactions
+        backend = family(CounterMetricFamily, "arsc_backend_counter", "The backend's own counters", ("counter",))
+        for key, value in sorted(job.backend.stats().items()):
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                backend.add_metric(base + [str(key)], float(value))
+        yield backend
+        yield from self._gauges(GaugeMetricFamily, family, base)
+
+    def _gauges(self, gauge: Any, family: Any, base: list[str]) -> Iterator[Any]:
+        job = self.job
+        row = job.rows[-1] if job.rows else None
+
+        def one(name: str, doc: str, value: float | None) -> Any:
+            g = family(gauge, name, doc)
+            if value is not None:
+                g.add_metric(base, float(value))
+            return g
+
+        cfg = job.cfg
+        scale = None
+        if row is not None and row.u == row.u:
+            scale = row.u * cfg.actuator.feed_per_volt_mm_min / cfg.limits.feed_max_mm_min
+        yield one("arsc_force_newtons", "The regulated output (peak force) of the last control step",
+                  row.output if row is not None else None)
+        yield one("arsc_setpoint_newtons", "The set point of the last control step",
+                  row.reference if row is not None else None)
+        yield one("arsc_feed_mm_per_minute", "The measured feed of the last control step",
+                  row.feed_mm_min if row is not None else None)
+        yield one("arsc_command_volts", "The drive command of the last control step", row.u if row is not None else None)
+        yield one("arsc_feed_scale_ratio", "The commanded feed over limits.feed_max_mm_min", scale)
+        state = family(gauge, "arsc_state", "Lifecycle state (1 for the present one)", ("state",))
+        for s in State:
+            state.add_metric(base + [s.value], 1.0 if job.lifecycle.state is s else 0.0)
+        yield state
+        mode = family(gauge, "arsc_mode", "Control mode of the last step (1 for the present one)", ("mode",))
+        for m in Mode:
+            mode.add_metric(base + [m.value], 1.0 if row is not None and row.mode == m.value else 0.0)
+        yield mode
+        p = self.provider
+        yield one("arsc_tool_number", "The tool in the spindle", p.tool())
+        yield one("arsc_process_gain_newtons_per_mm_per_minute",
+                  "On-line estimate of the process gain (force per feed)", p.process_gain())
+        yield one("arsc_wear_ratio", "Wear fraction of the tool (1 = its wear limit)", p.wear_fraction())
+        info = family(gauge, "arsc_run_info", "The run's backend, law and sampler mode",
+                      ("backend", "law", "sampler_mode"))
+        info.add_metric(base + [cfg.backend.name, job.law_kind, self.runner.mode], 1.0)
+        yield info
+
+
+def start_metrics(job: Any, runner: Any, *, provider: ShopProvider | None = None) -> MetricsExporter | None:
+    """Start the metrics of ``runner`` when ``metrics.enabled``; None otherwise."""
+    cfg = job.cfg.metrics
+    if not cfg.enabled:
+        return None
+    exporter = MetricsExporter(cfg, job, runner, provider=provider)
+    try:
+        exporter.start()
+    except BaseException:
+        exporter.close()
+        raise
+    return exporter
