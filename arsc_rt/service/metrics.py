@@ -17,8 +17,12 @@ What is exported (every metric carries the labels ``machine`` and ``job``):
   the wear fraction.
 
 Timing is recorded in the tasks by :class:`~arsc_rt.runtime.loopstats.LoopRecorder` (a few
-stores per cycle) and aggregated here, off the hot path, by a drain every ``DRAIN_S`` and
-at each scrape. In process mode (``timing.sampler: process``) the sampler's recorder is in
+stores per cycle) and aggregated here, off the hot path. The exporter thread drains the
+recorders and renders the exposition (prometheus_client's ``generate_latest``) once every
+``RENDER_S``, starting right after a sampler cycle, so that the rendering, which holds the
+interpreter for about a millisecond, falls between two sampler deadlines rather than on
+one (in thread mode the sampler shares this interpreter). A scrape and the text file get
+those bytes: at most ``RENDER_S`` old during the run, and complete at stop. In process mode (``timing.sampler: process``) the sampler's recorder is in
 shared memory, so its histograms are live as in thread mode; the backend's counters come
 from the sampler process's final report, so during the run they are exported only in
 thread mode. Everything else is read from the parent's objects at scrape time.
@@ -27,8 +31,10 @@ thread mode. Everything else is read from the parent's objects at scrape time.
 from __future__ import annotations
 
 import math
+import os
 import socket
 import threading
+import time
 from collections.abc import Iterator, Mapping
 from typing import Any, Protocol
 
@@ -41,8 +47,8 @@ from arsc_rt.runtime.supervisor import Mode, State
 
 log = structlog.get_logger("arsc_rt.metrics")
 
-#: Seconds between two drains of the recorders (also the exporter thread's tick).
-DRAIN_S = 0.5
+#: Seconds between two renderings of the exposition (the exporter thread's tick).
+RENDER_S = 1.0
 EXEC_BUCKETS_S = (1e-5, 2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 LATENESS_BUCKETS_S = (1e-5, 2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 0.01, 0.025, 0.1)
 #: Period buckets, as multiples of the task's nominal period.
@@ -172,6 +178,7 @@ class MetricsExporter:
         self.registry: Any = None
         self.port: int | None = None
         self.tasks: list[_Task] = []
+        self._body = b""
         if runner.process is not None:
             rec = LoopRecorder.shared("sampler")
             runner.process.loop_recorder = rec.shm_name
@@ -191,7 +198,7 @@ class MetricsExporter:
     def start(self) -> None:
         """Register the collector, listen on ``address:port``, start the exporter thread."""
         try:
-            from prometheus_client import CollectorRegistry, start_http_server
+            from prometheus_client import CollectorRegistry
         except ImportError:
             raise ConfigError("metrics.enabled: got true, but the prometheus_client package is not installed; "
                               "expected it installed (pip install 'arsc-rt[metrics]') or metrics.enabled: false"
@@ -199,8 +206,9 @@ class MetricsExporter:
         self.registry = CollectorRegistry(auto_describe=False)
         self.registry.register(self)
         cfg = self.cfg
+        self.render()
         try:
-            self._server, self._server_thread = start_http_server(cfg.port, addr=cfg.address, registry=self.registry)
+            self._server, self._server_thread = _serve(cfg.address, cfg.port, self._app)
         except OSError as err:
             raise ConfigError(f"metrics.port: cannot listen on {cfg.address}:{cfg.port} ({err.strerror or err}); "
                               f"expected a free port (0 = any)") from None
@@ -212,16 +220,41 @@ class MetricsExporter:
 
     def _run(self) -> None:
         every = self.cfg.textfile_every_s
-        ticks = max(1, round(every / DRAIN_S))
-        i = 0
-        while not self._stop.wait(DRAIN_S):
+        next_file = time.monotonic() + every
+        while not self._stop.wait(RENDER_S):
             try:
-                self.drain()
-                i += 1
-                if self.cfg.textfile is not None and i % ticks == 0:
+                self._after_sampler_cycle()
+                self.render()
+                if self.cfg.textfile is not None and time.monotonic() >= next_file:
+                    next_file = time.monotonic() + every
                     self.write_textfile()
             except Exception as err:  # noqa: BLE001 - metrics must never stop the daemon
                 log.error("metrics_failed", error=f"{type(err).__name__}: {err}")
+
+    def _after_sampler_cycle(self) -> None:
+        """Return just after the sampler recorded a cycle (or after two periods without one)."""
+        rec, period = self.tasks[0].rec, self.job.period_s
+        n0, give_up = rec.count, time.monotonic() + 2 * period
+        while rec.count == n0 and time.monotonic() < give_up:
+            time.sleep(period / 8)
+
+    def render(self) -> bytes:
+        """Drain the recorders and render the exposition that scrapes and the text file get."""
+        from prometheus_client import generate_latest
+
+        body = generate_latest(self.registry)
+        self._body = body
+        return body
+
+    def _app(self, environ: dict[str, Any], start_response: Any) -> list[bytes]:
+        from prometheus_client import CONTENT_TYPE_LATEST
+
+        if environ.get("PATH_INFO", "/") not in ("/", "/metrics"):
+            start_response("404 Not Found", [("Content-Type", "text/plain")])
+            return [b"not found; the metrics are at /metrics\n"]
+        body = self._body
+        start_response("200 OK", [("Content-Type", CONTENT_TYPE_LATEST), ("Content-Length", str(len(body)))])
+        return [body]
 
     def close(self) -> None:
         """Final drain and text file, then stop serving and free the recorders (idempotent)."""
@@ -231,9 +264,10 @@ class MetricsExporter:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         try:
-            self.drain()
-            if self.cfg.textfile is not None and self.registry is not None:
-                self.write_textfile()
+            if self.registry is not None:
+                self.render()
+                if self.cfg.textfile is not None:
+                    self.write_textfile()
         except Exception as err:  # noqa: BLE001 - the run's own results stand
             log.error("metrics_failed", error=f"{type(err).__name__}: {err}", stage="stop")
         if self._server is not None:
@@ -253,11 +287,13 @@ class MetricsExporter:
             self.job.gain_task.stats.recorder = None
 
     def write_textfile(self) -> None:
-        """The metrics for node_exporter: written to a temporary file, then renamed over it."""
-        from prometheus_client import write_to_textfile
-
-        assert self.cfg.textfile is not None
-        write_to_textfile(self.cfg.textfile, self.registry)
+        """The last rendering for node_exporter: written to a temporary file, then renamed over it."""
+        path = self.cfg.textfile
+        assert path is not None
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "wb") as f:
+            f.write(self._body)
+        os.replace(tmp, path)  # node_exporter never reads a half-written file
 
     def drain(self) -> None:
         with self._lock:
@@ -369,6 +405,25 @@ class MetricsExporter:
                       ("backend", "law", "sampler_mode"))
         info.add_metric(base + [cfg.backend.name, job.law_kind, self.runner.mode], 1.0)
         yield info
+
+
+def _serve(address: str, port: int, app: Any) -> tuple[Any, threading.Thread]:
+    """A threaded WSGI server for ``app`` on ``address:port``, serving in a daemon thread."""
+    from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
+    from socketserver import ThreadingMixIn
+
+    class Quiet(WSGIRequestHandler):
+        def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
+            pass
+
+    class Server(ThreadingMixIn, WSGIServer):
+        daemon_threads = True
+        address_family = socket.AF_INET6 if ":" in address else socket.AF_INET
+
+    server = make_server(address, port, app, server_class=Server, handler_class=Quiet)
+    thread = threading.Thread(target=server.serve_forever, name="arsc-metrics-http", daemon=True)
+    thread.start()
+    return server, thread
 
 
 def start_metrics(job: Any, runner: Any, *, provider: ShopProvider | None = None) -> MetricsExporter | None:
