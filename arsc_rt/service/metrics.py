@@ -19,10 +19,14 @@ What is exported (every metric carries the labels ``machine`` and ``job``):
 Timing is recorded in the tasks by :class:`~arsc_rt.runtime.loopstats.LoopRecorder` (a few
 stores per cycle) and aggregated here, off the hot path. The exporter thread drains the
 recorders and renders the exposition (prometheus_client's ``generate_latest``) once every
-``RENDER_S``, starting right after a sampler cycle, so that the rendering, which holds the
-interpreter for about a millisecond, falls between two sampler deadlines rather than on
-one (in thread mode the sampler shares this interpreter). A scrape and the text file get
-those bytes: at most ``RENDER_S`` old during the run, and complete at stop. In process mode (``timing.sampler: process``) the sampler's recorder is in
+``RENDER_S``, in slices of a few hundred microseconds, each started right after a sampler
+cycle, so that the work, which holds the interpreter, falls between two sampler deadlines
+rather than on one (in thread mode the sampler shares this interpreter). A scrape and the
+text file get those bytes: at most ``RENDER_S`` old during the run, and complete at stop.
+The exporter and HTTP threads run under SCHED_FIFO one priority below the gain task when
+``timing.realtime.sched_fifo`` (and it is permitted): a thread that holds the interpreter
+while the sampler waits for it must not be descheduled by the host's other work. The HTTP
+server answers one request at a time (no thread per request). In process mode (``timing.sampler: process``) the sampler's recorder is in
 shared memory, so its histograms are live as in thread mode; the backend's counters come
 from the sampler process's final report, so during the run they are exported only in
 thread mode. Everything else is read from the parent's objects at scrape time.
@@ -42,6 +46,7 @@ import numpy as np
 import structlog
 
 from arsc_rt.errors import ConfigError
+from arsc_rt.runtime import rt
 from arsc_rt.runtime.loopstats import LoopReader, LoopRecorder
 from arsc_rt.runtime.supervisor import Mode, State
 
@@ -119,6 +124,7 @@ class _Histogram:
         self.bounds = np.asarray(bounds, dtype=float)
         self.counts = np.zeros(len(bounds) + 1, dtype=np.int64)
         self.sum = 0.0
+        self._les = [repr(float(b)) for b in bounds] + ["+Inf"]
 
     def add(self, values: np.ndarray) -> None:
         if values.size:
@@ -127,10 +133,7 @@ class _Histogram:
             self.sum += float(values.sum())
 
     def buckets(self) -> list[tuple[str, float]]:
-        cum = np.cumsum(self.counts)
-        out = [(repr(float(b)), float(c)) for b, c in zip(self.bounds, cum)]
-        out.append(("+Inf", float(cum[-1])))
-        return out
+        return list(zip(self._les, np.cumsum(self.counts).astype(float).tolist()))
 
 
 class _Task:
@@ -208,7 +211,7 @@ class MetricsExporter:
         cfg = self.cfg
         self.render()
         try:
-            self._server, self._server_thread = _serve(cfg.address, cfg.port, self._app)
+            self._server, self._server_thread = _serve(cfg.address, cfg.port, self._app, on_start=self._realtime)
         except OSError as err:
             raise ConfigError(f"metrics.port: cannot listen on {cfg.address}:{cfg.port} ({err.strerror or err}); "
                               f"expected a free port (0 = any)") from None
@@ -218,13 +221,21 @@ class MetricsExporter:
         self._thread = threading.Thread(target=self._run, name="arsc-metrics", daemon=True)
         self._thread.start()
 
+    def _realtime(self) -> None:
+        """SCHED_FIFO for the calling exporter thread, one priority below the gain task's."""
+        realtime = self.job.cfg.timing.realtime
+        if realtime.sched_fifo:
+            ok, why = rt.set_fifo(max(1, realtime.gain_priority - 1))
+            if not ok:
+                log.debug("metrics_normal_scheduler", why=why)
+
     def _run(self) -> None:
+        self._realtime()
         every = self.cfg.textfile_every_s
         next_file = time.monotonic() + every
         while not self._stop.wait(RENDER_S):
             try:
-                self._after_sampler_cycle()
-                self.render()
+                self.render(sliced=True)
                 if self.cfg.textfile is not None and time.monotonic() >= next_file:
                     next_file = time.monotonic() + every
                     self.write_textfile()
@@ -238,11 +249,23 @@ class MetricsExporter:
         while rec.count == n0 and time.monotonic() < give_up:
             time.sleep(period / 8)
 
-    def render(self) -> bytes:
-        """Drain the recorders and render the exposition that scrapes and the text file get."""
+    def render(self, *, sliced: bool = False) -> bytes:
+        """Drain the recorders and render the exposition that scrapes and the text file get.
+
+        ``sliced``: one family group at a time, each right after a sampler cycle (the
+        exporter thread during the run); the bytes are the same as in one go.
+        """
         from prometheus_client import generate_latest
 
-        body = generate_latest(self.registry)
+        if sliced:
+            self._after_sampler_cycle()
+        families = list(self.collect())  # one consistent snapshot
+        parts = []
+        for group in _groups(families):
+            if sliced:
+                self._after_sampler_cycle()
+            parts.append(generate_latest(_Families(group)))
+        body = b"".join(parts)
         self._body = body
         return body
 
@@ -407,21 +430,51 @@ class MetricsExporter:
         yield info
 
 
-def _serve(address: str, port: int, app: Any) -> tuple[Any, threading.Thread]:
-    """A threaded WSGI server for ``app`` on ``address:port``, serving in a daemon thread."""
+class _Families:
+    """A collector of given families (what ``generate_latest`` renders)."""
+
+    def __init__(self, families: list[Any]) -> None:
+        self.families = families
+
+    def collect(self) -> list[Any]:
+        return self.families
+
+
+def _groups(families: list[Any], max_samples: int = 40) -> Iterator[list[Any]]:
+    """Consecutive families, about ``max_samples`` samples a group (a few hundred µs to render)."""
+    group: list[Any] = []
+    size = 0
+    for fam in families:
+        if group and size + len(fam.samples) > max_samples:
+            yield group
+            group, size = [], 0
+        group.append(fam)
+        size += len(fam.samples)
+    if group:
+        yield group
+
+
+def _serve(address: str, port: int, app: Any, *, on_start: Any = None) -> tuple[Any, threading.Thread]:
+    """A WSGI server for ``app`` on ``address:port``: one request at a time, in a daemon thread."""
     from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
-    from socketserver import ThreadingMixIn
 
     class Quiet(WSGIRequestHandler):
+        timeout = 5.0  # a stalled client cannot hold the endpoint
+
         def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
             pass
 
-    class Server(ThreadingMixIn, WSGIServer):
-        daemon_threads = True
+    class Server(WSGIServer):
         address_family = socket.AF_INET6 if ":" in address else socket.AF_INET
 
     server = make_server(address, port, app, server_class=Server, handler_class=Quiet)
-    thread = threading.Thread(target=server.serve_forever, name="arsc-metrics-http", daemon=True)
+
+    def serve() -> None:
+        if on_start is not None:
+            on_start()
+        server.serve_forever()
+
+    thread = threading.Thread(target=serve, name="arsc-metrics-http", daemon=True)
     thread.start()
     return server, thread
 
