@@ -67,7 +67,7 @@ SCRAPER = (
 )
 
 
-def worker(mode: str, on: bool, duration_s: float, out: Path) -> None:
+def worker(mode: str, on: bool, duration_s: float, out: Path, scrape_s: float = SCRAPE_S) -> None:
     """One round in its own interpreter (``--worker``): writes ``out`` (npz)."""
     from arsc_rt.config import load_job
     from arsc_rt.runtime.engine import Job
@@ -86,9 +86,9 @@ def worker(mode: str, on: bool, duration_s: float, out: Path) -> None:
     metrics = start_metrics(job, runner)
     scraper = None
     count_path = out.with_suffix(".scrapes")
-    if metrics is not None:
+    if metrics is not None and scrape_s > 0:
         scraper = subprocess.Popen([sys.executable, "-c", SCRAPER, f"http://127.0.0.1:{metrics.port}/metrics",
-                                    str(count_path), str(SCRAPE_S)], stdin=subprocess.DEVNULL)
+                                    str(count_path), str(scrape_s)], stdin=subprocess.DEVNULL)
     try:
         summary = runner.run()
     finally:
@@ -106,7 +106,7 @@ def worker(mode: str, on: bool, duration_s: float, out: Path) -> None:
 
 
 def _round(mode: str, on: bool, duration_s: float, tag: str, tmp: Path, children: Children,
-           c_exe: Path | None) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+           c_exe: Path | None, scrape_s: float) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """One round with its host-stall monitor: lateness (µs), host-stall mask, info."""
     monitor_proc = None
     if c_exe is not None:
@@ -115,7 +115,7 @@ def _round(mode: str, on: bool, duration_s: float, tag: str, tmp: Path, children
     out = tmp / f"{tag}.npz"
     try:
         argv = [sys.executable, str(Path(__file__).resolve()), "--worker", mode, "on" if on else "off",
-                "--duration-s", str(duration_s), "--out", str(out)]
+                "--duration-s", str(duration_s), "--out", str(out), "--scrape-s", str(scrape_s)]
         proc = children.start(argv, log=tmp / f"{tag}.log")
         try:
             code = proc.wait(duration_s * 3 + 60.0)
@@ -145,7 +145,8 @@ def _stats(late: list[np.ndarray], drop: list[np.ndarray]) -> dict[str, float]:
             "stall_pct": float(d.mean() * 100.0)}
 
 
-def run(quick: bool = False, rounds: int | None = None, duration_s: float | None = None) -> list[dict[str, Any]]:
+def run(quick: bool = False, rounds: int | None = None, duration_s: float | None = None,
+        scrape_s: float = SCRAPE_S, modes: tuple[str, ...] = MODES) -> list[dict[str, Any]]:
     """Both modes, ``rounds`` rounds each (half on, half off, ABBA); one row per mode and condition."""
     n = int(rounds if rounds is not None else (4 if quick else 8))
     duration = float(duration_s if duration_s is not None else (2.5 if quick else 4.0))
@@ -158,12 +159,13 @@ def run(quick: bool = False, rounds: int | None = None, duration_s: float | None
             c_exe, c_note = _build_c(tmp)
             if c_note:
                 print(f"note: {c_note}; p99* is the p99", flush=True)
-            for mode in MODES:
+            for mode in modes:
                 acc: dict[bool, dict[str, list[Any]]] = {c: {"late": [], "drop": [], "info": []} for c in (False, True)}
                 for i, on in enumerate(order):
-                    late, drop, info = _round(mode, on, duration, f"{mode}{i}", tmp, children, c_exe)
+                    late, drop, info = _round(mode, on, duration, f"{mode}{i}", tmp, children, c_exe, scrape_s)
                     acc[on]["late"].append(late)
                     acc[on]["drop"].append(drop)
+                    info["p99_us"] = float(np.percentile(late, 99))
                     acc[on]["info"].append(info)
                     print(f"  {mode} round {i}: metrics {'on ' if on else 'off'} ticks={late.size} "
                           f"p99={np.percentile(late, 99):.0f}µs scrapes={info['scrapes']}", flush=True)
@@ -172,10 +174,12 @@ def run(quick: bool = False, rounds: int | None = None, duration_s: float | None
                     infos = acc[on]["info"]
                     rows.append({"name": f"{mode}, metrics {'on' if on else 'off'}", "median_us": figures[on]["p50_us"],
                                  **figures[on], "rounds": len(infos), "overruns": sum(x["overruns"] for x in infos),
-                                 "scrapes": sum(x["scrapes"] for x in infos)})
+                                 "scrapes": sum(x["scrapes"] for x in infos),
+                                 "round_p99_median_us": float(np.median([x["p99_us"] for x in infos]))})
                 off, on_ = figures[False], figures[True]
                 rows[-1]["p99_ratio"] = on_["p99_us"] / off["p99_us"]
                 rows[-1]["p99_nostall_ratio"] = on_["p99_nostall_us"] / off["p99_nostall_us"]
+                rows[-1]["round_p99_median_ratio"] = rows[-1]["round_p99_median_us"] / rows[-2]["round_p99_median_us"]
         finally:
             children.kill_all()
     return rows
@@ -186,14 +190,16 @@ def main() -> int:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--rounds", type=int, default=None, help="rounds per mode (half on, half off)")
     parser.add_argument("--duration-s", type=float, default=None, help="seconds per round")
+    parser.add_argument("--scrape-s", type=float, default=SCRAPE_S, help="seconds between scrapes (0: none)")
+    parser.add_argument("--mode", choices=MODES, action="append", default=None, help="only this sampler mode")
     parser.add_argument("--worker", nargs=2, metavar=("MODE", "ON"), help=argparse.SUPPRESS)
     parser.add_argument("--out", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        worker(args.worker[0], args.worker[1] == "on", float(args.duration_s), Path(args.out))
+        worker(args.worker[0], args.worker[1] == "on", float(args.duration_s), Path(args.out), args.scrape_s)
         return 0
     t0 = time.monotonic()
-    rows = run(args.quick, args.rounds, args.duration_s)
+    rows = run(args.quick, args.rounds, args.duration_s, args.scrape_s, tuple(args.mode or MODES))
     print(f"\n{'row':<22} {'rounds':>6} {'ticks':>6} {'p50 µs':>8} {'p99 µs':>8} {'p99* µs':>8} {'stall %':>7} "
           f"{'overruns':>8} {'scrapes':>7}")
     for r in rows:
@@ -205,7 +211,8 @@ def main() -> int:
             mode = r["name"].split(",")[0]
             met = r["p99_nostall_ratio"] <= GOAL_RATIO
             ok &= met
-            print(f"{mode}: p99 on/off = {r['p99_ratio']:.3f}, p99* on/off = {r['p99_nostall_ratio']:.3f} "
+            print(f"{mode}: p99 on/off = {r['p99_ratio']:.3f}, p99* on/off = {r['p99_nostall_ratio']:.3f}, "
+                  f"median of the rounds' p99 on/off = {r['round_p99_median_ratio']:.3f} "
                   f"(goal ≤ {GOAL_RATIO}: {'met' if met else 'NOT met'})")
     print(f"({time.monotonic() - t0:.0f} s)")
     return 0 if ok else 1
