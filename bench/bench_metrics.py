@@ -1,7 +1,7 @@
 """The cost of the Prometheus metrics: the sampler's p99 wake-up lateness with metrics on against off.
 
-Run as ``python bench/bench_metrics.py`` (8 rounds of 4 s per sampler mode; ``--quick``:
-4 rounds of 2.5 s; ``--rounds N --duration-s S``).
+Run as ``python bench/bench_metrics.py`` (12 rounds of 3 s per sampler mode; ``--quick``:
+4 rounds of 2.5 s; ``--rounds N --duration-s S --scrape-s S --mode thread|process``).
 
 One run measures both conditions, interleaved: for each sampler mode (``thread``,
 ``process``), rounds alternate off, on, on, off, off, on, … (ABBA, so that a slow drift of
@@ -10,13 +10,18 @@ the host falls on both alike); each round is a fresh interpreter running the sim
 written) through :class:`RealtimeRunner` and ``start_metrics``, the code behind
 ``arsc-rt run``. With metrics on, the round serves the endpoint, writes the node_exporter
 text file every second, and is scraped every ``SCRAPE_S`` by a separate process (a
-Prometheus stand-in, far more often than Prometheus's usual 15 s).
+Prometheus stand-in, scraping 30 times as often as Prometheus's usual 15 s). With metrics
+off, the same scraper scrapes a stand-in endpoint in another process, which answers with
+as many bytes: the scraper's own load (its CPU, the loopback TCP) is on both conditions,
+as Prometheus's is whether or not this daemon exports, and what differs is the daemon's
+side only (recorders, exporter thread, HTTP answers, text file).
 
 Per mode and condition the lateness of every round is pooled; the figures are its p50,
 p99 and, as in ``bench/bench_sampler.py``, ``p99*``: the p99 of the ticks whose deadline
 did not fall into a host stall (this VM pauses both vCPUs now and then; a 1 kHz C monitor
 under SCHED_FIFO beside each round marks those stalls; without gcc there is no monitor
-and ``p99*`` is the p99). The goal: ``p99*`` on / off ≤ ``GOAL_RATIO`` in each mode.
+and ``p99*`` is the p99). The goal: ``p99*`` on / off ≤ ``GOAL_RATIO`` in each mode. Also
+printed: the ratio of the pooled p99, and of the median over the rounds of each round's p99.
 """
 
 from __future__ import annotations
@@ -53,7 +58,7 @@ GOAL_RATIO = 1.1
 SCRAPE_S = 0.5
 MODES = ("thread", "process")
 SCRAPER = (
-    "import sys, time, urllib.request\n"
+    "import os, sys, time, urllib.request\n"
     "url, count_path, every = sys.argv[1], sys.argv[2], float(sys.argv[3])\n"
     "n = 0\n"
     "while True:\n"
@@ -63,8 +68,29 @@ SCRAPER = (
     "    except OSError:\n"
     "        continue\n"
     "    n += 1\n"
-    "    open(count_path, 'w').write(str(n))\n"
+    "    open(count_path + '.tmp', 'w').write(str(n))\n"
+    "    os.replace(count_path + '.tmp', count_path)\n"
 )
+#: The stand-in endpoint of the rounds with metrics off: the same scrapes, answered by another
+#: process with a body of the exposition's size, so that the scraper's load is on both conditions.
+STAND_IN = (
+    "import sys, http.server\n"
+    "body, port_path = b'#' * int(sys.argv[1]), sys.argv[2]\n"
+    "class H(http.server.BaseHTTPRequestHandler):\n"
+    "    def do_GET(self):\n"
+    "        self.send_response(200)\n"
+    "        self.send_header('Content-Length', str(len(body)))\n"
+    "        self.end_headers()\n"
+    "        self.wfile.write(body)\n"
+    "    def log_message(self, *a):\n"
+    "        pass\n"
+    "s = http.server.HTTPServer(('127.0.0.1', 0), H)\n"
+    "open(port_path + '.tmp', 'w').write(str(s.server_address[1]))\n"
+    "import os; os.replace(port_path + '.tmp', port_path)\n"
+    "s.serve_forever()\n"
+)
+#: Bytes of the stand-in's answer (about the size of the daemon's exposition).
+STAND_IN_BYTES = 17000
 
 
 def worker(mode: str, on: bool, duration_s: float, out: Path, scrape_s: float = SCRAPE_S) -> None:
@@ -84,17 +110,18 @@ def worker(mode: str, on: bool, duration_s: float, out: Path, scrape_s: float = 
     job = Job(cfg, raw, out.parent / f"record-{out.stem}")
     runner = RealtimeRunner(job, duration_s=duration_s)
     metrics = start_metrics(job, runner)
-    scraper = None
+    helpers: list[subprocess.Popen[bytes]] = []
     count_path = out.with_suffix(".scrapes")
-    if metrics is not None and scrape_s > 0:
-        scraper = subprocess.Popen([sys.executable, "-c", SCRAPER, f"http://127.0.0.1:{metrics.port}/metrics",
-                                    str(count_path), str(scrape_s)], stdin=subprocess.DEVNULL)
+    if scrape_s > 0:
+        port = metrics.port if metrics is not None else _stand_in(out.with_suffix(".port"), helpers)
+        helpers.append(subprocess.Popen([sys.executable, "-c", SCRAPER, f"http://127.0.0.1:{port}/metrics",
+                                         str(count_path), str(scrape_s)], stdin=subprocess.DEVNULL))
     try:
         summary = runner.run()
     finally:
-        if scraper is not None:
-            scraper.kill()
-            scraper.wait()
+        for helper in helpers:
+            helper.kill()
+            helper.wait()
         if metrics is not None:
             metrics.close()
     late_us = np.frombuffer(runner.loop.stats.late_us, dtype=np.float64).copy()
@@ -103,6 +130,17 @@ def worker(mode: str, on: bool, duration_s: float, out: Path, scrape_s: float = 
     info = {"overruns": summary["sample_overruns"], "final_state": summary["final_state"], "scrapes": scrapes,
             "textfile": out.with_suffix(".prom").exists() if on else None}
     np.savez(out, deadlines_s=deadlines, late_us=late_us, info=json.dumps(info))
+
+
+def _stand_in(port_path: Path, helpers: list[subprocess.Popen[bytes]]) -> int:
+    helpers.append(subprocess.Popen([sys.executable, "-c", STAND_IN, str(STAND_IN_BYTES), str(port_path)],
+                                    stdin=subprocess.DEVNULL))
+    deadline = time.monotonic() + 30.0
+    while not port_path.exists():
+        if time.monotonic() > deadline:
+            raise RuntimeError("the stand-in endpoint did not start")
+        time.sleep(0.05)
+    return int(port_path.read_text())
 
 
 def _round(mode: str, on: bool, duration_s: float, tag: str, tmp: Path, children: Children,
@@ -148,8 +186,8 @@ def _stats(late: list[np.ndarray], drop: list[np.ndarray]) -> dict[str, float]:
 def run(quick: bool = False, rounds: int | None = None, duration_s: float | None = None,
         scrape_s: float = SCRAPE_S, modes: tuple[str, ...] = MODES) -> list[dict[str, Any]]:
     """Both modes, ``rounds`` rounds each (half on, half off, ABBA); one row per mode and condition."""
-    n = int(rounds if rounds is not None else (4 if quick else 8))
-    duration = float(duration_s if duration_s is not None else (2.5 if quick else 4.0))
+    n = int(rounds if rounds is not None else (4 if quick else 12))
+    duration = float(duration_s if duration_s is not None else (2.5 if quick else 3.0))
     order = [(i % 4) in (1, 2) for i in range(n)]  # off, on, on, off, …
     children = Children()
     rows: list[dict[str, Any]] = []
