@@ -26,10 +26,14 @@ text file get those bytes: at most ``RENDER_S`` old during the run, and complete
 The exporter and HTTP threads run under SCHED_FIFO one priority below the gain task when
 ``timing.realtime.sched_fifo`` (and it is permitted): a thread that holds the interpreter
 while the sampler waits for it must not be descheduled by the host's other work. The HTTP
-server answers one request at a time (no thread per request). In process mode (``timing.sampler: process``) the sampler's recorder is in
-shared memory, so its histograms are live as in thread mode; the backend's counters come
-from the sampler process's final report, so during the run they are exported only in
-thread mode. Everything else is read from the parent's objects at scrape time.
+server answers one request at a time (no thread per request).
+
+In process mode (``timing.sampler: process``) the sampler's recorder is in shared memory,
+so its histograms and its overruns (counted from the recorded lateness, by the sampler's
+own rule) are live as in thread mode; the late commands come with each
+boundary, as the runtime mirrors them; the backend's counters come with the sampler
+process's final report, so during the run they are exported only in thread mode. The
+gauges are read from the parent's objects (the last control step) at each rendering.
 """
 
 from __future__ import annotations
