@@ -1,6 +1,6 @@
 """The cost of the Prometheus metrics: the sampler's p99 wake-up lateness with metrics on against off.
 
-Run as ``python bench/bench_metrics.py`` (12 rounds of 3 s per sampler mode; ``--quick``:
+Run as ``python bench/bench_metrics.py`` (24 rounds of 3 s per sampler mode, about 4 min; ``--quick``:
 4 rounds of 2.5 s; ``--rounds N --duration-s S --scrape-s S --mode thread|process``).
 
 One run measures both conditions, interleaved: for each sampler mode (``thread``,
@@ -186,7 +186,7 @@ def _stats(late: list[np.ndarray], drop: list[np.ndarray]) -> dict[str, float]:
 def run(quick: bool = False, rounds: int | None = None, duration_s: float | None = None,
         scrape_s: float = SCRAPE_S, modes: tuple[str, ...] = MODES) -> list[dict[str, Any]]:
     """Both modes, ``rounds`` rounds each (half on, half off, ABBA); one row per mode and condition."""
-    n = int(rounds if rounds is not None else (4 if quick else 12))
+    n = int(rounds if rounds is not None else (4 if quick else 24))
     duration = float(duration_s if duration_s is not None else (2.5 if quick else 3.0))
     order = [(i % 4) in (1, 2) for i in range(n)]  # off, on, on, off, …
     children = Children()
