@@ -13,10 +13,15 @@ with other stores on x86-64; on a weaker memory model the newest slot may be rea
 
 A reader that falls more than ``capacity - MARGIN`` cycles behind loses the oldest ones:
 they are counted as dropped, never read half-overwritten.
+
+A recorder also carries a few named counters (:meth:`LoopRecorder.publish`, read with
+:meth:`LoopRecorder.counters`): the sampler process publishes its backend's counters there
+at each control boundary.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import secrets
@@ -32,10 +37,17 @@ MARGIN = 64
 CAPACITY = 1 << 14
 _COLUMNS = 3  # start_s, exec_s, late_s
 _HEADER = 8  # the count, int64
+#: Named counters a recorder carries: their values, and their names as JSON.
+COUNTER_SLOTS = 32
+_NAMES_BYTES = 2048
+
+
+def _columns_end(capacity: int) -> int:
+    return _HEADER + 8 * _COLUMNS * capacity
 
 
 def _size(capacity: int) -> int:
-    return _HEADER + 8 * _COLUMNS * capacity
+    return _columns_end(capacity) + 8 + 8 * COUNTER_SLOTS + _NAMES_BYTES
 
 
 class LoopRecorder:
@@ -68,12 +80,17 @@ class LoopRecorder:
             self._buf = self._shm.buf
         self.shm_name = shm_name
         self._count = self._buf[:_HEADER].cast("q")
-        cols = self._buf[_HEADER:_size(capacity)].cast("d")
+        end = _columns_end(capacity)
+        cols = self._buf[_HEADER:end].cast("d")
         c = self.capacity
         self._start = cols[:c]
         self._exec = cols[c:2 * c]
         self._late = cols[2 * c:]
         self._n = int(self._count[0])
+        self._names_len = self._buf[end:end + 8].cast("q")
+        self._values = self._buf[end + 8:end + 8 + 8 * COUNTER_SLOTS].cast("d")
+        self._names = self._buf[end + 8 + 8 * COUNTER_SLOTS:_size(capacity)]
+        self._published: tuple[str, ...] = ()
 
     @classmethod
     def shared(cls, task: str, capacity: int = CAPACITY) -> "LoopRecorder":
@@ -105,12 +122,41 @@ class LoopRecorder:
         """A cycle that ends now and took ``exec_s`` (its start is now − ``exec_s``)."""
         self.record(time.perf_counter() - exec_s, exec_s)
 
+    def publish(self, counters: dict[str, float | int]) -> None:
+        """Set the named counters (the first ``COUNTER_SLOTS``; numbers only)."""
+        keys = tuple(k for k, v in counters.items() if isinstance(v, (int, float)))[:COUNTER_SLOTS]
+        if keys != self._published:
+            data = json.dumps(keys).encode()
+            if len(data) > _NAMES_BYTES:
+                return
+            self._names_len[0] = 0  # a reader sees no names while they change
+            for i, k in enumerate(keys):
+                self._values[i] = float(counters[k])
+            self._names[:len(data)] = data
+            self._names_len[0] = len(data)
+            self._published = keys
+            return
+        values = self._values
+        for i, k in enumerate(keys):
+            values[i] = float(counters[k])
+
+    def counters(self) -> dict[str, float]:
+        """The named counters last published (empty before the first)."""
+        n = int(self._names_len[0])
+        if n <= 0:
+            return {}
+        try:
+            keys = json.loads(bytes(self._names[:n]))
+        except ValueError:
+            return {}  # changing under the reader: the next reading has them
+        return {str(k): float(self._values[i]) for i, k in enumerate(keys[:COUNTER_SLOTS])}
+
     def reader(self) -> "LoopReader":
         return LoopReader(self)
 
     def close(self) -> None:
         """Release the views; the creator of a shared block also removes it."""
-        for view in (self._start, self._exec, self._late, self._count):
+        for view in (self._start, self._exec, self._late, self._count, self._names_len, self._values, self._names):
             view.release()
         if self._shm is not None:
             self._shm.close()

@@ -593,6 +593,8 @@ class _Child:
 
     def _send_boundary(self, b: Boundary) -> None:
         backend = self.backend
+        if self.loop.recorder is not None:
+            self.loop.recorder.publish(backend.stats())  # the backend's counters, live for the metrics
         truth = backend.truth() if hasattr(backend, "truth") else {}
         finished = getattr(backend, "finished", None)
         fields, self.pending_fault = self.pending_fault, None

@@ -30,10 +30,11 @@ server answers one request at a time (no thread per request).
 
 In process mode (``timing.sampler: process``) the sampler's recorder is in shared memory,
 so its histograms and its overruns (counted from the recorded lateness, by the sampler's
-own rule) are live as in thread mode; the late commands come with each
-boundary, as the runtime mirrors them; the backend's counters come with the sampler
-process's final report, so during the run they are exported only in thread mode. The
-gauges are read from the parent's objects (the last control step) at each rendering.
+own rule) are live as in thread mode; the late commands come with each boundary, as the
+runtime mirrors them; the backend's counters are published by the sampler process into
+the same shared memory at each control boundary, and taken from its final report at the
+end. The gauges are read from the parent's objects (the last control step) at each
+rendering.
 """
 
 from __future__ import annotations
@@ -286,7 +287,10 @@ class MetricsExporter:
             reactions.add_metric(base + [str(kind)], float(n))
         yield reactions
         backend = family(CounterMetricFamily, "arsc_backend_counter", "The backend's own counters", ("counter",))
-        for key, value in sorted(job.backend.stats().items()):
+        stats = job.backend.stats()
+        if not stats and self.runner.process is not None:
+            stats = self.tasks[0].rec.counters()  # published by the sampler process at each boundary
+        for key, value in sorted(stats.items()):
             if isinstance(value, (int, float)) and not isinstance(value, bool):
                 backend.add_metric(base + [str(key)], float(value))
         yield backend

@@ -208,3 +208,31 @@ def test_bad_metrics_config_is_one_line_naming_the_key(tmp_path: Path, override:
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"arsc-rt: config error: {key}"), proc.stderr
+
+
+def backend_counters(text: str) -> dict[str, float]:
+    return {s.labels["counter"]: s.value for fam in text_string_to_metric_families(text) for s in fam.samples
+            if s.name == "arsc_backend_counter_total"}
+
+
+@pytest.mark.parametrize("mode", ["thread", "process"])
+def test_the_backends_counters_are_live_over_a_real_serial_link(tmp_path: Path, mode: str) -> None:
+    """The serial DAQ on a pseudo-terminal: frames, CRC errors... while the job runs and, at stop, the summary's."""
+    from tests.hil.test_hil_serial import HIL_SERIAL, DaqSimProcess
+
+    prom = tmp_path / "arsc.prom"
+    with DaqSimProcess() as daq:
+        daemon = Daemon(str(HIL_SERIAL), "--duration-s", "3", "--out", str(tmp_path / "run"),
+                        "--set", f"backend.serial.port={daq.port}", "--set", f"timing.sampler={mode}",
+                        "--set", "metrics.enabled=true", "--set", "metrics.port=0",
+                        "--set", f"metrics.textfile={prom}", cwd=tmp_path)
+        port = daemon.event("metrics_serving")["port"]
+        daemon.event("state_change")
+        time.sleep(2.0)
+        live = backend_counters(urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode())
+        assert daemon.wait() == 0, "".join(daemon.stderr)[-3000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert live.get("frames", 0) > 100 and "crc_errors" in live, live  # 2 s at 400 frames/s, give or take start-up
+    final = backend_counters(prom.read_text())
+    assert final == {k: float(v) for k, v in summary["backend_stats"].items()}
+    assert final["frames"] >= live["frames"]

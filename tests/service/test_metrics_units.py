@@ -129,3 +129,18 @@ def test_the_dashboard_shows_only_exported_metrics() -> None:
     assert used and set(family.values()) <= families, set(family.values()) - families
     names = {v["name"] for v in dash["templating"]["list"]}
     assert {"machine", "job"} <= names
+
+
+def test_named_counters_are_read_through_another_mapping() -> None:
+    writer = LoopRecorder.shared("sampler", capacity=256)
+    assert writer.shm_name is not None
+    child = LoopRecorder.attach("sampler", writer.shm_name, capacity=256)
+    assert writer.counters() == {}
+    child.publish({"frames": 10, "crc_errors": 0, "port": "/dev/pts/3"})  # a string is not a counter
+    assert writer.counters() == {"frames": 10.0, "crc_errors": 0.0}
+    child.publish({"frames": 25, "crc_errors": 2})
+    assert writer.counters() == {"frames": 25.0, "crc_errors": 2.0}
+    child.publish({"frames": 26, "crc_errors": 2, "reconnects": 1})  # a new name
+    assert writer.counters() == {"frames": 26.0, "crc_errors": 2.0, "reconnects": 1.0}
+    child.close()
+    writer.close()
