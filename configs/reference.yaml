@@ -374,3 +374,19 @@ commission:                  # The learning cut and the automatic robust design 
   learned_thetas: null       # The models fitted to the first and the deepest learning cut (written
                              # by `learn`): the plant family the design's simulations run on.
                              # default: null
+
+# --------------------------------------------------------------------------- metrics
+metrics:                     # Prometheus metrics of `arsc-rt run` (needs the extra: pip install
+                             # 'arsc-rt[metrics]'; the daemon runs without it while disabled).
+  enabled: false             # Serve the metrics. default: false
+  address: 127.0.0.1         # IP address the HTTP endpoint listens on; 0.0.0.0 = every interface.
+                             # default: 127.0.0.1
+  port: 9732                 # TCP port, 0..65535; 0 = any free port (the `metrics_serving` event
+                             # names it). default: 9732
+  textfile: null             # Also write the metrics to this .prom file (in an existing directory)
+                             # for node_exporter's textfile collector, every textfile_every_s and at
+                             # stop (written aside, then renamed over it). default: null
+  textfile_every_s: 10.0     # Seconds between two writes of the text file, 0.1..3600. default: 10.0
+  labels:                    # Labels on every metric, to tell the daemons of a fleet apart.
+    machine: null            # The machine; null = the host name. default: null
+    job: null                # The job; null = job.name. default: null
