@@ -226,7 +226,8 @@ class SamplerProcess:
         self._status = self._ctx.RawArray("d", 3)
         self._conn, child_conn = self._ctx.Pipe(duplex=True)
         self._process = self._ctx.Process(
-            target=child_main, args=(child_conn, job.cfg.model_dump(mode="json"), name, self._status, self.loop_recorder),
+            target=child_main,
+            args=(child_conn, job.cfg.model_dump(mode="json"), name, self._status, self.loop_recorder),
             name="arsc-sampler", daemon=True,  # daemon: multiprocessing's atexit ends it if the parent dies
         )
         try:

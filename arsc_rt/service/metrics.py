@@ -316,7 +316,8 @@ class MetricsExporter:
                   row.reference if row is not None else None)
         yield one("arsc_feed_mm_per_minute", "The measured feed of the last control step",
                   row.feed_mm_min if row is not None else None)
-        yield one("arsc_command_volts", "The drive command of the last control step", row.u if row is not None else None)
+        yield one("arsc_command_volts", "The drive command of the last control step",
+                  row.u if row is not None else None)
         yield one("arsc_feed_scale_ratio", "The commanded feed over limits.feed_max_mm_min", scale)
         state = family(gauge, "arsc_state", "Lifecycle state (1 for the present one)", ("state",))
         for s in State:
