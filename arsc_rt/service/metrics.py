@@ -49,7 +49,6 @@ from typing import Any
 import structlog
 
 from arsc_rt.errors import ConfigError
-from arsc_rt.runtime import rt
 from arsc_rt.runtime.loopstats import LoopRecorder
 from arsc_rt.runtime.supervisor import Mode, State
 from arsc_rt.service.metricsdata import LawProvider, ShopProvider, TaskStats, static_process_gain
@@ -128,10 +127,11 @@ class MetricsExporter:
     def _realtime(self) -> None:
         """SCHED_FIFO for the calling exporter thread, one priority below the gain task's."""
         realtime = self.job.cfg.timing.realtime
-        if realtime.sched_fifo:
-            ok, why = rt.set_fifo(max(1, realtime.gain_priority - 1))
-            if not ok:
-                log.debug("metrics_normal_scheduler", why=why)
+        if realtime.sched_fifo and hasattr(os, "sched_setscheduler"):
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, realtime.gain_priority - 1)))
+            except OSError as err:  # not permitted: the normal scheduler, as for the other tasks
+                log.debug("metrics_normal_scheduler", error=str(err))
 
     def _run(self) -> None:
         self._realtime()
