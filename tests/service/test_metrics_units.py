@@ -12,10 +12,14 @@ from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
 from arsc_rt.config import load_checked
+from arsc_rt.runtime.clock import Clock
 from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.loopstats import MARGIN, LoopRecorder
 from arsc_rt.runtime.realtime import RealtimeRunner
+from arsc_rt.runtime.sampler import SamplerLoop
+from arsc_rt.runtime.tasks import ExecStats
 from arsc_rt.service.metrics import MetricsExporter, static_process_gain
+from arsc_rt.service.metricsdata import TaskStats
 
 ROOT = Path(__file__).resolve().parents[2]
 JOB = ROOT / "configs" / "end_milling_al2024.yaml"
@@ -91,6 +95,34 @@ def test_the_preset_model_gives_the_bench_process_gain_at_its_depth() -> None:
     assert gain == pytest.approx(coefficient * depth, rel=0.3)
 
 
+class StallingClock(Clock):
+    """A virtual clock whose sleep overshoots by ``stall_s`` once, at ``at_s``."""
+
+    def __init__(self, at_s: float, stall_s: float) -> None:
+        self.t, self.at_s, self.stall_s = 0.0, at_s, stall_s
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, deadline_s: float) -> None:
+        self.t = max(self.t, deadline_s)
+        if self.at_s is not None and self.t >= self.at_s:
+            self.t, self.at_s = self.t + self.stall_s, None
+
+
+class CountingSampler:
+    def __init__(self, clock: StallingClock) -> None:
+        self.clock = clock
+        self.loop: SamplerLoop | None = None
+        self.ticks: list[float] = []
+        self.last_tick_s = 0.0
+
+    def tick(self) -> None:
+        self.ticks.append(self.clock.t)
+        if len(self.ticks) >= 400 and self.loop is not None:
+            self.loop.stop.set()
+
+
 def exporter() -> tuple[MetricsExporter, CollectorRegistry]:
     cfg, raw = load_checked(JOB, ["metrics.enabled=true", "timing.sampler=thread", "metrics.labels.machine=m1"])
     job = Job(cfg, raw, None)
@@ -144,3 +176,35 @@ def test_named_counters_are_read_through_another_mapping() -> None:
     assert writer.counters() == {"frames": 26.0, "crc_errors": 2.0, "reconnects": 1.0}
     child.close()
     writer.close()
+
+
+@pytest.mark.parametrize("at_s,stall_s", [(0.1, 0.0111), (0.3, 0.0026), (0.05, 0.1)])
+def test_the_sampler_loop_records_every_tick_with_its_lateness(at_s: float, stall_s: float) -> None:
+    """On a virtual clock that stalls once: one record per tick; the recorded lateness gives the loop's overruns."""
+    period = 0.0025
+    clock = StallingClock(at_s, stall_s)
+    sampler = CountingSampler(clock)
+    loop = SamplerLoop(sampler, clock, period, on_boundary=lambda b: None)  # type: ignore[arg-type]
+    sampler.loop = loop
+    loop.recorder = LoopRecorder("sampler", capacity=1024)
+    stats = TaskStats("sampler", loop.recorder, period)
+    loop.run()
+    stats.drain()
+    summary = loop.stats.summary()
+    assert loop.recorder.count == summary["sample_ticks"] == len(sampler.ticks)
+    assert stats.skipped == summary["sample_overruns"] > 0
+    assert int(stats.late.counts.sum()) == summary["sample_ticks"]
+    assert stats.period.sum == pytest.approx(sampler.ticks[-1] - sampler.ticks[0])
+    loop.recorder.close()
+
+
+def test_exec_stats_record_each_run_for_the_metrics() -> None:
+    stats = ExecStats(0.01, "estimator")
+    stats.add(0.001)  # not recorded: no recorder
+    stats.recorder = LoopRecorder("estimator", capacity=256)
+    for s in (0.002, 0.02, 0.003):
+        stats.add(s)
+    _, exec_s, _, _ = stats.recorder.reader().drain()
+    np.testing.assert_allclose(exec_s, [0.002, 0.02, 0.003])
+    assert stats.overruns == 1 and len(stats.times_s) == 4
+    stats.recorder.close()
