@@ -51,9 +51,9 @@ import structlog
 from arsc_rt.errors import ConfigError
 from arsc_rt.runtime.loopstats import LoopRecorder
 from arsc_rt.runtime.supervisor import Mode, State
-from arsc_rt.service.metricsdata import LawProvider, ShopProvider, TaskStats, static_process_gain
+from arsc_rt.service.metricsdata import LawProvider, ShopAttributes, ShopProvider, TaskStats, static_process_gain
 
-__all__ = ["LawProvider", "MetricsExporter", "ShopProvider", "start_metrics", "static_process_gain"]
+__all__ = ["LawProvider", "MetricsExporter", "ShopAttributes", "ShopProvider", "start_metrics", "static_process_gain"]
 
 log = structlog.get_logger("arsc_rt.metrics")
 

@@ -79,6 +79,39 @@ class LawProvider:
         return None
 
 
+def _finite(value: float | None) -> float | None:
+    return float(value) if value is not None and math.isfinite(value) else None
+
+
+class ShopAttributes:
+    """A provider that reads the shop-floor supervisor's newest values.
+
+    ``shop`` has the attributes ``reaction_counts`` (kind → count), ``process_gain``
+    (N per mm/min), ``wear_fraction`` and ``tool``; NaN (or None) means not known yet, and
+    then the process gain is taken from ``fallback`` (the law's model) where one is given.
+    """
+
+    def __init__(self, shop: Any, fallback: ShopProvider | None = None) -> None:
+        self.shop = shop
+        self.fallback = fallback
+
+    def reaction_counts(self) -> Mapping[str, int]:
+        return dict(self.shop.reaction_counts)
+
+    def process_gain(self) -> float | None:
+        value = _finite(self.shop.process_gain)
+        if value is None and self.fallback is not None:
+            return self.fallback.process_gain()
+        return value
+
+    def wear_fraction(self) -> float | None:
+        return _finite(self.shop.wear_fraction)
+
+    def tool(self) -> int | None:
+        tool = self.shop.tool
+        return int(tool) if tool is not None else None
+
+
 class Histogram:
     """Bucket counts of one histogram, added to in bulk (numpy) by the drain."""
 

@@ -208,3 +208,25 @@ def test_exec_stats_record_each_run_for_the_metrics() -> None:
     np.testing.assert_allclose(exec_s, [0.002, 0.02, 0.003])
     assert stats.overruns == 1 and len(stats.times_s) == 4
     stats.recorder.close()
+
+
+def test_the_shop_supervisors_values_reach_the_gauges_and_counters() -> None:
+    from types import SimpleNamespace
+
+    from arsc_rt.service.metrics import LawProvider, ShopAttributes
+
+    m, reg = exporter()
+    shop = SimpleNamespace(reaction_counts={"alarm": 2, "feed_hold": 1}, process_gain=float("nan"),
+                           wear_fraction=0.42, tool=7)
+    m.provider = ShopAttributes(shop, fallback=LawProvider(m.job))  # how the supervision is wired
+    fams = {f.name: f for f in text_string_to_metric_families(generate_latest(reg).decode())}
+    assert {s.labels["kind"]: s.value for s in fams["arsc_reactions"].samples} == {"alarm": 2.0, "feed_hold": 1.0}
+    assert [s.value for s in fams["arsc_wear_ratio"].samples] == [0.42]
+    assert [s.value for s in fams["arsc_tool_number"].samples] == [7.0]
+    law_gain = static_process_gain(m.job.law.theta(), m.job.cfg)
+    assert [s.value for s in fams["arsc_process_gain_newtons_per_mm_per_minute"].samples] == [law_gain]
+    shop.process_gain, shop.wear_fraction = 0.061, float("nan")  # the supervisor's estimate replaces the law's
+    fams = {f.name: f for f in text_string_to_metric_families(generate_latest(reg).decode())}
+    assert [s.value for s in fams["arsc_process_gain_newtons_per_mm_per_minute"].samples] == [0.061]
+    assert fams["arsc_wear_ratio"].samples == []
+    m.close()
