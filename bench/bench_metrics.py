@@ -223,6 +223,19 @@ def run(quick: bool = False, rounds: int | None = None, duration_s: float | None
     return rows
 
 
+def record_cost_ns(n: int = 200_000) -> dict[str, float]:
+    """What the hot loop pays per cycle: one ``LoopRecorder.record`` (in-process and shared)."""
+    import timeit
+
+    from arsc_rt.runtime.loopstats import LoopRecorder
+
+    out = {}
+    for name, rec in (("local", LoopRecorder("sampler")), ("shared", LoopRecorder.shared("sampler"))):
+        out[name] = timeit.timeit(lambda: rec.record(1.0, 2e-5, 1e-5), number=n) / n * 1e9
+        rec.close()
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
@@ -252,6 +265,9 @@ def main() -> int:
             print(f"{mode}: p99 on/off = {r['p99_ratio']:.3f}, p99* on/off = {r['p99_nostall_ratio']:.3f}, "
                   f"median of the rounds' p99 on/off = {r['round_p99_median_ratio']:.3f} "
                   f"(goal ≤ {GOAL_RATIO}: {'met' if met else 'NOT met'})")
+    cost = record_cost_ns()
+    print(f"hot-loop cost of the recorder: {cost['local']:.0f} ns per cycle in process memory, "
+          f"{cost['shared']:.0f} ns in shared memory (the sampler's period: {1e9 / 400:.0f} ns)")
     print(f"({time.monotonic() - t0:.0f} s)")
     return 0 if ok else 1
 
