@@ -116,6 +116,7 @@ def worker(mode: str, on: bool, duration_s: float, out: Path, scrape_s: float = 
         port = metrics.port if metrics is not None else _stand_in(out.with_suffix(".port"), helpers)
         helpers.append(subprocess.Popen([sys.executable, "-c", SCRAPER, f"http://127.0.0.1:{port}/metrics",
                                          str(count_path), str(scrape_s)], stdin=subprocess.DEVNULL))
+    t0 = time.monotonic()
     try:
         summary = runner.run()
     finally:
@@ -124,11 +125,13 @@ def worker(mode: str, on: bool, duration_s: float, out: Path, scrape_s: float = 
             helper.wait()
         if metrics is not None:
             metrics.close()
+    wall_s = time.monotonic() - t0
     late_us = np.frombuffer(runner.loop.stats.late_us, dtype=np.float64).copy()
     deadlines = deadlines_from_lateness(late_us, job.period_s, job.sampler.last_tick_s)
     scrapes = int(count_path.read_text()) if count_path.exists() else 0
     info = {"overruns": summary["sample_overruns"], "final_state": summary["final_state"], "scrapes": scrapes,
-            "textfile": out.with_suffix(".prom").exists() if on else None}
+            "textfile": out.with_suffix(".prom").exists() if on else None, "wall_s": wall_s,
+            "cpu_s": dict(metrics.cpu_s) if metrics is not None else {}}
     np.savez(out, deadlines_s=deadlines, late_us=late_us, info=json.dumps(info))
 
 
@@ -213,7 +216,9 @@ def run(quick: bool = False, rounds: int | None = None, duration_s: float | None
                     rows.append({"name": f"{mode}, metrics {'on' if on else 'off'}", "median_us": figures[on]["p50_us"],
                                  **figures[on], "rounds": len(infos), "overruns": sum(x["overruns"] for x in infos),
                                  "scrapes": sum(x["scrapes"] for x in infos),
-                                 "round_p99_median_us": float(np.median([x["p99_us"] for x in infos]))})
+                                 "round_p99_median_us": float(np.median([x["p99_us"] for x in infos])),
+                                 "metrics_cpu_ms_per_s": 1e3 * sum(sum(x["cpu_s"].values()) for x in infos)
+                                 / sum(x["wall_s"] for x in infos)})
                 off, on_ = figures[False], figures[True]
                 rows[-1]["p99_ratio"] = on_["p99_us"] / off["p99_us"]
                 rows[-1]["p99_nostall_ratio"] = on_["p99_nostall_us"] / off["p99_nostall_us"]
@@ -262,6 +267,8 @@ def main() -> int:
             mode = r["name"].split(",")[0]
             met = r["p99_nostall_ratio"] <= GOAL_RATIO
             ok &= met
+            print(f"{mode}: the metrics' own CPU time: {r['metrics_cpu_ms_per_s']:.2f} ms per s "
+                  f"(exporter thread and HTTP answers)")
             print(f"{mode}: p99 on/off = {r['p99_ratio']:.3f}, p99* on/off = {r['p99_nostall_ratio']:.3f}, "
                   f"median of the rounds' p99 on/off = {r['round_p99_median_ratio']:.3f} "
                   f"(goal ≤ {GOAL_RATIO}: {'met' if met else 'NOT met'})")

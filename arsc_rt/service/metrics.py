@@ -78,6 +78,8 @@ class MetricsExporter:
         self.job_label = cfg.labels.job or job.cfg.job.name
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        #: CPU time this exporter has used, by part (its own cost; ``arsc_metrics_cpu_seconds_total``).
+        self.cpu_s = {"render": 0.0, "http": 0.0}
         self._thread: threading.Thread | None = None
         self._server: Any = None
         self._server_thread: threading.Thread | None = None
@@ -114,7 +116,8 @@ class MetricsExporter:
         cfg = self.cfg
         self.render()
         try:
-            self._server, self._server_thread = _serve(cfg.address, cfg.port, self._app, on_start=self._realtime)
+            self._server, self._server_thread = _serve(cfg.address, cfg.port, self._app, on_start=self._realtime,
+                                                       on_request=self._count_http)
         except OSError as err:
             raise ConfigError(f"metrics.port: cannot listen on {cfg.address}:{cfg.port} ({err.strerror or err}); "
                               f"expected a free port (0 = any)") from None
@@ -138,6 +141,7 @@ class MetricsExporter:
         every = self.cfg.textfile_every_s
         next_file = time.monotonic() + every
         while not self._stop.wait(RENDER_S):
+            cpu0 = time.thread_time()
             try:
                 self.render(sliced=True)
                 if self.cfg.textfile is not None and time.monotonic() >= next_file:
@@ -145,6 +149,10 @@ class MetricsExporter:
                     self.write_textfile()
             except Exception as err:  # noqa: BLE001 - metrics must never stop the daemon
                 log.error("metrics_failed", error=f"{type(err).__name__}: {err}")
+            self.cpu_s["render"] += time.thread_time() - cpu0
+
+    def _count_http(self, cpu_s: float) -> None:
+        self.cpu_s["http"] += cpu_s
 
     def _after_sampler_cycle(self) -> None:
         """Return just after the sampler recorded a cycle (or after two periods without one)."""
@@ -277,6 +285,11 @@ class MetricsExporter:
         yield counter("arsc_gain_rejections", "Gain updates refused by the acceptance policy",
                       job.estimator.gain_rejected)
         yield counter("arsc_control_steps", "Control steps of the input task", len(job.rows))
+        cpu = family(CounterMetricFamily, "arsc_metrics_cpu_seconds", "CPU time of the metrics themselves",
+                     ("part",))
+        for part, seconds in self.cpu_s.items():
+            cpu.add_metric(base + [part], seconds)
+        yield cpu
         faults = family(CounterMetricFamily, "arsc_faults", "Faults of this run (feed hold)", ("reason",))
         reason = job.fault_fields.get("reason") if job.fault_fields else None
         if reason is not None:
@@ -362,8 +375,12 @@ def _groups(families: list[Any], max_samples: int = 40) -> Iterator[list[Any]]:
         yield group
 
 
-def _serve(address: str, port: int, app: Any, *, on_start: Any = None) -> tuple[Any, threading.Thread]:
-    """A WSGI server for ``app`` on ``address:port``: one request at a time, in a daemon thread."""
+def _serve(address: str, port: int, app: Any, *, on_start: Any = None,
+           on_request: Any = None) -> tuple[Any, threading.Thread]:
+    """A WSGI server for ``app`` on ``address:port``: one request at a time, in a daemon thread.
+
+    ``on_request`` receives the CPU time each request took to answer.
+    """
     from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
     class Quiet(WSGIRequestHandler):
@@ -374,6 +391,14 @@ def _serve(address: str, port: int, app: Any, *, on_start: Any = None) -> tuple[
 
     class Server(WSGIServer):
         address_family = socket.AF_INET6 if ":" in address else socket.AF_INET
+
+        def process_request(self, request: Any, client_address: Any) -> None:
+            cpu0 = time.thread_time()
+            try:
+                super().process_request(request, client_address)
+            finally:
+                if on_request is not None:
+                    on_request(time.thread_time() - cpu0)
 
     server = make_server(address, port, app, server_class=Server, handler_class=Quiet)
 
