@@ -26,7 +26,8 @@ text file get those bytes: at most ``RENDER_S`` old during the run, and complete
 The exporter and HTTP threads run under SCHED_FIFO one priority below the gain task when
 ``timing.realtime.sched_fifo`` (and it is permitted): a thread that holds the interpreter
 while the sampler waits for it must not be descheduled by the host's other work. The HTTP
-server answers one request at a time (no thread per request).
+server answers one request at a time (no thread per request), each also started right
+after a sampler cycle, and so is each write of the text file.
 
 In process mode (``timing.sampler: process``) the sampler's recorder is in shared memory,
 so its histograms and its overruns (counted from the recorded lateness, by the sampler's
@@ -117,6 +118,7 @@ class MetricsExporter:
         self.render()
         try:
             self._server, self._server_thread = _serve(cfg.address, cfg.port, self._app, on_start=self._realtime,
+                                                       before_request=self._after_sampler_cycle,
                                                        on_request=self._count_http)
         except OSError as err:
             raise ConfigError(f"metrics.port: cannot listen on {cfg.address}:{cfg.port} ({err.strerror or err}); "
@@ -146,6 +148,7 @@ class MetricsExporter:
                 self.render(sliced=True)
                 if self.cfg.textfile is not None and time.monotonic() >= next_file:
                     next_file = time.monotonic() + every
+                    self._after_sampler_cycle()
                     self.write_textfile()
             except Exception as err:  # noqa: BLE001 - metrics must never stop the daemon
                 log.error("metrics_failed", error=f"{type(err).__name__}: {err}")
@@ -375,11 +378,12 @@ def _groups(families: list[Any], max_samples: int = 40) -> Iterator[list[Any]]:
         yield group
 
 
-def _serve(address: str, port: int, app: Any, *, on_start: Any = None,
+def _serve(address: str, port: int, app: Any, *, on_start: Any = None, before_request: Any = None,
            on_request: Any = None) -> tuple[Any, threading.Thread]:
     """A WSGI server for ``app`` on ``address:port``: one request at a time, in a daemon thread.
 
-    ``on_request`` receives the CPU time each request took to answer.
+    ``before_request`` is called before a request is read and answered (to start right after
+    a sampler cycle); ``on_request`` receives the CPU time each request took to answer.
     """
     from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
@@ -393,6 +397,8 @@ def _serve(address: str, port: int, app: Any, *, on_start: Any = None,
         address_family = socket.AF_INET6 if ":" in address else socket.AF_INET
 
         def process_request(self, request: Any, client_address: Any) -> None:
+            if before_request is not None:
+                before_request()
             cpu0 = time.thread_time()
             try:
                 super().process_request(request, client_address)
