@@ -271,7 +271,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         runner = RealtimeRunner(job, duration_s=args.duration_s, notifier=notifier, watchdog_period_s=period,
                                 status_every_s=cfg.service.status_every_s, stop=stop,
                                 on_reload=reload, reload_requested=reload_requested)
-        summary = runner.run()
+        from arsc_rt.service.metrics import LawProvider, ShopAttributes, start_metrics
+
+        provider = ShopAttributes(job.shop, LawProvider(job)) if job.shop is not None else None
+        metrics = start_metrics(job, runner, provider=provider)  # None unless metrics.enabled
+        try:
+            summary = runner.run()
+        finally:
+            if metrics is not None:
+                metrics.close()  # the final drain and text file hold every cycle of the run
     except BaseException:
         if runner is None or not runner.started:
             job.discard_record()  # a run that never started leaves no run folder

@@ -73,6 +73,7 @@ from arsc_rt.errors import ConfigError
 from arsc_rt.runtime import build, scheduling
 from arsc_rt.runtime.clock import MonotonicClock
 from arsc_rt.runtime.engine import Job, sampler_channels, sampler_checks
+from arsc_rt.runtime.loopstats import LoopRecorder
 from arsc_rt.runtime.ring import RingBuffer
 from arsc_rt.runtime.sampler import (
     Boundary,
@@ -393,6 +394,8 @@ class SamplerProcess:
         self._send_lock = threading.Lock()
         self._running = False
         self._closed = False
+        #: Shared-memory name of a LoopRecorder for the child's sampler loop (None: none).
+        self.loop_recorder: str | None = None
 
     # -- start-up ------------------------------------------------------------------
     def start(self) -> None:
@@ -404,7 +407,7 @@ class SamplerProcess:
         self._conn, child_conn = self._ctx.Pipe(duplex=True)
         self._process = self._ctx.Process(
             target=child_main, args=(child_conn, job.cfg.model_dump(mode="json"), name, self._status,
-                                     backend_class_path(job.backend)),
+                                     backend_class_path(job.backend), self.loop_recorder),
             name="arsc-sampler", daemon=True,  # daemon: multiprocessing's atexit ends it if the parent dies
         )
         try:
@@ -650,7 +653,7 @@ class _Child:
     """Everything of the sampler process: built from the config, driven by the parent's messages."""
 
     def __init__(self, conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double],
-                 backend_path: tuple[str, str]) -> None:
+                 backend_path: tuple[str, str], loop_recorder: str | None = None) -> None:
         self.conn = conn
         # One poll object for the life of the process: Connection.poll builds a selector per call.
         self._poller = select.poll()
@@ -677,6 +680,8 @@ class _Child:
             self.sampler, MonotonicClock(spin_s=cfg.timing.realtime.spin_us * 1e-6), period_s, self._send_boundary,
             busy=lambda: status[ESTIMATOR_BUSY] != 0.0 or status[GAIN_BUSY] != 0.0, on_start=self._realtime,
         )
+        if loop_recorder is not None:
+            self.loop.recorder = LoopRecorder.attach("sampler", loop_recorder)
 
     def host_stop(self, signame: str) -> None:
         """The host sent the termination signal as a normal stop: ask the parent for an orderly stop.
@@ -774,8 +779,10 @@ class _Child:
         self.fault_command = self.backend.last_command
 
     def _send_boundary(self, b: Boundary) -> None:
-        fields, self.pending_fault = self.pending_fault, None
         backend = self.backend
+        if self.loop.recorder is not None:
+            self.loop.recorder.publish(backend.stats())  # the backend's counters, live for the metrics
+        fields, self.pending_fault = self.pending_fault, None
         self.send(BoundaryReport(b, backend.truth(), bool(backend.finished()), self.sampler.late_commands, fields))
 
     def _finish(self) -> None:
@@ -806,6 +813,8 @@ class _Child:
             fault_command=self.fault_command, last_command=last_command, parent_lost=self.parent_lost,
         ))
         self.ring.close()
+        if self.loop.recorder is not None:
+            self.loop.recorder.close()
         self.conn.close()
 
 
@@ -841,12 +850,12 @@ def _forward_logs(child: _Child) -> None:
 
 
 def child_main(conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double],
-               backend_path: tuple[str, str]) -> None:
+               backend_path: tuple[str, str], loop_recorder: str | None = None) -> None:
     """Entry point of the sampler process (spawned; see the module docstring)."""
     # Ctrl-C reaches the whole process group: the parent drives the stop, the child follows.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        child = _Child(conn, cfg_data, ring_name, status, backend_path)
+        child = _Child(conn, cfg_data, ring_name, status, backend_path, loop_recorder)
     except BaseException as err:
         try:
             conn.send(Error("build", type(err).__name__, str(err)))
