@@ -295,7 +295,7 @@ def test_matplotlib_is_an_extra_that_make_run_and_the_tests_install() -> None:
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert not any(dep.startswith("matplotlib") for dep in project["dependencies"])
     assert any(dep.startswith("matplotlib") for dep in project["optional-dependencies"]["plot"])
-    assert "arsc-rt[plot]" in project["optional-dependencies"]["test"]
+    assert any(r.startswith("arsc-rt[") and "plot" in r for r in project["optional-dependencies"]["test"])
     assert project["license"] == "MIT"  # an SPDX string: no setuptools deprecation warning
     dry = subprocess.run(["make", "-n", "-B", "run"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     assert re.search(r"pip install .*-e '\.\[[a-z,]*plot[a-z,]*\]'", dry), dry

@@ -17,7 +17,7 @@ from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.loopstats import MARGIN, LoopRecorder
 from arsc_rt.runtime.realtime import RealtimeRunner
 from arsc_rt.runtime.sampler import SamplerLoop
-from arsc_rt.runtime.tasks import ExecStats
+from arsc_rt.runtime.tasks import ExecStats, RateLimitedLog
 from arsc_rt.service.metrics import MetricsExporter, static_process_gain
 from arsc_rt.service.metricsdata import TaskStats
 
@@ -116,6 +116,9 @@ class CountingSampler:
         self.loop: SamplerLoop | None = None
         self.ticks: list[float] = []
         self.last_tick_s = 0.0
+        self.spc = 1  # samples per control period
+        self.fault = None
+        self.late_log = RateLimitedLog("late_command", task="sampler")
 
     def tick(self) -> None:
         self.ticks.append(self.clock.t)
