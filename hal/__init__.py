@@ -25,6 +25,7 @@ BACKENDS: dict[str, tuple[str, str]] = {
     "robot_sim": ("hal.sim_bench", "RobotSim"),
     "can": ("hal.can_bus", "CanBackend"),
     "serial": ("hal.serial_daq", "SerialBackend"),
+    "linuxcnc": ("hal.linuxcnc", "LinuxcncBackend"),
 }
 
 

@@ -124,7 +124,7 @@ _FIELD_EXPECT = {
 }
 
 #: Which section backend.NAME needs (mirrors BackendSection).
-_BACKEND_SECTION = {"sim": "sim", "robot_sim": "sim", "can": "can", "serial": "serial"}
+_BACKEND_SECTION = {"sim": "sim", "robot_sim": "sim", "can": "can", "serial": "serial", "linuxcnc": "linuxcnc"}
 
 
 def _value_at(section: Mapping[str, Any], loc: tuple[Any, ...], key: str) -> Any:

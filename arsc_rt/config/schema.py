@@ -443,15 +443,48 @@ class SerialSection(Strict):
     safe_command_v: float = FEED_STOP_V
 
 
+class LinuxcncSection(Strict):
+    """A LinuxCNC machine: arsc-rt as the userspace HAL component ``component`` (see hal/linuxcnc.py)."""
+
+    #: The HAL component's name (its pins are ``<component>.force`` …).
+    component: str = Field(default="arsc", pattern=r"^[a-zA-Z][a-zA-Z0-9_-]{0,40}$")
+    #: Newtons per unit of the force pin (1 for a force component that writes newtons).
+    force_scale_n: PositiveFloat = 1.0
+    #: Millimetres per machine unit (1 for a metric machine, 25.4 for inches).
+    units_mm: PositiveFloat = 1.0
+    #: The adaptive-feed written while the program has switched control off (enable pin low):
+    #: 1 runs the programmed F.
+    manual_adaptive_feed: Annotated[float, Field(ge=0.0, le=1.0)] = 1.0
+    #: Read the set point pin (M67/M68 on motion.analog-out-NN); a value <= 0 there means
+    #: "the job's set point".
+    setpoint_pin: bool = True
+    #: If > 0: activation waits up to this long for the enable pin (the program's M62/M64), the
+    #: heartbeat running and adaptive-feed 0, so sampling starts with the operation.
+    wait_for_enable_s: NonNegFloat = 0.0
+    #: The HAL file arms LinuxCNC's watchdog on the heartbeat and nets watchdog.ok-out to the
+    #: component's watchdog-ok pin: arm it at start and fault when it drops.
+    watchdog: bool = True
+    #: Seconds after activation within which the watchdog must report ok.
+    arm_timeout_s: PositiveFloat = 2.0
+    #: The folder holding LinuxCNC's Python extension ``_hal`` (Debian's python3 dist-packages).
+    python_dir: str = "/usr/lib/python3/dist-packages"
+    channels: list[str] = Field(default_factory=lambda: ["force_n", "position_mm", "feed_mm_min"])
+    #: Physical range of each channel (values outside are rejected and counted).
+    value_range: Range = (-1e6, 1e6)
+    #: The feed-hold command, adaptive-feed 0 (see FEED_STOP_V); any other value is refused.
+    safe_command_v: float = FEED_STOP_V
+
+
 class BackendSection(Strict):
-    name: Literal["sim", "robot_sim", "can", "serial"] = "sim"
+    name: Literal["sim", "robot_sim", "can", "serial", "linuxcnc"] = "sim"
     sim: SimSection | None = None
     can: CanSection | None = None
     serial: SerialSection | None = None
+    linuxcnc: LinuxcncSection | None = None
 
     @model_validator(mode="after")
     def _has_section(self) -> "BackendSection":
-        own = {"sim": "sim", "robot_sim": "sim", "can": "can", "serial": "serial"}[self.name]
+        own = {"sim": "sim", "robot_sim": "sim", "can": "can", "serial": "serial", "linuxcnc": "linuxcnc"}[self.name]
         if getattr(self, own) is None:
             raise ValueError(f"backend {self.name!r} needs its own section backend.{own}")
         return self

@@ -215,6 +215,9 @@ def check_semantics(cfg: JobConfig) -> None:
     elif name == "can":
         assert cfg.backend.can is not None
         available = tuple(cfg.backend.can.channels)
+    elif name == "linuxcnc":
+        assert cfg.backend.linuxcnc is not None
+        available = tuple(cfg.backend.linuxcnc.channels)
     else:
         assert cfg.backend.serial is not None
         available = tuple(cfg.backend.serial.channels)

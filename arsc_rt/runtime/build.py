@@ -29,6 +29,9 @@ def backend_section(cfg: JobConfig) -> dict[str, Any]:
     elif b.name == "can":
         assert b.can is not None
         section = b.can.model_dump(mode="python")
+    elif b.name == "linuxcnc":
+        assert b.linuxcnc is not None
+        section = b.linuxcnc.model_dump(mode="python")
     else:
         assert b.serial is not None
         section = b.serial.model_dump(mode="python")

@@ -1,0 +1,303 @@
+"""LinuxCNC backend (``linuxcnc``): arsc-rt as a userspace HAL component on ``motion.adaptive-feed``.
+
+The daemon runs inside a LinuxCNC machine, started by its HAL file (``loadusr -Wn arsc
+arsc-rt run JOB``, see ``configs/linuxcnc/arsc.hal``). ``configure()`` creates the HAL
+component ``backend.linuxcnc.component`` (default ``arsc``) with these pins and marks it ready:
+
+====================  =====  ===  ======================================================
+pin                   type   dir  meaning
+====================  =====  ===  ======================================================
+``force``             float  in   the cutting force (× ``force_scale_n`` = N), e.g. a DAQ
+``feed``              float  in   ``motion.current-vel``, machine units/s
+``position``          float  in   the position along the cut, e.g. ``joint.0.pos-fb``
+``enable``            bit    in   control on for this operation (M62–M65 on a
+                                  ``motion.digital-out-NN``)
+``setpoint``          float  in   the force set point in N from the program (M67/M68 on a
+                                  ``motion.analog-out-NN``); <= 0 = the job's own
+``adaptive-feed``     float  out  the command, clamped to [0, 1]; net it (through the
+                                  watchdog fallback) to ``motion.adaptive-feed``
+``feed-hold``         bit    out  the daemon holds the feed (adaptive-feed 0)
+``fault``             bit    out  the hold came from a fault while running
+``heartbeat``         bit    out  toggled on every sample, for LinuxCNC's ``watchdog``
+``active``            bit    out  the daemon is sampling; its rising edge arms the watchdog
+``watchdog-ok``       bit    in   the watchdog's ``ok-out``: the heartbeat reached HAL
+====================  =====  ===  ======================================================
+
+Arming: LinuxCNC's ``watchdog`` starts monitoring on a rising edge of its ``enable-in``, seen
+by its servo-thread function; the daemon may become ready before the threads run, so it pulses
+``active`` with the heartbeat until ``watchdog-ok`` comes up (within ``arm_timeout_s``), then
+holds it high. A later drop of ``watchdog-ok`` (the heartbeat missed the timeout: the daemon
+stalled) is a fault: ``read()`` raises :class:`HalError`, and HAL already holds the feed.
+
+Channels: ``force_n``, ``position_mm`` and ``feed_mm_min`` (from ``feed`` × ``units_mm`` × 60).
+The command is the adaptive-feed fraction itself: in the job, ``actuator.min_v: 0``,
+``actuator.max_v: 1`` and ``actuator.feed_per_volt_mm_min`` = the programmed F (FMAX). The safe
+command is adaptive-feed 0. While ``enable`` is low the operation is off and
+:meth:`manual_command` is ``manual_adaptive_feed`` (1: the programmed F).
+
+Reading samples the pins at once (a HAL pin always holds its newest value); ``Sample.seq`` is
+counted on the monotonic clock in sample periods since activation, so a late read leaves a
+gap instead of shifting the tooth phase. Each write records the time since the read it
+follows (the latency from the force sample to the adaptive-feed pin), summarized in
+:meth:`stats`.
+
+LinuxCNC's Python module ``hal`` is a thin wrapper over its C extension ``_hal`` and lives in
+Debian's dist-packages, built for CPython 3.11. Our own top-level package is also called
+``hal``, so ``import hal`` cannot reach LinuxCNC's: :func:`linuxcnc_hal` loads the extension
+``_hal`` from its file in ``python_dir`` under its own name instead (no path is added to
+``sys.path``, so nothing of ours is shadowed).
+"""
+
+from __future__ import annotations
+
+import glob
+import importlib.machinery
+import importlib.util
+import math
+import os
+import sys
+import time
+from collections.abc import Mapping
+from types import ModuleType
+from typing import Any
+
+from arsc_rt.config.schema import LinuxcncSection
+from hal.base import Backend, BackendUnavailable, HalError, Sample
+from hal.base import parse_section as base_parse_section
+
+DEFAULT_PYTHON_DIR = "/usr/lib/python3/dist-packages"
+
+#: At most this many write latencies are kept for the summary (about 1 h of control periods).
+_MAX_LATENCIES = 1 << 15
+
+
+def parse_section(section: Mapping[str, Any]) -> LinuxcncSection:
+    """Validate a ``backend.linuxcnc`` mapping; errors name the key and the value."""
+    return base_parse_section(LinuxcncSection, section, "backend.linuxcnc")
+
+
+def linuxcnc_hal(python_dir: str = DEFAULT_PYTHON_DIR) -> ModuleType:
+    """LinuxCNC's HAL extension ``_hal``, loaded from its file in ``python_dir``.
+
+    Raises :class:`BackendUnavailable` if no ``_hal`` built for this interpreter is there.
+    """
+    loaded = sys.modules.get("_hal")
+    if loaded is not None:
+        return loaded
+    suffixes = importlib.machinery.EXTENSION_SUFFIXES
+    paths = [p for sfx in suffixes for p in glob.glob(os.path.join(glob.escape(python_dir), "_hal" + sfx))]
+    if not paths:
+        found = sorted(os.path.basename(p) for p in glob.glob(os.path.join(glob.escape(python_dir), "_hal*")))
+        raise BackendUnavailable(
+            f"backend.linuxcnc.python_dir: no LinuxCNC _hal extension for this Python "
+            f"({sys.version_info.major}.{sys.version_info.minor}, suffixes {suffixes[0]}) in {python_dir!r}"
+            f"{'; found ' + ', '.join(found) if found else ''}; install linuxcnc-uspace and run arsc-rt "
+            f"under the CPython it was built for"
+        )
+    spec = importlib.util.spec_from_file_location("_hal", paths[0])
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except ImportError as err:
+        raise BackendUnavailable(f"backend.linuxcnc: cannot load {paths[0]} ({err})") from err
+    sys.modules["_hal"] = module
+    return module
+
+
+class LinuxcncBackend(Backend):
+    """The userspace HAL component between a LinuxCNC machine's pins and the sampler."""
+
+    n_commands = 1
+    #: LinuxCNC ends its userspace components with SIGTERM when it shuts down: a normal stop.
+    stopped_by_host_sigterm = True
+
+    def __init__(self, section: Mapping[str, Any], *, sample_period_s: float) -> None:
+        super().__init__(section, sample_period_s=sample_period_s)
+        self.config = parse_section(self.section)
+        self.channels = tuple(self.config.channels)
+        if len(self.channels) != 3:
+            raise HalError(
+                f"backend.linuxcnc.channels: got {list(self.channels)}; expected three names "
+                f"(force, position, feed), e.g. [force_n, position_mm, feed_mm_min]"
+            )
+        self._hal: ModuleType | None = None
+        self._comp: Any = None
+        self._t0_ns = 0
+        self._seq = -1
+        self._beat = False
+        self._read_ns = 0
+        self._latencies_ns: list[int] = []
+        self._commanded = False
+        self._late_samples = 0
+        self._reads = 0
+        self._armed = False
+        self._arm_deadline = 0.0
+
+    # -- lifecycle hooks ---------------------------------------------------------
+    def _configure(self) -> None:
+        self._hal = hal = linuxcnc_hal(self.config.python_dir)
+        name = self.config.component
+        try:
+            comp = hal.component(name)
+        except Exception as err:  # _hal raises RuntimeError (no HAL running, name taken)
+            raise HalError(
+                f"backend.linuxcnc: cannot create HAL component {name!r} ({err}); "
+                f"expected a running LinuxCNC (arsc-rt is started by its HAL file with loadusr -Wn {name})"
+            ) from err
+        f, b = hal.HAL_FLOAT, hal.HAL_BIT
+        for pin, kind, direction in (
+            ("force", f, hal.HAL_IN), ("feed", f, hal.HAL_IN), ("position", f, hal.HAL_IN),
+            ("enable", b, hal.HAL_IN), ("setpoint", f, hal.HAL_IN),
+            ("adaptive-feed", f, hal.HAL_OUT), ("feed-hold", b, hal.HAL_OUT), ("fault", b, hal.HAL_OUT),
+            ("heartbeat", b, hal.HAL_OUT), ("active", b, hal.HAL_OUT), ("watchdog-ok", b, hal.HAL_IN),
+        ):
+            comp.newpin(pin, kind, direction)
+        comp["feed-hold"] = True
+        comp.ready()
+        self._comp = comp
+
+    def _activate(self) -> None:
+        self._seq = -1
+        self._commanded = False
+        self._armed = False
+        self._arm_deadline = time.monotonic() + self.config.arm_timeout_s
+        wait_s = self.config.wait_for_enable_s
+        if wait_s > 0:
+            self._wait_for_enable(wait_s)
+
+    def _wait_for_enable(self, wait_s: float) -> None:
+        """Heartbeat on, adaptive-feed 0, until the program raises the enable pin."""
+        comp = self._live()
+        comp["adaptive-feed"] = 0.0
+        end = time.monotonic() + wait_s
+        while not comp["enable"]:
+            if time.monotonic() > end:
+                raise HalError(
+                    f"backend.linuxcnc.wait_for_enable_s: the enable pin {self.config.component}.enable stayed "
+                    f"low for {wait_s:g} s; expected the program to switch control on (M62/M64)"
+                )
+            self._beat_once(comp)
+            time.sleep(self.sample_period_s)
+
+    def _beat_once(self, comp: Any) -> None:
+        """Toggle the heartbeat; arm the watchdog (pulse ``active``) until it reports ok."""
+        self._beat = not self._beat
+        comp["heartbeat"] = self._beat
+        if not self.config.watchdog:
+            comp["active"] = True
+            return
+        ok = bool(comp["watchdog-ok"])
+        if self._armed:
+            if not ok:
+                raise HalError(
+                    f"backend.linuxcnc: LinuxCNC's watchdog dropped {self.config.component}.watchdog-ok (the "
+                    f"heartbeat missed its timeout: the daemon stalled); HAL holds the feed"
+                )
+            return
+        if ok and comp["active"]:
+            self._armed = True
+            return
+        if time.monotonic() > self._arm_deadline:
+            raise HalError(
+                f"backend.linuxcnc.arm_timeout_s: {self.config.component}.watchdog-ok stayed low for "
+                f"{self.config.arm_timeout_s:g} s; expected watchdog.ok-out netted to it and the watchdog's "
+                f"functions in the servo thread (see configs/linuxcnc/arsc.hal)"
+            )
+        comp["active"] = not comp["active"]  # a rising edge every other beat
+
+    def _deactivate(self) -> None:
+        comp = self._live()
+        comp["active"] = False
+        comp["fault"] = False
+
+    def _close(self) -> None:
+        comp, self._comp = self._comp, None
+        if comp is not None:
+            try:
+                comp["active"] = False
+                comp["adaptive-feed"] = 0.0
+                comp.exit()
+            except Exception:
+                pass  # HAL is already gone (LinuxCNC shut down first)
+
+    # -- I/O hooks ---------------------------------------------------------------
+    def _read(self) -> Sample:
+        comp = self._live()
+        period_ns = self.sample_period_s * 1e9
+        now = time.monotonic_ns()
+        if self._seq < 0:
+            self._t0_ns, seq = now, 0
+        else:
+            # Like a DAQ, a sample is there once per period: a caller that reads faster (the
+            # learning cut's loop) waits for it; one that reads on its own deadlines never does.
+            due = self._t0_ns + (self._seq + 1) * period_ns
+            if due - now > period_ns / 2:
+                time.sleep((due - now) / 1e9)
+                now = time.monotonic_ns()
+            seq = max(self._seq + 1, round((now - self._t0_ns) / period_ns))
+            self._late_samples += seq - self._seq - 1
+        self._seq = seq
+        cfg = self.config
+        try:
+            force = float(comp["force"]) * cfg.force_scale_n
+            position = float(comp["position"]) * cfg.units_mm
+            feed = float(comp["feed"]) * cfg.units_mm * 60.0
+            self._beat_once(comp)
+        except HalError:
+            raise
+        except Exception as err:
+            raise HalError(f"backend.linuxcnc: HAL pin access failed ({err})") from err
+        low, high = cfg.value_range
+        values = tuple(v if low <= v <= high else math.nan for v in (force, position, feed))
+        self._read_ns = time.perf_counter_ns()
+        self._reads += 1
+        return Sample(seq * self.sample_period_s, seq, values)
+
+    def _write(self, command: tuple[float, ...]) -> None:
+        comp = self._live()
+        value = min(max(command[0], 0.0), 1.0)
+        safe = value == self.safe_command()[0]
+        try:
+            comp["adaptive-feed"] = value
+            comp["feed-hold"] = safe
+            if not safe:
+                self._commanded = True
+                comp["fault"] = False
+            elif self._commanded and self.state.value == "active":
+                comp["fault"] = True
+        except Exception as err:
+            raise HalError(f"backend.linuxcnc: HAL pin access failed ({err})") from err
+        if self._read_ns and len(self._latencies_ns) < _MAX_LATENCIES:
+            self._latencies_ns.append(time.perf_counter_ns() - self._read_ns)
+
+    # -- the operation ---------------------------------------------------------------
+    def program_enabled(self) -> bool:
+        """The enable pin: the program has switched control on for this operation."""
+        return bool(self._live()["enable"])
+
+    def program_setpoint(self) -> float | None:
+        """The set point pin in N, or None (pin off, or <= 0: the job's own set point)."""
+        if not self.config.setpoint_pin:
+            return None
+        value = float(self._live()["setpoint"])
+        return value if math.isfinite(value) and value > 0 else None
+
+    def manual_command(self) -> tuple[float, ...]:
+        """While the program has control off: ``manual_adaptive_feed`` (1 = the programmed F)."""
+        return (float(self.config.manual_adaptive_feed),)
+
+    def stats(self) -> dict[str, float | int]:
+        lat = sorted(self._latencies_ns)
+        out: dict[str, float | int] = {"reads": self._reads, "late_samples": self._late_samples,
+                                       "writes_timed": len(lat)}
+        if lat:
+            out["write_latency_p50_us"] = lat[len(lat) // 2] / 1e3
+            out["write_latency_p99_us"] = lat[min(len(lat) - 1, int(0.99 * len(lat)))] / 1e3
+            out["write_latency_max_us"] = lat[-1] / 1e3
+        return out
+
+    def _live(self) -> Any:
+        if self._comp is None:
+            raise HalError("backend.linuxcnc: the HAL component is not open")
+        return self._comp

@@ -1,0 +1,251 @@
+"""Run the test mill of ``configs/linuxcnc`` under the real LinuxCNC (linuxcnc-uspace), once.
+
+Used by the LinuxCNC tests and by ``bench/bench_linuxcnc.py``. One :func:`run_machine` call:
+
+1. copies ``configs/linuxcnc`` into a fresh writable folder (LinuxCNC writes ``sim.var``
+   there) and edits the copy's INI: the daemon command, the job, the G-code, the force
+   simulation, the trace file;
+2. runs ``linuxcnc -r arsc_mill.ini`` as root with ``RTAPI_UID`` naming a non-root user
+   (created with ``useradd`` if missing) and ``RTAPI_FIFO_PATH`` in a folder that user owns;
+3. waits for the DISPLAY program (``run_job.py``) to end the session, then runs
+   ``halrun -U`` with the same variables.
+
+Only one LinuxCNC may run per host (fixed lock file and shared-memory keys): every run holds
+an exclusive ``flock`` on :data:`LOCK_PATH` for its whole length, across processes.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import pwd
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG_DIR = ROOT / "configs" / "linuxcnc"
+JOB = ROOT / "configs" / "linuxcnc_mill.yaml"
+LOCK_PATH = Path(tempfile.gettempdir()) / "arsc-rt-linuxcnc.lock"
+RTAPI_USER = "arsc-rtapi"
+SERVO_PERIOD_S = 0.001
+#: Columns of trace.hal's sampler, in order.
+TRACE_COLUMNS = ("vel", "adaptive_feed", "force", "x", "watchdog_ok", "active", "heartbeat")
+
+
+def unavailable_reason() -> str | None:
+    """Why LinuxCNC cannot run here (None = it can)."""
+    for tool in ("linuxcnc", "halrun", "halsampler"):
+        if shutil.which(tool) is None:
+            return (f"{tool} not found: the linuxcnc-uspace package is not installed and `make linuxcnc` "
+                    f"could not install it here")
+    if os.geteuid() != 0 and not os.environ.get("RTAPI_UID"):
+        return "LinuxCNC's rtapi_app needs root (with RTAPI_UID) on this host; the tests run as a normal user"
+    return None
+
+
+def rtapi_uid() -> int:
+    """The uid rtapi_app falls back to: RTAPI_UID if set, else the user RTAPI_USER (created if missing)."""
+    if os.environ.get("RTAPI_UID"):
+        return int(os.environ["RTAPI_UID"])
+    try:
+        return pwd.getpwnam(RTAPI_USER).pw_uid
+    except KeyError:
+        subprocess.run(["useradd", "--system", "--no-create-home", "--shell", "/usr/sbin/nologin", RTAPI_USER],
+                       check=True, capture_output=True)
+        return pwd.getpwnam(RTAPI_USER).pw_uid
+
+
+@contextmanager
+def machine_lock() -> Iterator[None]:
+    with open(LOCK_PATH, "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def set_ini(text: str, section: str, key: str, value: object) -> str:
+    """``text`` with ``KEY = value`` in ``[section]`` (replaced, or added at the section's end)."""
+    lines = text.splitlines()
+    start = lines.index(f"[{section}]")
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("[")), len(lines))
+    for i in range(start + 1, end):
+        if lines[i].split("=", 1)[0].strip() == key and not lines[i].lstrip().startswith("#"):
+            lines[i] = f"{key} = {value}"
+            break
+    else:
+        lines.insert(end, f"{key} = {value}")
+    return "\n".join(lines) + "\n"
+
+
+@dataclass
+class MachineRun:
+    folder: Path
+    returncode: int
+    output: str
+    result: dict[str, object]
+    trace: np.ndarray | None
+    run_dir: Path
+    wall_s: float
+    daemon_pid: int | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict[str, object]:
+        return json.loads((self.run_dir / "summary.json").read_text())
+
+    def column(self, name: str) -> np.ndarray:
+        assert self.trace is not None
+        return self.trace[:, 1 + TRACE_COLUMNS.index(name)]
+
+
+def read_trace(path: Path) -> np.ndarray | None:
+    """halsampler -t output as an array: column 0 the sample number, then TRACE_COLUMNS."""
+    if not path.exists():
+        return None
+    rows = []
+    for line in path.read_text().splitlines():
+        parts = line.split()
+        if len(parts) == 1 + len(TRACE_COLUMNS):
+            try:
+                rows.append([float(v) for v in parts])
+            except ValueError:
+                continue
+    return np.asarray(rows) if rows else None
+
+
+def run_machine(
+    tmp: Path,
+    *,
+    job: Path = JOB,
+    program: str | None = None,
+    mode: str = "run",
+    sim: Mapping[str, object] | None = None,
+    display: Mapping[str, object] | None = None,
+    job_edits: Mapping[str, object] | None = None,
+    trace: bool = True,
+    timeout_s: float = 240.0,
+    kill_daemon_at_x: float | None = None,
+) -> MachineRun:
+    """One LinuxCNC session on the test mill; see the module docstring.
+
+    ``program``: G-code text (default: the shipped job.ngc). ``sim``/``display``: keys of the
+    INI's ``[ARSC_SIM]``/``[DISPLAY]``. ``job_edits``: dotted keys set in a copy of ``job``.
+    ``kill_daemon_at_x``: SIGKILL the daemon once the trace's X passes this position.
+    """
+    import yaml
+
+    folder = tmp / "machine"
+    shutil.copytree(CONFIG_DIR, folder)
+    run_dir = tmp / ("learn.yaml" if mode == "learn" else "run")
+    job_doc = yaml.safe_load(Path(job).read_text())
+    for key, value in (job_edits or {}).items():
+        node = job_doc
+        *parents, last = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[last] = value
+    job_copy = folder / "job.yaml"
+    job_copy.write_text(yaml.safe_dump(job_doc, sort_keys=False))
+    if program is not None:
+        (folder / "job.ngc").write_text(program)
+    bin_dir = Path(sys.executable).parent
+    ini = (folder / "arsc_mill.ini").read_text()
+    ini = set_ini(ini, "ARSC", "DAEMON", bin_dir / "arsc-rt")
+    ini = set_ini(ini, "ARSC", "MODE", mode)
+    ini = set_ini(ini, "ARSC", "JOB", job_copy)
+    ini = set_ini(ini, "ARSC", "OUT", run_dir)
+    ini = set_ini(ini, "ARSC_SIM", "PYTHON", sys.executable)
+    trace_path = folder / "trace.txt"
+    result_path = folder / "result.json"
+    ini = set_ini(ini, "DISPLAY", "TRACE", trace_path if trace else "")
+    ini = set_ini(ini, "DISPLAY", "RESULT", result_path)
+    for key, value in (sim or {}).items():
+        ini = set_ini(ini, "ARSC_SIM", key, value)
+    for key, value in (display or {}).items():
+        ini = set_ini(ini, "DISPLAY", key, value)
+    (folder / "arsc_mill.ini").write_text(ini)
+    fifo_dir = Path(tempfile.mkdtemp(prefix="arsc-rtapi-"))
+    uid = rtapi_uid()
+    os.chown(fifo_dir, uid, -1)
+    env = dict(os.environ, RTAPI_UID=str(uid), RTAPI_FIFO_PATH=str(fifo_dir / "rtapi_fifo"), HOME=str(folder))
+    env.pop("DISPLAY", None)
+    notes: list[str] = []
+    daemon_pid = None
+    with machine_lock():
+        subprocess.run(["halrun", "-U"], env=env, capture_output=True, timeout=30)  # a previous session's leftovers
+        t0 = time.monotonic()
+        log = open(folder / "linuxcnc.log", "w+")
+        proc = subprocess.Popen(["linuxcnc", "-r", str(folder / "arsc_mill.ini")], cwd=folder, env=env,
+                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            if kill_daemon_at_x is not None:
+                daemon_pid = _kill_at(proc, trace_path, kill_daemon_at_x, str(bin_dir / "arsc-rt"), timeout_s)
+                if daemon_pid is None:
+                    notes.append("the daemon was not killed (X never reached, or no daemon found)")
+            proc.wait(timeout=max(1.0, timeout_s - (time.monotonic() - t0)))
+        except subprocess.TimeoutExpired:
+            notes.append(f"LinuxCNC did not end within {timeout_s} s; killed")
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        finally:
+            wall = time.monotonic() - t0
+            subprocess.run(["halrun", "-U"], env=env, capture_output=True, timeout=30)
+            shutil.rmtree(fifo_dir, ignore_errors=True)
+        log.seek(0)
+        output = log.read()
+        log.close()
+    result = json.loads(result_path.read_text()) if result_path.exists() else {}
+    return MachineRun(folder, proc.returncode, output, result, read_trace(trace_path), run_dir, wall,
+                      daemon_pid, notes)
+
+
+def _daemon_pid(exe: str) -> int | None:
+    """The pid of the running arsc-rt daemon (its command line starts with the venv's arsc-rt)."""
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            cmd = (Path("/proc") / entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if any(part.decode(errors="replace") == exe for part in cmd[:2]):
+            return int(entry)
+    return None
+
+
+def _kill_at(proc: subprocess.Popen[bytes], trace_path: Path, x_mm: float, exe: str, timeout_s: float) -> int | None:
+    """SIGKILL the daemon once the trace file's newest X is past ``x_mm``."""
+    end = time.monotonic() + timeout_s
+    col = 1 + TRACE_COLUMNS.index("x")
+    while time.monotonic() < end and proc.poll() is None:
+        time.sleep(0.05)
+        try:
+            with open(trace_path, "rb") as fh:
+                fh.seek(0, os.SEEK_END)
+                size = fh.tell()
+                fh.seek(max(0, size - 400))
+                lines = fh.read().decode(errors="replace").splitlines()
+        except OSError:
+            continue
+        if len(lines) < 2:
+            continue
+        parts = lines[-2].split()
+        if len(parts) != 1 + len(TRACE_COLUMNS) or float(parts[col]) < x_mm:
+            continue
+        pid = _daemon_pid(exe)
+        if pid is not None:
+            os.kill(pid, signal.SIGKILL)
+        return pid
+    return None
