@@ -26,8 +26,10 @@ pin                   type   dir  meaning
 Arming: LinuxCNC's ``watchdog`` starts monitoring on a rising edge of its ``enable-in``, seen
 by its servo-thread function; the daemon may become ready before the threads run, so it pulses
 ``active`` with the heartbeat until ``watchdog-ok`` comes up (within ``arm_timeout_s``), then
-holds it high. A later drop of ``watchdog-ok`` (the heartbeat missed the timeout: the daemon
-stalled) is a fault: ``read()`` raises :class:`HalError`, and HAL already holds the feed.
+holds it high. A later drop of ``watchdog-ok`` means the heartbeat missed the timeout (the
+daemon stalled) and HAL held the feed: with ``watchdog_trip: rearm`` the daemon, running again,
+logs it, counts it (``watchdog_trips`` in :meth:`stats`) and re-arms; with ``fault``, ``read()``
+raises :class:`HalError`.
 
 Channels: ``force_n``, ``position_mm`` and ``feed_mm_min`` (from ``feed`` × ``units_mm`` × 60).
 The command is the adaptive-feed fraction itself: in the job, ``actuator.min_v: 0``,
@@ -56,14 +58,19 @@ import importlib.util
 import math
 import os
 import sys
+import threading
 import time
 from collections.abc import Mapping
 from types import ModuleType
 from typing import Any
 
+import structlog
+
 from arsc_rt.config.schema import LinuxcncSection
-from hal.base import Backend, BackendUnavailable, HalError, Sample
+from hal.base import Backend, BackendUnavailable, HalError, Operation, Sample
 from hal.base import parse_section as base_parse_section
+
+log = structlog.get_logger(__name__)
 
 DEFAULT_PYTHON_DIR = "/usr/lib/python3/dist-packages"
 
@@ -133,6 +140,10 @@ class LinuxcncBackend(Backend):
         self._reads = 0
         self._armed = False
         self._arm_deadline = 0.0
+        self._trips = 0
+        self._operation = Operation(enabled=False)
+        self._raised_tid: int | None = None
+        self._raised_from: tuple[int, int] | None = None
 
     # -- lifecycle hooks ---------------------------------------------------------
     def _configure(self) -> None:
@@ -158,6 +169,7 @@ class LinuxcncBackend(Backend):
         self._comp = comp
 
     def _activate(self) -> None:
+        self._raise_priority()
         self._seq = -1
         self._commanded = False
         self._armed = False
@@ -165,6 +177,31 @@ class LinuxcncBackend(Backend):
         wait_s = self.config.wait_for_enable_s
         if wait_s > 0:
             self._wait_for_enable(wait_s)
+
+    def _raise_priority(self) -> None:
+        """SCHED_FIFO for the thread that activates (and, in a learning cut, samples): its heartbeat
+        must not miss the watchdog's timeout while the host is busy. Not permitted: left as is."""
+        prio = self.config.sched_fifo_priority
+        if prio <= 0 or self._raised_tid is not None:
+            return
+        try:
+            before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (OSError, AttributeError):
+            return
+        self._raised_tid, self._raised_from = threading.get_native_id(), before
+
+    def _restore_priority(self) -> None:
+        """Another thread samples (the runtime's sampler thread, with its own priority): the
+        activating thread goes back to its former scheduling."""
+        tid, before = self._raised_tid, self._raised_from
+        self._raised_tid = self._raised_from = None
+        if tid is None or before is None:
+            return
+        try:
+            os.sched_setscheduler(tid, before[0], os.sched_param(before[1]))
+        except OSError:
+            pass  # the thread has ended
 
     def _wait_for_enable(self, wait_s: float) -> None:
         """Heartbeat on, adaptive-feed 0, until the program raises the enable pin."""
@@ -189,12 +226,19 @@ class LinuxcncBackend(Backend):
             return
         ok = bool(comp["watchdog-ok"])
         if self._armed:
-            if not ok:
+            if ok:
+                return
+            if self.config.watchdog_trip == "fault":
                 raise HalError(
                     f"backend.linuxcnc: LinuxCNC's watchdog dropped {self.config.component}.watchdog-ok (the "
                     f"heartbeat missed its timeout: the daemon stalled); HAL holds the feed"
                 )
-            return
+            # The daemon stalled past the timeout and HAL held the feed; it runs again: re-arm.
+            self._armed = False
+            self._trips += 1
+            self._arm_deadline = time.monotonic() + self.config.arm_timeout_s
+            log.warning("linuxcnc_watchdog_tripped", trips=self._trips, sample=self._seq,
+                        note="the heartbeat missed the watchdog timeout; HAL held the feed; re-arming")
         if ok and comp["active"]:
             self._armed = True
             return
@@ -224,6 +268,8 @@ class LinuxcncBackend(Backend):
     # -- I/O hooks ---------------------------------------------------------------
     def _read(self) -> Sample:
         comp = self._live()
+        if self._raised_tid is not None and self._raised_tid != threading.get_native_id():
+            self._restore_priority()
         period_ns = self.sample_period_s * 1e9
         now = time.monotonic_ns()
         if self._seq < 0:
@@ -243,6 +289,8 @@ class LinuxcncBackend(Backend):
             force = float(comp["force"]) * cfg.force_scale_n
             position = float(comp["position"]) * cfg.units_mm
             feed = float(comp["feed"]) * cfg.units_mm * 60.0
+            enabled = bool(comp["enable"])
+            setpoint = float(comp["setpoint"]) if cfg.setpoint_pin else 0.0
             self._beat_once(comp)
         except HalError:
             raise
@@ -250,6 +298,10 @@ class LinuxcncBackend(Backend):
             raise HalError(f"backend.linuxcnc: HAL pin access failed ({err})") from err
         low, high = cfg.value_range
         values = tuple(v if low <= v <= high else math.nan for v in (force, position, feed))
+        op = self._operation
+        sp = setpoint if math.isfinite(setpoint) and setpoint > 0 else None
+        if op.enabled != enabled or op.setpoint != sp:
+            self._operation = Operation(enabled=enabled, setpoint=sp)
         self._read_ns = time.perf_counter_ns()
         self._reads += 1
         return Sample(seq * self.sample_period_s, seq, values)
@@ -272,16 +324,9 @@ class LinuxcncBackend(Backend):
             self._latencies_ns.append(time.perf_counter_ns() - self._read_ns)
 
     # -- the operation ---------------------------------------------------------------
-    def program_enabled(self) -> bool:
-        """The enable pin: the program has switched control on for this operation."""
-        return bool(self._live()["enable"])
-
-    def program_setpoint(self) -> float | None:
-        """The set point pin in N, or None (pin off, or <= 0: the job's own set point)."""
-        if not self.config.setpoint_pin:
-            return None
-        value = float(self._live()["setpoint"])
-        return value if math.isfinite(value) and value > 0 else None
+    def operation(self) -> Operation:
+        """The enable and set point pins as of the newest sample (a set point <= 0 = the job's own)."""
+        return self._operation
 
     def manual_command(self) -> tuple[float, ...]:
         """While the program has control off: ``manual_adaptive_feed`` (1 = the programmed F)."""
@@ -290,7 +335,7 @@ class LinuxcncBackend(Backend):
     def stats(self) -> dict[str, float | int]:
         lat = sorted(self._latencies_ns)
         out: dict[str, float | int] = {"reads": self._reads, "late_samples": self._late_samples,
-                                       "writes_timed": len(lat)}
+                                       "watchdog_trips": self._trips, "writes_timed": len(lat)}
         if lat:
             out["write_latency_p50_us"] = lat[len(lat) // 2] / 1e3
             out["write_latency_p99_us"] = lat[min(len(lat) - 1, int(0.99 * len(lat)))] / 1e3

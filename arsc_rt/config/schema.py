@@ -464,6 +464,12 @@ class LinuxcncSection(Strict):
     #: The HAL file arms LinuxCNC's watchdog on the heartbeat and nets watchdog.ok-out to the
     #: component's watchdog-ok pin: arm it at start and fault when it drops.
     watchdog: bool = True
+    #: SCHED_FIFO priority of the thread that activates the backend (it beats the heartbeat
+    #: until sampling starts, and samples in a learning cut); 0 = leave it; ignored if not permitted.
+    sched_fifo_priority: Annotated[int, Field(ge=0, le=99)] = 70
+    #: After the watchdog tripped (the daemon stalled past its timeout, HAL held the feed):
+    #: re-arm it and go on, or fault the run.
+    watchdog_trip: Literal["rearm", "fault"] = "rearm"
     #: Seconds after activation within which the watchdog must report ok.
     arm_timeout_s: PositiveFloat = 2.0
     #: The folder holding LinuxCNC's Python extension ``_hal`` (Debian's python3 dist-packages).

@@ -54,9 +54,9 @@ control:
                max_compensator_radius: 1.0, robust_gain_margin: 0.25}
   gain_update_every: 1
 
-# The sampler as a thread of the daemon: the daemon's process is the HAL component's, which
-# LinuxCNC signals at shutdown.
-timing: {sample_rate_hz: 400, estimator_budget_s: 0.140, gain_budget_s: 0.050, sampler: thread}
+# The sampler in its own process (its wake-ups, and so the heartbeat, do not wait for the GIL):
+# that process owns the HAL component, and LinuxCNC's SIGTERM to it at shutdown is an orderly stop.
+timing: {sample_rate_hz: 400, estimator_budget_s: 0.140, gain_budget_s: 0.050, sampler: process}
 
 safety:
   hard_force_limit_n: 300.0
@@ -82,9 +82,9 @@ record: {dir: runs, flush_rows: 20, raw_samples: false, figures: false}
 run: {settle_s: 10.0, max_time_s: 3600.0}
 
 commission:
-  # One learning cut on the job's own path (the machine runs job.ngc while arsc-rt excites the
-  # feed): the depth there goes 0.2 -> 1.0 mm, so the cut covers the job's range.
-  depths_mm: null
+  # One learning cut at the job's starting depth, 0.2 mm (learn.ngc: a long pass at constant
+  # depth; the operator sets it up); the design covers the job's depths 0.2 to 1.0 mm around it.
+  depths_mm: [0.2]
   depth_range_mm: [0.2, 1.0]
   material_factor: 1.5
   parameter_uncertainty: 0.25

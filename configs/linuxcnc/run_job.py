@@ -14,7 +14,9 @@ module, so it runs under the Python that module was built for (Debian's ``/usr/b
   (``idle``/``error``/``timeout``/``daemon_gone``) and LinuxCNC's error messages;
 - ``TIMEOUT_S``: give up after this many seconds (abort, exit 1);
 - ``STOP_WHEN_GONE``: a HAL component name; when it leaves HAL (a learning cut that
-  finished), abort the program and exit 0.
+  finished), abort the program and exit 0;
+- ``HOLD_PIN``, ``HOLD_S``: a bit pin that must stay true once it was (the fallback's select:
+  the daemon is alive and active); if it is false for ``HOLD_S`` s, abort and exit 1 (``held``).
 """
 
 import json
@@ -40,8 +42,9 @@ def main() -> int:
     trace, result_path = get("TRACE"), get("RESULT")
     timeout_s = float(get("TIMEOUT_S", "300"))
     stop_when_gone = get("STOP_WHEN_GONE")
+    hold_pin, hold_s = get("HOLD_PIN"), float(get("HOLD_S", "0.5"))
     s, c, e = linuxcnc.stat(), linuxcnc.command(), linuxcnc.error_channel()
-    if stop_when_gone:
+    if stop_when_gone or hold_pin:
         # hal.component_exists needs a component of this process.
         me = hal.component("run_job")
         me.ready()
@@ -88,6 +91,7 @@ def main() -> int:
         wait(lambda: s.interp_state != linuxcnc.INTERP_IDLE, 5)
         end = "timeout"
         deadline = t_start + timeout_s
+        was_on, off_since = False, None
         while time.monotonic() < deadline:
             s.poll()
             drain_errors()
@@ -98,6 +102,15 @@ def main() -> int:
                 c.abort()
                 end = "daemon_gone"
                 break
+            if hold_pin:
+                on = bool(hal.get_value(hold_pin))
+                now = time.monotonic()
+                was_on = was_on or on
+                off_since = None if on or not was_on else (off_since or now)
+                if off_since is not None and now - off_since >= hold_s:
+                    c.abort()
+                    end = "held"
+                    break
             time.sleep(0.005)
         t_end = time.monotonic()
         if end == "timeout":

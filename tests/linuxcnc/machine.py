@@ -148,7 +148,7 @@ def run_machine(
 
     folder = tmp / "machine"
     shutil.copytree(CONFIG_DIR, folder)
-    run_dir = tmp / ("learn.yaml" if mode == "learn" else "run")
+    run_dir = tmp / ({"learn": "learned.yaml", "tune": "tuned.yaml"}.get(mode, "run"))
     job_doc = yaml.safe_load(Path(job).read_text())
     for key, value in (job_edits or {}).items():
         node = job_doc
@@ -189,6 +189,9 @@ def run_machine(
         log = open(folder / "linuxcnc.log", "w+")
         proc = subprocess.Popen(["linuxcnc", "-r", str(folder / "arsc_mill.ini")], cwd=folder, env=env,
                                 stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        import threading
+
+        threading.Thread(target=raise_rtapi_threads, args=(proc,), daemon=True).start()
         try:
             if kill_daemon_at_x is not None:
                 daemon_pid = _kill_at(proc, trace_path, kill_daemon_at_x, str(bin_dir / "arsc-rt"), timeout_s)
@@ -200,6 +203,10 @@ def run_machine(
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
         finally:
+            # A daemon that left HAL may still be working (`arsc-rt tune` designs after its learning cut).
+            end = time.monotonic() + 120.0
+            while _daemon_pid(str(bin_dir / "arsc-rt")) is not None and time.monotonic() < end:
+                time.sleep(0.1)
             wall = time.monotonic() - t0
             subprocess.run(["halrun", "-U"], env=env, capture_output=True, timeout=30)
             shutil.rmtree(fifo_dir, ignore_errors=True)
@@ -209,6 +216,42 @@ def run_machine(
     result = json.loads(result_path.read_text()) if result_path.exists() else {}
     return MachineRun(folder, proc.returncode, output, result, read_trace(trace_path), run_dir, wall,
                       daemon_pid, notes)
+
+
+#: SCHED_FIFO priority given to rtapi_app's threads (LinuxCNC's servo thread among them).
+RTAPI_PRIORITY = 90
+
+
+def raise_rtapi_threads(proc: subprocess.Popen[bytes], until_s: float = 6.0) -> None:
+    """Give rtapi_app's threads SCHED_FIFO, as they have on a realtime kernel.
+
+    On a kernel without PREEMPT_RT, LinuxCNC's uspace build runs its threads as ordinary ones
+    ("POSIX non-realtime"). On a busy host the servo thread is then late and catches up in a
+    burst of back-to-back periods: in HAL time the daemon's heartbeat seems to stop (the
+    watchdog trips) though it never did. Run in a thread: it watches for new rtapi_app
+    threads (the servo thread starts after the HAL files) for ``until_s`` seconds.
+    """
+    end = time.monotonic() + until_s
+    done: set[int] = set()
+    while time.monotonic() < end and proc.poll() is None:
+        for entry in os.listdir("/proc"):
+            if not entry.isdigit():
+                continue
+            try:
+                if (Path("/proc") / entry / "comm").read_text().strip() != "rtapi_app":
+                    continue
+                tids = [int(t) for t in os.listdir(Path("/proc") / entry / "task")]
+            except OSError:
+                continue
+            for tid in tids:
+                if tid in done:
+                    continue
+                try:
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(RTAPI_PRIORITY))
+                    done.add(tid)
+                except OSError:
+                    pass
+        time.sleep(0.02)
 
 
 def _daemon_pid(exe: str) -> int | None:
