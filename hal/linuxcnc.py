@@ -57,6 +57,7 @@ import importlib.machinery
 import importlib.util
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -103,11 +104,19 @@ def linuxcnc_hal(python_dir: str = DEFAULT_PYTHON_DIR) -> ModuleType:
         )
     spec = importlib.util.spec_from_file_location("_hal", paths[0])
     assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
+    # Initializing the extension sets SIGTERM (and SIGINT) to raise KeyboardInterrupt; the
+    # daemon's own handlers (SIGTERM = an orderly stop) are put back.
+    main = threading.current_thread() is threading.main_thread()
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)} if main else {}
     try:
+        module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
     except ImportError as err:
         raise BackendUnavailable(f"backend.linuxcnc: cannot load {paths[0]} ({err})") from err
+    finally:
+        for sig, handler in saved.items():
+            if handler is not None:
+                signal.signal(sig, handler)
     sys.modules["_hal"] = module
     return module
 

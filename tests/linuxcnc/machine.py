@@ -268,6 +268,19 @@ def _daemon_pid(exe: str) -> int | None:
     return None
 
 
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = (Path("/proc") / entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(entry))
+    return out
+
+
 def _kill_at(proc: subprocess.Popen[bytes], trace_path: Path, x_mm: float, exe: str, timeout_s: float) -> int | None:
     """SIGKILL the daemon once the trace file's newest X is past ``x_mm``."""
     end = time.monotonic() + timeout_s
@@ -289,6 +302,24 @@ def _kill_at(proc: subprocess.Popen[bytes], trace_path: Path, x_mm: float, exe: 
             continue
         pid = _daemon_pid(exe)
         if pid is not None:
-            os.kill(pid, signal.SIGKILL)
+            # The whole daemon at once: its sampler process (which owns the HAL component) too,
+            # so nothing of arsc-rt writes a last feed hold: only HAL's fallback can stop the motion.
+            for victim in [*_children(pid), pid]:
+                try:
+                    os.kill(victim, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
         return pid
     return None
+
+
+def program(*body: str) -> str:
+    """A G-code program on the test mill: approach at X-5 in the air, ``body``, retract, end."""
+    head = ["G21 G17 G90 G94 G61", "G0 Z5", "G0 X-5 Y0", "G0 Z0"]
+    tail = ["G0 Z5", "M52 P0", "M65 P0", "M2"]
+    return "\n".join([*head, *body, *tail]) + "\n"
+
+
+def first_index(mask: np.ndarray, start: int = 0) -> int | None:
+    hits = np.nonzero(mask[start:])[0]
+    return int(hits[0]) + start if hits.size else None

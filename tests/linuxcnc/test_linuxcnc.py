@@ -1,0 +1,136 @@
+"""arsc-rt as the HAL component of a real LinuxCNC (linuxcnc-uspace) driving motion.adaptive-feed.
+
+Every test starts the headless test mill of configs/linuxcnc (trivkins XYZ, 1 ms servo
+thread) with forcesim.py as its force sensor and the commissioned job
+configs/linuxcnc_mill.yaml, runs a G-code program through run_job.py and reads back the
+daemon's record and the servo-rate HAL trace (halsampler on trace.hal's sampler). Timing is
+measured in HAL servo periods, not in Python. One LinuxCNC per host: run_machine holds a lock.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from tests.linuxcnc.machine import SERVO_PERIOD_S, first_index, program, run_machine
+
+pytestmark = pytest.mark.usefixtures("linuxcnc_ok")
+
+#: The seed job's depth profile (0.2 -> 1.0 -> 0.2 mm), compressed onto a 300 mm pass.
+SHORT_PROFILE = "0,0.2 150,1.0 300,0.2"
+
+
+def rows(run) -> list[dict[str, str]]:
+    with open(run.run_dir / "steps.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_a_gcode_job_under_linuxcnc_regulates_the_force_through_adaptive_feed(tmp_path):
+    run = run_machine(
+        tmp_path, program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
+        sim={"DEPTH_PROFILE": SHORT_PROFILE, "SEED": 3}, job_edits={"run.settle_s": 6.0}, timeout_s=60,
+    )
+    assert run.returncode == 0, run.output[-2000:]
+    assert run.result["end"] == "idle"
+    summary = run.summary()
+    assert summary["final_state"] == "FINALIZED", summary.get("fault")
+    assert summary["backend"] == "linuxcnc"
+    assert len(rows(run)) > 60
+    # Force regulation after the soft entry, over the whole depth change (the acceptance bars).
+    assert summary["error_samples"] > 40
+    assert summary["error_rms_pct"] <= 3.0, summary
+    assert summary["error_max_pct"] <= 10.0, summary
+    # M52 P1 was active: on the pass, motion's velocity is adaptive-feed x F (60 mm/s).
+    vel, af, x = run.column("vel"), run.column("adaptive_feed"), run.column("x")
+    cut = (x > 20) & (x < 280)
+    assert cut.sum() > 2000
+    assert 0.05 < np.median(af[cut]) < 0.95
+    steady = cut & (np.abs(np.gradient(vel)) < 1e-3)
+    assert np.allclose(vel[steady], 60.0 * af[steady], rtol=0.02, atol=0.05)
+    # The feed follows the depth: slowest at the deepest point.
+    deep, shallow = (x > 140) & (x < 160), (x > 20) & (x < 40)
+    assert vel[deep].mean() < 0.5 * vel[shallow].mean()
+
+
+def test_sigkill_of_the_daemon_mid_cut_stops_the_motion_in_hal_within_50_ms(tmp_path):
+    run = run_machine(
+        tmp_path, program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
+        sim={"DEPTH_PROFILE": "0,0.2 300,0.2"}, kill_daemon_at_x=120.0, timeout_s=45,
+    )
+    assert run.daemon_pid is not None, run.notes
+    assert run.result["end"] == "held"  # run_job saw the fallback take the feed
+    vel, hb, ok, af = run.column("vel"), run.column("heartbeat"), run.column("watchdog_ok"), run.column("adaptive_feed")
+    drop = first_index(np.diff(ok) < 0)
+    assert drop is not None, "the watchdog never dropped"
+    assert vel[drop] > 10.0  # mid-cut, moving
+    last_beat = np.nonzero(np.diff(hb[: drop + 1]) != 0)[0][-1] + 1
+    stop = first_index(vel <= 1e-6, drop)
+    assert stop is not None
+    assert np.all(af[drop + 1 : stop + 1] == 0.0)
+    stop_ms = (stop - last_beat) * SERVO_PERIOD_S * 1e3
+    (tmp_path / "figures.json").write_text(json.dumps({"stop_ms": stop_ms}))
+    print(f"SIGKILL: last heartbeat -> velocity 0 in {stop_ms:.0f} ms (watchdog drop after "
+          f"{(drop - last_beat) * SERVO_PERIOD_S * 1e3:.0f} ms)")
+    assert stop_ms <= 50.0
+    # ... and it stays stopped.
+    assert np.all(vel[stop:] <= 1e-6)
+
+
+def test_the_hard_force_limit_zeroes_adaptive_feed_on_the_same_sample(tmp_path):
+    run = run_machine(
+        tmp_path, program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
+        sim={"DEPTH_PROFILE": "0,0.2 300,0.2", "SPIKE_AT_X": 100, "SPIKE_N": 400, "SPIKE_S": 0.05},
+        timeout_s=45,
+    )
+    summary = run.summary()
+    assert summary["final_state"] == "FAULT"
+    fault = summary["fault"]
+    assert fault["reason"] == "hard_force_limit", fault
+    assert fault["force_n"] == pytest.approx(400.0)
+    # In HAL: adaptive-feed is 0 within one sampling period (2.5 ms) of the force crossing the
+    # limit: the daemon writes the hold in the same sample that read the force (the next sample
+    # would come 2.5 ms later still).
+    force, af = run.column("force"), run.column("adaptive_feed")
+    cross = first_index(force > 300.0)
+    zero = first_index(af == 0.0, cross)
+    assert cross is not None and zero is not None
+    assert af[cross - 1] > 0.0
+    delay_ms = (zero - cross) * SERVO_PERIOD_S * 1e3
+    print(f"hard limit: force > 300 N -> adaptive-feed 0 after {delay_ms:.0f} ms in HAL")
+    assert delay_ms <= 2.5 + 2 * SERVO_PERIOD_S * 1e3
+
+
+def test_m63_m62_switch_control_per_operation_and_m67_sets_the_force_set_point(tmp_path):
+    body = ("M64 P0", "M52 P1", "G1 X250 F3600",
+            "M63 P0", "G1 X350",                 # control off: the programmed F
+            "M62 P0", "M67 E0 Q120", "G1 X800",  # control on again, set point 120 N
+            "M63 P0")
+    run = run_machine(tmp_path, program=program(*body), sim={"DEPTH_PROFILE": "0,0.2 1000,0.2"}, timeout_s=60)
+    assert run.returncode == 0, run.output[-2000:]
+    summary = run.summary()
+    assert summary["final_state"] == "FINALIZED", summary.get("fault")
+    vel, x = run.column("vel"), run.column("x")
+    # While disabled the daemon writes adaptive-feed 1: the programmed F3600 = 60 mm/s.
+    off = (x > 270) & (x < 330)
+    assert np.median(vel[off]) == pytest.approx(60.0, rel=0.01)
+    on1, on2 = (x > 100) & (x < 230), (x > 600) & (x < 780)
+    assert np.median(vel[on1]) < 55.0 and np.median(vel[on2]) < 55.0
+    table = rows(run)
+    modes = [r["mode"] for r in table]
+    assert "PAUSED" in modes
+    first_pause = modes.index("PAUSED")
+    resumed = next(i for i in range(first_pause, len(modes)) if modes[i] == "AUTO")
+    assert all(float(r["u"]) == 1.0 for r in table[first_pause:resumed])
+    before = [r for r in table[:first_pause] if r["mode"] == "AUTO"]
+    assert float(before[-1]["reference"]) == pytest.approx(150.0)
+    after = [r for r in table[resumed:] if r["mode"] == "AUTO"]
+    assert all(float(r["reference"]) == pytest.approx(120.0) for r in after)
+    # The force follows the program's set point: 120 N on the second operation.
+    tail = np.array([float(r["output"]) for r in after[len(after) // 2 :]])
+    assert len(tail) > 10
+    assert abs(tail.mean() - 120.0) < 0.03 * 120.0
+    # Lower force, higher feed: on the same depth the second operation runs faster.
+    assert np.median(vel[on2]) > 1.1 * np.median(vel[on1]) * 120.0 / 150.0
