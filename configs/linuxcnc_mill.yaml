@@ -3,8 +3,7 @@
 #
 # Where every number of this file comes from:
 #  - model.n, m, d: chosen from data, by the hold-out simulation error of the learning cuts
-#    (n=1, m=0, d=1 is the smallest structure within 5% of the best hold-out error (0.06839 against 0.0669 for n=2,
-#    m=0, d=1));
+#    (n=1, m=0, d=1 has the smallest hold-out error (0.05282));
 #  - model.theta0: the least-squares fit of the learning cut at 0.2 mm (the job's starting
 #    depth), the rows not adapted averaged over the cuts;
 #  - model.directions: force row: the process-gain direction (every force-row parameter multiplying the feed or the
@@ -15,9 +14,9 @@
 #    process-gain range, no limit cycle under saturation and a bounded noise gain; soft entry
 #    chosen from the simulated entry peak);
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes.
-# Learning: 0.2 mm: R² 0.9966/0.9999, whiteness 0.192 (5 % bound 0.147)
+# Learning: 0.2 mm: R² 0.9976/1.0000, whiteness 0.415 (5 % bound 0.147)
 job: {name: linuxcnc_mill, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300, path_length_mm: 1000}
-setpoint: {kind: constant, value: 150.0, entry_ramp_s: 4.0}
+setpoint: {kind: constant, value: 150.0, entry_ramp_s: 2.0}
 measurement:
   outputs:
   - {kind: force_peak, channel: force_n, scale: 150.0}
@@ -33,12 +32,12 @@ model:
   inputs: 1
   regulated: [0]
   theta0:
-  - [0.466667, 0.0720196, 0.0865637]
-  - [-8.00784e-05, 0.0394795, 0.960528]
+  - [0.477967, 0.102359, 0.0542445]
+  - [-0.00358586, 0.0304786, 0.970639]
   adapt: null
   known: null
   directions:
-  - - [0.0, 0.0720196, 0.0865637]
+  - - [0.0, 0.102359, 0.0542445]
   - null
 estimator:
   dead_zone: 0.0
@@ -55,21 +54,84 @@ control:
       - {r: 0.21, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, -1.40072]
-        - [0.0, -0.166959]
+        - [g01, 0.157223]
+        - [0.0, -0.170505]
         control.structure.G1: &id002
-        - [g11, 0.918861]
+        - [g11, 1.634996]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [-1.358149]
+        - [-0.441801]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [0.221395, 3.495468]
+        - [0.375583, 2.129226]
         control.structure.Kn: &id006
         - [k]
-        setpoint.entry_ramp_s: 4.0
+        setpoint.entry_ramp_s: 2.0
+    2:
+      poles:
+      - {r: 0.0}
+      - {r: 0.3, times: 6}
+      set:
+        control.structure.G0:
+        - [g01, -1.302464]
+        - [0.0, -0.023674]
+        control.structure.G1:
+        - [g11, -0.989622]
+        - [0.0, g13]
+        control.structure.G2:
+        - [0.492375]
+        - [g22]
+        control.structure.Ky:
+        - [g31, g32]
+        control.structure.Ke:
+        - [-0.009243, -2.778242]
+        control.structure.Kn:
+        - [k]
+        setpoint.entry_ramp_s: 0.0
+    3:
+      poles:
+      - {r: 0.0}
+      - {r: 0.2, deg: 68.8, times: 3}
+      set:
+        control.structure.G0:
+        - [g01, -1.471285]
+        - [0.0, -0.181231]
+        control.structure.G1:
+        - [g11, -1.286441]
+        - [0.0, g13]
+        control.structure.G2:
+        - [1.497765]
+        - [g22]
+        control.structure.Ky:
+        - [g31, g32]
+        control.structure.Ke:
+        - [-0.487482, -2.50773]
+        control.structure.Kn:
+        - [k]
+        setpoint.entry_ramp_s: 0.0
+    4:
+      poles:
+      - {r: 0.0}
+      - {r: 0.3, deg: 51.8, times: 3}
+      set:
+        control.structure.G0:
+        - [g01, -1.187061]
+        - [0.0, -0.376315]
+        control.structure.G1:
+        - [g11, -0.920354]
+        - [0.0, g13]
+        control.structure.G2:
+        - [1.7958]
+        - [g22]
+        control.structure.Ky:
+        - [g31, g32]
+        control.structure.Ke:
+        - [0.786802, -3.515219]
+        control.structure.Kn:
+        - [k]
+        setpoint.entry_ramp_s: 0.0
   structure:
     G0: *id001
     G1: *id002
@@ -101,4 +163,4 @@ commission:
   material_factor: 1.5
   parameter_uncertainty: 0.25
   steps: 180
-  noise_n: 2.22093
+  noise_n: 1.89199

@@ -42,7 +42,11 @@ control:
   period_s: 0.15
   pole_case: 1
   pole_cases:
+    # The seed job's four cases (000 Fig. 7); `arsc-rt tune` designs each one.
     1: [{r: 0.0}, {r: 0.21, times: 6}]
+    2: [{r: 0.0}, {r: 0.3, times: 6}]
+    3: [{r: 0.0}, {r: 0.2, deg: 68.8, times: 3}]
+    4: [{r: 0.0}, {r: 0.3, deg: 51.8, times: 3}]
   structure:
     G0: [[g01, 0.5], [0.0, 0.1]]
     G1: [[g11, 1.0], [0.0, g13]]
