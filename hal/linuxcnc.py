@@ -195,6 +195,8 @@ class LinuxcncBackend(Backend):
             return
         try:
             before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            if before[0] in (os.SCHED_FIFO, os.SCHED_RR) and before[1] >= prio:
+                return  # already realtime at least as high (the runtime's sampler thread): never lowered
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
         except (OSError, AttributeError):
             return

@@ -60,7 +60,10 @@ control:
 
 # The sampler in its own process (its wake-ups, and so the heartbeat, do not wait for the GIL):
 # that process owns the HAL component, and LinuxCNC's SIGTERM to it at shutdown is an orderly stop.
-timing: {sample_rate_hz: 400, estimator_budget_s: 0.140, gain_budget_s: 0.050, sampler: process}
+# The sampler above other realtime arsc-rt daemons a shared host may run (80), under LinuxCNC's
+# servo thread (90 where it is realtime).
+timing: {sample_rate_hz: 400, estimator_budget_s: 0.140, gain_budget_s: 0.050, sampler: process,
+         realtime: {sampler_priority: 85}}
 
 safety:
   hard_force_limit_n: 300.0
