@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 OUT ?= runs/default
 JOB ?= configs/end_milling_al2024.yaml
 
-.PHONY: run test bench check clean presets
+.PHONY: run test bench check clean presets linuxcnc
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -19,7 +19,7 @@ run: $(STAMP)
 	$(BIN)/arsc-rt simulate $(JOB) --fast --out $(OUT)
 
 ## Install what the tests need and run them.
-test: $(STAMP)
+test: $(STAMP) linuxcnc
 	$(BIN)/python -m pytest -q
 
 ## Run every benchmark in bench/ and print one table.
@@ -39,3 +39,13 @@ presets: $(STAMP)
 	for f in configs/hil_serial.yaml configs/hil_can.yaml; do \
 	  $(BIN)/python -c "import sys; from arsc_rt.commission import sync_sections; sync_sections(*sys.argv[1:])" \
 	    configs/end_milling_al2024.yaml $$f || exit 1; done
+
+## LinuxCNC (linuxcnc-uspace) for the LinuxCNC tests: installed with apt-get when missing. Where it
+## cannot be installed (no root, no apt-get, no package), the LinuxCNC tests skip and say so.
+linuxcnc:
+	@if command -v linuxcnc >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	  apt-get install -y --no-install-recommends linuxcnc-uspace \
+	  || { apt-get update && apt-get install -y --no-install-recommends linuxcnc-uspace; } \
+	  || echo "linuxcnc-uspace cannot be installed here: the LinuxCNC tests will skip"; \
+	else echo "linuxcnc-uspace is missing and cannot be installed without root and apt-get: the LinuxCNC tests will skip"; fi

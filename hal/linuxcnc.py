@@ -75,6 +75,13 @@ log = structlog.get_logger(__name__)
 
 DEFAULT_PYTHON_DIR = "/usr/lib/python3/dist-packages"
 
+#: The component's pins: name -> (HAL type, direction), as in the table above.
+PINS: dict[str, tuple[str, str]] = {
+    "force": ("FLOAT", "IN"), "feed": ("FLOAT", "IN"), "position": ("FLOAT", "IN"), "enable": ("BIT", "IN"),
+    "setpoint": ("FLOAT", "IN"), "watchdog-ok": ("BIT", "IN"), "adaptive-feed": ("FLOAT", "OUT"),
+    "feed-hold": ("BIT", "OUT"), "fault": ("BIT", "OUT"), "heartbeat": ("BIT", "OUT"), "active": ("BIT", "OUT"),
+}
+
 #: At most this many write latencies are kept for the summary (about 1 h of control periods).
 _MAX_LATENCIES = 1 << 15
 
@@ -165,14 +172,8 @@ class LinuxcncBackend(Backend):
                 f"backend.linuxcnc: cannot create HAL component {name!r} ({err}); "
                 f"expected a running LinuxCNC (arsc-rt is started by its HAL file with loadusr -Wn {name})"
             ) from err
-        f, b = hal.HAL_FLOAT, hal.HAL_BIT
-        for pin, kind, direction in (
-            ("force", f, hal.HAL_IN), ("feed", f, hal.HAL_IN), ("position", f, hal.HAL_IN),
-            ("enable", b, hal.HAL_IN), ("setpoint", f, hal.HAL_IN),
-            ("adaptive-feed", f, hal.HAL_OUT), ("feed-hold", b, hal.HAL_OUT), ("fault", b, hal.HAL_OUT),
-            ("heartbeat", b, hal.HAL_OUT), ("active", b, hal.HAL_OUT), ("watchdog-ok", b, hal.HAL_IN),
-        ):
-            comp.newpin(pin, kind, direction)
+        for pin, (kind, direction) in PINS.items():
+            comp.newpin(pin, getattr(hal, f"HAL_{kind}"), getattr(hal, f"HAL_{direction}"))
         comp["feed-hold"] = True
         comp.ready()
         self._comp = comp
