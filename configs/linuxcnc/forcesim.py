@@ -108,6 +108,7 @@ def main() -> int:
             sig = spike_n
         comp["force"] = sig
         comp["depth"] = d
+    comp["force"] = 0.0  # a sensor that leaves HAL reads 0, not its last value
     comp.exit()
     return 0
 
