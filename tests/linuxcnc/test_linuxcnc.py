@@ -142,5 +142,5 @@ def test_m63_m62_switch_control_per_operation_and_m67_sets_the_force_set_point(t
     tail = np.array([float(r["output"]) for r in tail_rows])
     assert len(tail) > 10
     assert abs(tail.mean() - 120.0) < 0.03 * 120.0
-    # Lower force, higher feed: on the same depth the second operation runs faster.
-    assert np.median(vel[on2]) > 1.1 * np.median(vel[on1]) * 120.0 / 150.0
+    # On the same depth the force is proportional to the feed: the second operation runs at 120/150.
+    assert np.median(vel[on2]) / np.median(vel[on1]) == pytest.approx(120.0 / 150.0, rel=0.05)
