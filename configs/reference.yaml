@@ -239,8 +239,8 @@ safety:
 # The hardware, chosen by name; the named backend needs its own section below.
 backend:
   name: sim                  # sim (simulated cutting bench) | robot_sim (simulated robot joint, needs
-                             # sim.plant: robot) | can (SocketCAN / python-can) | serial (pyserial).
-                             # default: sim
+                             # sim.plant: robot) | can (SocketCAN / python-can) | serial (pyserial)
+                             # | linuxcnc (a LinuxCNC HAL component). default: sim
   sim:                       # Simulated bench (backend.name sim or robot_sim).
     plant: cutting           # cutting (for sim) | robot (for robot_sim). default: cutting
     depth_profile:           # Depth of cut along the path: [x_mm, depth_mm] points, x strictly
@@ -326,6 +326,32 @@ backend:
   #                          # and counted. default: [-1.0e+6, 1.0e+6]
   #   safe_command_v: 0.0    # Feed-hold command written on activate, deactivate and every fault, V:
   #                          # the command that stops the feed, so 0.0 (anything else is refused).
+  #                          # default: 0.0
+  # linuxcnc:                # LinuxCNC: arsc-rt as the userspace HAL component on motion.adaptive-feed
+  #                          # (backend.name: linuxcnc; configs/linuxcnc/arsc.hal wires it).
+  #   component: arsc        # HAL component name (pins arsc.force, arsc.adaptive-feed, ...). default: arsc
+  #   force_scale_n: 1.0     # Newtons per unit of the force pin, > 0. default: 1.0
+  #   units_mm: 1.0          # Millimetres per machine unit (25.4 for inches), > 0. default: 1.0
+  #   manual_adaptive_feed: 1.0  # adaptive-feed while the program has control off (enable pin low),
+  #                          # 0..1; 1 = the programmed F. default: 1.0
+  #   setpoint_pin: true     # Take the set point from the setpoint pin (M67/M68; <= 0 = the job's).
+  #                          # default: true
+  #   wait_for_enable_s: 0.0 # If > 0, activation waits this long for the enable pin (M62/M64),
+  #                          # heartbeat running, adaptive-feed 0. default: 0.0
+  #   watchdog: true         # Arm LinuxCNC's watchdog (pulse active until watchdog-ok) and watch it.
+  #                          # default: true
+  #   watchdog_trip: rearm   # After a trip (the daemon stalled, HAL held the feed): rearm | fault.
+  #                          # default: rearm
+  #   arm_timeout_s: 2.0     # watchdog-ok must come up this soon after activation, s. default: 2.0
+  #   sched_fifo_priority: 70  # SCHED_FIFO of the activating thread (0 = leave it; never lowered).
+  #                          # default: 70
+  #   python_dir: /usr/lib/python3/dist-packages  # Where LinuxCNC's _hal extension is (loaded by
+  #                          # path). default: /usr/lib/python3/dist-packages
+  #   channels: [force_n, position_mm, feed_mm_min]  # Names of the force, position and feed channels.
+  #                          # default: [force_n, position_mm, feed_mm_min]
+  #   value_range: [-1.0e+6, 1.0e+6]  # Physical range of every channel; values outside read NaN.
+  #                          # default: [-1.0e+6, 1.0e+6]
+  #   safe_command_v: 0.0    # Feed-hold command: adaptive-feed 0 (anything else is refused).
   #                          # default: 0.0
 
 # ---------------------------------------------------------------------------- record

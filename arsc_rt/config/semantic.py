@@ -261,7 +261,7 @@ def check_safety(cfg: JobConfig, available: tuple[str, ...]) -> None:
             f"actuator.manual_v: got {a.manual_v}; expected a command within [actuator.min_v, actuator.max_v] = "
             f"[{a.min_v}, {a.max_v}]"
         )
-    for name in ("can", "serial"):
+    for name in ("can", "serial", "linuxcnc"):
         section = getattr(cfg.backend, name)
         if section is not None and section.safe_command_v != FEED_STOP_V:
             raise ConfigError(
