@@ -76,8 +76,10 @@ def main() -> int:
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    # A DAQ's HAL component is realtime: a sensor that stalls for 8 samples reads as frozen
+    # (stale_sensor). Above arsc-rt's sampler (85), below LinuxCNC's servo thread (90).
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(88))
     except (OSError, AttributeError):
         pass  # without the privilege the sensor runs at normal priority
     F = 0.0
