@@ -27,6 +27,8 @@ import csv
 import json
 import sys
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +49,12 @@ from tests.linuxcnc.machine import (  # noqa: E402
 SAMPLE_PERIOD_MS = 2.5
 
 
+@contextmanager
+def _folder() -> Iterator[str]:
+    """A fresh folder for one session, kept (the record, the trace, LinuxCNC's log) for inspection."""
+    yield tempfile.mkdtemp(prefix="bench-lcnc-")
+
+
 def _rows(run) -> list[dict[str, str]]:
     with open(run.run_dir / "steps.csv", newline="") as fh:
         return list(csv.DictReader(fh))
@@ -62,7 +70,7 @@ def _cut_time_s(run, x0: float = 0.0, x1: float = 1000.0) -> float:
 def bench_job(runs: int, out: dict) -> None:
     results = []
     for seed in range(1, runs + 1):
-        with tempfile.TemporaryDirectory(prefix="bench-lcnc-") as tmp:
+        with _folder() as tmp:
             run = run_machine(Path(tmp), sim={"SEED": seed}, timeout_s=180)
             s = run.summary()
             stats = s.get("backend_stats", {})
@@ -79,22 +87,22 @@ def bench_job(runs: int, out: dict) -> None:
                 "latency_max_us": stats.get("write_latency_max_us"), "watchdog_trips": stats.get("watchdog_trips"),
                 "late_samples": stats.get("late_samples"), "rows": len(x),
                 "deep_feed_mm_min": float(np.median(trace_v[at_deep]) * 60.0) if at_deep.any() else float("nan"),
-                "auto_rows": len(deep),
+                "auto_rows": len(deep), "fault": (s.get("fault") or {}).get("reason"), "folder": tmp,
             })
             r = results[-1]
             print(f"seed {seed}: {r['final_state']}, error after settle max {r['error_max_pct']:.2f} % rms "
                   f"{r['error_rms_pct']:.2f} % ({r['error_samples']} periods), program {r['program_s']:.2f} s, "
                   f"cut {r['cut_s']:.2f} s, latency p50 {r['latency_p50_us']:.0f} us p99 {r['latency_p99_us']:.0f} us, "
-                  f"watchdog trips {r['watchdog_trips']}", flush=True)
+                  f"watchdog trips {r['watchdog_trips']}{', fault ' + r['fault'] if r['fault'] else ''} ({tmp})", flush=True)
     out["adaptive"] = results
     conservative = float(np.floor(min(r["deep_feed_mm_min"] for r in results) / 10.0) * 10.0)
     gcode = program("M65 P0", "M52 P0", f"G1 X1000 F{conservative:g}")
-    with tempfile.TemporaryDirectory(prefix="bench-lcnc-") as tmp:
+    with _folder() as tmp:
         run = run_machine(Path(tmp), program=gcode, job_edits={"backend.linuxcnc.wait_for_enable_s": 0.0},
                           timeout_s=240)
         force = [float(r["output"]) for r in _rows(run) if r["output"] not in ("", "nan")]
         base = {"feed_mm_min": conservative, "program_s": run.result.get("machining_s"), "cut_s": _cut_time_s(run),
-                "force_max_n": max(force) if force else float("nan")}
+                "force_max_n": max(force) if force else float("nan"), "end": run.result.get("end"), "folder": tmp}
     out["conservative"] = base
     prog = [r["program_s"] for r in results]
     cut = [r["cut_s"] for r in results]
@@ -116,7 +124,7 @@ def bench_job(runs: int, out: dict) -> None:
 def bench_kill(runs: int, out: dict) -> None:
     stops = []
     for i in range(runs):
-        with tempfile.TemporaryDirectory(prefix="bench-lcnc-") as tmp:
+        with _folder() as tmp:
             run = run_machine(Path(tmp), program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
                               sim={"DEPTH_PROFILE": "0,0.2 300,0.2", "SEED": i + 1},
                               kill_daemon_at_x=100.0 + 20 * i, timeout_s=60)
@@ -138,7 +146,7 @@ def bench_kill(runs: int, out: dict) -> None:
 def bench_limit(runs: int, out: dict) -> None:
     delays = []
     for i in range(runs):
-        with tempfile.TemporaryDirectory(prefix="bench-lcnc-") as tmp:
+        with _folder() as tmp:
             run = run_machine(Path(tmp), program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
                               sim={"DEPTH_PROFILE": "0,0.2 300,0.2", "SPIKE_AT_X": 80 + 30 * i, "SPIKE_N": 400,
                                    "SEED": i + 1}, timeout_s=60)
@@ -154,7 +162,7 @@ def bench_limit(runs: int, out: dict) -> None:
 
 def commission(out: dict) -> None:
     """`arsc-rt tune` as the HAL component: the learning cut on learn.ngc, then the design."""
-    with tempfile.TemporaryDirectory(prefix="bench-lcnc-") as tmp:
+    with _folder() as tmp:
         run = run_machine(Path(tmp), job=CONFIG_DIR / "mill_source.yaml", mode="tune",
                           program=(CONFIG_DIR / "learn.ngc").read_text(), sim={"DEPTH_PROFILE": "0,0.2 2000,0.2"},
                           display={"STOP_WHEN_GONE": "arsc"}, timeout_s=240)

@@ -155,7 +155,7 @@ backend:
     manual_adaptive_feed: 1.0
     wait_for_enable_s: 60.0
     channels: [force_n, position_mm, feed_mm_min]
-    value_range: [-5000.0, 5000.0]
+    value_range: [-20000.0, 20000.0]
 record: {dir: runs, flush_rows: 20, raw_samples: false, figures: false}
 run: {settle_s: 10.0, max_time_s: 3600.0}
 commission:

@@ -83,7 +83,8 @@ backend:
     # The daemon starts sampling when the program switches control on (M64 P0 in job.ngc).
     wait_for_enable_s: 60.0
     channels: [force_n, position_mm, feed_mm_min]
-    value_range: [-5000.0, 5000.0]
+    # Force in N, position in mm, feed in mm/min (rapids run at 6000 mm/min).
+    value_range: [-20000.0, 20000.0]
 
 record: {dir: runs, flush_rows: 20, raw_samples: false, figures: false}
 run: {settle_s: 10.0, max_time_s: 3600.0}

@@ -144,3 +144,34 @@ def test_m63_m62_switch_control_per_operation_and_m67_sets_the_force_set_point(t
     assert abs(tail.mean() - 120.0) < 0.03 * 120.0
     # On the same depth the force is proportional to the feed: the second operation runs at 120/150.
     assert np.median(vel[on2]) / np.median(vel[on1]) == pytest.approx(120.0 / 150.0, rel=0.05)
+
+
+def test_a_learning_cut_on_linuxcnc_reproduces_the_shipped_model(tmp_path):
+    """configs/linuxcnc_mill.yaml's model came from `arsc-rt tune` as the HAL component; a
+    shorter learning cut on the same backend (40 periods) finds the same process gain."""
+    import yaml
+
+    from tests.linuxcnc.machine import CONFIG_DIR, JOB
+
+    run = run_machine(
+        tmp_path, job=CONFIG_DIR / "mill_source.yaml", mode="learn", program=(CONFIG_DIR / "learn.ngc").read_text(),
+        sim={"DEPTH_PROFILE": "0,0.2 2000,0.2", "SEED": 5}, display={"STOP_WHEN_GONE": "arsc"},
+        job_edits={"commission.steps": 40}, timeout_s=60,
+    )
+    assert run.run_dir.exists(), run.output[-2000:]
+    text = run.run_dir.read_text()
+    fit = yaml.safe_load("\n".join(line[2:] for line in text.splitlines() if line.startswith("# ")))["fit_quality"]
+    learned = yaml.safe_load(text)["model"]
+    shipped = yaml.safe_load(JOB.read_text())["model"]
+    assert fit["cuts"][0]["r2"][0] > 0.9
+    # The steady-state force per unit command, learned now and shipped: y = (I - sum A_i)^-1 sum B_j u.
+    def gain(model):
+        theta = np.asarray(model["theta0"], dtype=float)
+        n_out = theta.shape[0]
+        a = sum(theta[:, i * n_out : (i + 1) * n_out] for i in range(model["n"]))
+        b = theta[:, model["n"] * n_out :].sum(axis=1)
+        return float(np.linalg.solve(np.eye(n_out) - a, b)[0])
+
+    print(f"learning cut: force gain {gain(learned):.3f} (shipped {gain(shipped):.3f}), "
+          f"R2 {fit['cuts'][0]['r2'][0]:.4f}")
+    assert gain(learned) == pytest.approx(gain(shipped), rel=0.2)
