@@ -68,7 +68,7 @@ from typing import Any
 import structlog
 
 from arsc_rt.config.schema import LinuxcncSection
-from hal.base import Backend, BackendUnavailable, HalError, Operation, Sample
+from hal.base import Backend, BackendUnavailable, HalError, LifecycleState, Operation, Sample
 from hal.base import parse_section as base_parse_section
 
 log = structlog.get_logger(__name__)
@@ -328,7 +328,7 @@ class LinuxcncBackend(Backend):
             if not safe:
                 self._commanded = True
                 comp["fault"] = False
-            elif self._commanded and self.state.value == "active":
+            elif self._commanded and self.state is LifecycleState.ACTIVE:
                 comp["fault"] = True
         except Exception as err:
             raise HalError(f"backend.linuxcnc: HAL pin access failed ({err})") from err

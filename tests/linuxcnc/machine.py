@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -189,8 +190,6 @@ def run_machine(
         log = open(folder / "linuxcnc.log", "w+")
         proc = subprocess.Popen(["linuxcnc", "-r", str(folder / "arsc_mill.ini")], cwd=folder, env=env,
                                 stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-        import threading
-
         threading.Thread(target=raise_rtapi_threads, args=(proc,), daemon=True).start()
         try:
             if kill_daemon_at_x is not None:
