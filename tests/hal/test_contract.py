@@ -53,6 +53,14 @@ def _rig(name: str) -> Rig:
         can_sim = CanDaqSim(PlantSpec.default(), channel).start()
         section = CanSection(channel=channel, safe_command_v=SAFE_V).model_dump()
         return Rig(lambda: hal.create_backend(name, section, sample_period_s=PERIOD_S), can_sim, SAFE_V)
+    if name == "linuxcnc":
+        from arsc_rt.config.schema import LinuxcncSection
+        from tests.linuxcnc.machine import hal_session
+
+        hal_session()  # HAL without a machine: the component alone (its watchdog wiring is tested with LinuxCNC)
+        section = LinuxcncSection(component=f"contract{uuid.uuid4().hex[:8]}", watchdog=False,
+                                  safe_command_v=SAFE_V).model_dump()
+        return Rig(lambda: hal.create_backend(name, section, sample_period_s=PERIOD_S), None, SAFE_V)
     raise AssertionError(f"no rig for backend {name!r}: add one when adding a backend to hal.BACKENDS")
 
 
@@ -64,8 +72,8 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
         r.peer.stop()
 
 
-def test_registry_covers_the_four_backends() -> None:
-    assert set(hal.BACKENDS) == {"sim", "robot_sim", "can", "serial"}
+def test_registry_covers_the_five_backends() -> None:
+    assert set(hal.BACKENDS) == {"sim", "robot_sim", "can", "serial", "linuxcnc"}
     for name in hal.BACKENDS:
         assert issubclass(hal.backend_class(name), Backend)
 

@@ -322,3 +322,41 @@ def program(*body: str) -> str:
 def first_index(mask: np.ndarray, start: int = 0) -> int | None:
     hits = np.nonzero(mask[start:])[0]
     return int(hits[0]) + start if hits.size else None
+
+
+_SESSION: dict[str, object] = {}
+
+
+def hal_session() -> None:
+    """Make HAL usable by this process without a machine (for tests of the component alone).
+
+    Sets RTAPI_UID/RTAPI_FIFO_PATH as rtapi_app needs them, takes the machine lock for the
+    rest of the process (one HAL per host), and clears HAL with ``halrun -U`` at exit. Skips
+    the calling test where LinuxCNC cannot run.
+    """
+    import atexit
+
+    import pytest
+
+    reason = unavailable_reason()
+    if reason is not None:
+        pytest.skip(reason)
+    if _SESSION:
+        return
+    fifo_dir = Path(tempfile.mkdtemp(prefix="arsc-rtapi-"))
+    uid = rtapi_uid()
+    os.chown(fifo_dir, uid, -1)
+    os.environ["RTAPI_UID"] = str(uid)
+    os.environ["RTAPI_FIFO_PATH"] = str(fifo_dir / "rtapi_fifo")
+    lock = open(LOCK_PATH, "w")
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    subprocess.run(["halrun", "-U"], capture_output=True, timeout=30)
+
+    def end() -> None:
+        subprocess.run(["halrun", "-U"], capture_output=True, timeout=30)
+        shutil.rmtree(fifo_dir, ignore_errors=True)
+        fcntl.flock(lock, fcntl.LOCK_UN)
+        lock.close()
+
+    atexit.register(end)
+    _SESSION["lock"] = lock
