@@ -63,13 +63,14 @@ import threading
 import time
 from collections.abc import Mapping
 from types import ModuleType
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import structlog
+from pydantic import Field
 
-from arsc_rt.config.schema import LinuxcncSection
 from hal.base import Backend, BackendUnavailable, HalError, LifecycleState, Operation, Sample
 from hal.base import parse_section as base_parse_section
+from hal.config import FEED_STOP_V, NonNegFloat, PositiveFloat, Range, Strict
 
 log = structlog.get_logger(__name__)
 
@@ -84,6 +85,44 @@ PINS: dict[str, tuple[str, str]] = {
 
 #: At most this many write latencies are kept for the summary (about 1 h of control periods).
 _MAX_LATENCIES = 1 << 15
+
+
+class LinuxcncSection(Strict):
+    """A LinuxCNC machine: arsc-rt as the userspace HAL component ``component`` (see this module)."""
+
+    #: The HAL component's name (its pins are ``<component>.force`` …).
+    component: str = Field(default="arsc", pattern=r"^[a-zA-Z][a-zA-Z0-9_-]{0,40}$")
+    #: Newtons per unit of the force pin (1 for a force component that writes newtons).
+    force_scale_n: PositiveFloat = 1.0
+    #: Millimetres per machine unit (1 for a metric machine, 25.4 for inches).
+    units_mm: PositiveFloat = 1.0
+    #: The adaptive-feed written while the program has switched control off (enable pin low):
+    #: 1 runs the programmed F.
+    manual_adaptive_feed: Annotated[float, Field(ge=0.0, le=1.0)] = 1.0
+    #: Read the set point pin (M67/M68 on motion.analog-out-NN); a value <= 0 there means
+    #: "the job's set point".
+    setpoint_pin: bool = True
+    #: If > 0: activation waits up to this long for the enable pin (the program's M62/M64), the
+    #: heartbeat running and adaptive-feed 0, so sampling starts with the operation.
+    wait_for_enable_s: NonNegFloat = 0.0
+    #: The HAL file arms LinuxCNC's watchdog on the heartbeat and nets watchdog.ok-out to the
+    #: component's watchdog-ok pin: arm it at start and fault when it drops.
+    watchdog: bool = True
+    #: SCHED_FIFO priority of the thread that activates the backend (it beats the heartbeat
+    #: until sampling starts, and samples in a learning cut); 0 = leave it; ignored if not permitted.
+    sched_fifo_priority: Annotated[int, Field(ge=0, le=99)] = 70
+    #: After the watchdog tripped (the daemon stalled past its timeout, HAL held the feed):
+    #: re-arm it and go on, or fault the run.
+    watchdog_trip: Literal["rearm", "fault"] = "rearm"
+    #: Seconds after activation within which the watchdog must report ok.
+    arm_timeout_s: PositiveFloat = 2.0
+    #: The folder holding LinuxCNC's Python extension ``_hal`` (Debian's python3 dist-packages).
+    python_dir: str = DEFAULT_PYTHON_DIR
+    channels: list[str] = Field(default_factory=lambda: ["force_n", "position_mm", "feed_mm_min"])
+    #: Physical range of each channel (values outside are rejected and counted).
+    value_range: Range = (-1e6, 1e6)
+    #: The feed-hold command, adaptive-feed 0 (see FEED_STOP_V); any other value is refused.
+    safe_command_v: float = FEED_STOP_V
 
 
 def parse_section(section: Mapping[str, Any]) -> LinuxcncSection:
@@ -134,6 +173,11 @@ class LinuxcncBackend(Backend):
     n_commands = 1
     #: LinuxCNC ends its userspace components with SIGTERM when it shuts down: a normal stop.
     stopped_by_host_sigterm = True
+    config_hints = (("value_range", "[low, high] with low < high"),)
+
+    @classmethod
+    def config_model(cls) -> type[LinuxcncSection]:
+        return LinuxcncSection
 
     def __init__(self, section: Mapping[str, Any], *, sample_period_s: float) -> None:
         super().__init__(section, sample_period_s=sample_period_s)

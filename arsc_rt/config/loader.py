@@ -112,10 +112,6 @@ _EXPECT = {
 #: What a field-level validator expects, by location (list indices and mapping keys left out).
 _FIELD_EXPECT = {
     ("estimator", "forgetting"): "a forgetting factor in (0, 1], or a list of them (one per output)",
-    ("backend", "can", "dbc_file"): "the path of an existing DBC file",
-    ("backend", "sim", "depth_profile"): "[x_mm, depth_mm] points with x_mm strictly increasing and depth_mm >= 0",
-    ("backend", "can", "value_range"): "[low, high] with low < high",
-    ("backend", "serial", "value_range"): "[low, high] with low < high",
     ("job", "name"): (
         "a plain file name (letters, digits, spaces, '.', '_', '+', '-'; starting with a letter or digit; at most "
         "100 characters): "
@@ -123,8 +119,20 @@ _FIELD_EXPECT = {
     ),
 }
 
-#: Which section backend.NAME needs (mirrors BackendSection).
-_BACKEND_SECTION = {"sim": "sim", "robot_sim": "sim", "can": "can", "serial": "serial", "linuxcnc": "linuxcnc"}
+
+
+def _backend_hint(loc: tuple[str, ...]) -> str | None:
+    """What a backend's own field validator expects (its ``config_hints``), for ``backend.KEY.field``."""
+    if len(loc) != 3 or loc[0] != "backend":
+        return None
+    from arsc_rt.backends import available
+
+    for _, key, cls in available():
+        if key == loc[1]:
+            hint = dict(cls.config_hints).get(loc[2])
+            if hint is not None:
+                return hint
+    return None
 
 
 def _value_at(section: Mapping[str, Any], loc: tuple[Any, ...], key: str) -> Any:
@@ -149,7 +157,9 @@ def _section_message(loc: tuple[Any, ...], section: Any, error: str, data: Any) 
     name = loc[-1] if loc else None
     if name == "backend" and "needs its own section" in error:
         backend = get("name")
-        own = _BACKEND_SECTION.get(str(backend), str(backend))
+        from arsc_rt.backends import section_key
+
+        own = section_key(str(backend))
         return f"{where}.{own}: missing; expected a {where}.{own} section for {where}.name {backend!r}"
     if name == "actuator" and "max_v" in error:
         return f"{where}.max_v: got {_short(get('max_v'))}; expected a number greater than {where}.min_v ({_short(get('min_v'))})"
@@ -222,7 +232,7 @@ def _format_error(err: Mapping[str, Any], data: Any, alternatives: Iterable[str]
             if section is not None:
                 return section
         generic = tuple(item for item in loc if isinstance(item, str))
-        expected = _FIELD_EXPECT.get(generic, "a valid value")
+        expected = _FIELD_EXPECT.get(generic) or _backend_hint(generic) or "a valid value"
         return f"{_dotted(loc)}: got {_short(value)}; expected {expected} ({msg})"
     expected = " or ".join(dict.fromkeys([_expected(err), *alternatives]))
     return f"{_dotted(loc)}: got {_short(value)}; expected {expected}"
@@ -253,18 +263,25 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     return path, value
 
 
-#: Short spellings accepted by ``--set``: the first matching prefix is expanded.
-ALIASES: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
-    (("sim",), ("backend", "sim")),
-    (("backend", "port"), ("backend", "serial", "port")),
-    (("backend", "baudrate"), ("backend", "serial", "baudrate")),
-    (("backend", "channel"), ("backend", "can", "channel")),
-    (("backend", "interface"), ("backend", "can", "interface")),
-)
+def _aliases() -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
+    """Short spellings accepted by ``--set``: the first matching prefix is expanded.
+
+    ``KEY.…`` is short for ``backend.KEY.…`` for every backend section key, and
+    ``backend.K`` for ``backend.SECTION.K`` for each key a backend declares in its
+    ``section_aliases``.
+    """
+    from arsc_rt.backends import available
+
+    out: list[tuple[tuple[str, ...], tuple[str, ...]]] = []
+    for _, key, cls in available():
+        if key not in JobConfig.model_fields and ((key,), ("backend", key)) not in out:
+            out.append(((key,), ("backend", key)))
+        out.extend((("backend", alias), ("backend", key, alias)) for alias in cls.section_aliases)
+    return out
 
 
 def _expand_alias(path: list[str]) -> list[str]:
-    for short, full in ALIASES:
+    for short, full in _aliases():
         if tuple(path[: len(short)]) == short:
             return [*full, *path[len(short):]]
     return path

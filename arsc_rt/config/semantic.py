@@ -11,8 +11,19 @@ import math
 from arsc_rt.config.schema import FEED_STOP_V, JobConfig, PoleCase
 from arsc_rt.errors import ConfigError
 
-#: Channels each backend provides (for the network backends: as configured).
-_SIM_CHANNELS = {"sim": ("force_n", "position_mm"), "robot_sim": ("angle_rad",)}
+
+def backend_channels(cfg: JobConfig) -> tuple[str, ...]:
+    """The selected backend's input channels, after its own cross-checks against the job."""
+    from arsc_rt.backends import backend_class
+    from hal.base import HalError
+
+    try:
+        cls = backend_class(cfg.backend.name)
+        own = cfg.backend.own_section()
+        cls.check_job(own, cfg.model_dump(mode="python"))
+        return cls.section_channels(own)
+    except HalError as err:
+        raise ConfigError(str(err).splitlines()[0]) from None
 
 
 def internal_model_order(cfg: JobConfig) -> int:
@@ -51,6 +62,16 @@ def _shape(rows: list[list[object]]) -> tuple[int, int]:
 
 
 def check_semantics(cfg: JobConfig) -> None:
+    """Every cross-section check, in this order; the first that fails is the one error."""
+    _check_model(cfg)
+    _check_structure(cfg)
+    _check_poles(cfg)
+    _check_timing(cfg)
+    check_safety(cfg, _check_channels(cfg))
+
+
+def _check_model(cfg: JobConfig) -> None:
+    """model.*: regulated outputs, θ0 and the shapes that follow it; estimator.forgetting."""
     alpha = len(cfg.measurement.outputs)
     beta = cfg.model.inputs
     model = cfg.model
@@ -74,14 +95,31 @@ def check_semantics(cfg: JobConfig) -> None:
                 f"model.theta0[{i}]: got {_short(row)} ({len(row)} values); expected α·n + β·(m+1) = "
                 f"{alpha}·{model.n} + {beta}·{model.m + 1} = {n_params}"
             )
-    if model.adapt is not None:
-        if len(model.adapt) != alpha or any(len(r) != n_params for r in model.adapt):
-            raise ConfigError(
-                f"model.adapt: got {_short(model.adapt)} (shape {len(model.adapt)}×"
-                f"{len(model.adapt[0]) if model.adapt else 0}); "
-                f"expected the shape of model.theta0, {alpha}×{n_params}"
-            )
+    if model.adapt is not None and (len(model.adapt) != alpha or any(len(r) != n_params for r in model.adapt)):
+        raise ConfigError(
+            f"model.adapt: got {_short(model.adapt)} (shape {len(model.adapt)}×"
+            f"{len(model.adapt[0]) if model.adapt else 0}); "
+            f"expected the shape of model.theta0, {alpha}×{n_params}"
+        )
 
+    _check_directions(cfg, n_params)
+    if model.known is not None and (len(model.known) != alpha or any(len(r) != n_params for r in model.known)):
+        raise ConfigError(
+            f"model.known: got shape {len(model.known)}×{len(model.known[0]) if model.known else 0}; "
+            f"expected the shape of model.theta0, {alpha}×{n_params}"
+        )
+
+    forgetting = cfg.estimator.forgetting
+    if isinstance(forgetting, list) and len(forgetting) != alpha:
+        raise ConfigError(
+            f"estimator.forgetting: got {len(forgetting)} values; expected one number or one per output ({alpha})"
+        )
+
+
+def _check_directions(cfg: JobConfig, n_params: int) -> None:
+    """model.directions: one entry per output, each null or finite non-zero rows of θ0's length."""
+    alpha = len(cfg.measurement.outputs)
+    model = cfg.model
     if model.directions is not None:
         if len(model.directions) != alpha:
             raise ConfigError(
@@ -102,19 +140,12 @@ def check_semantics(cfg: JobConfig) -> None:
             if dirs is not None and not dirs:
                 raise ConfigError(f"model.directions[{i}]: got []; expected null or at least one direction row")
 
-    if model.known is not None:
-        if len(model.known) != alpha or any(len(r) != n_params for r in model.known):
-            raise ConfigError(
-                f"model.known: got shape {len(model.known)}×{len(model.known[0]) if model.known else 0}; "
-                f"expected the shape of model.theta0, {alpha}×{n_params}"
-            )
 
-    forgetting = cfg.estimator.forgetting
-    if isinstance(forgetting, list) and len(forgetting) != alpha:
-        raise ConfigError(
-            f"estimator.forgetting: got {len(forgetting)} values; expected one number or one per output ({alpha})"
-        )
-
+def _check_structure(cfg: JobConfig) -> None:
+    """control.structure: the matrix shapes, the free gain names; control.initial_gains."""
+    alpha = len(cfg.measurement.outputs)
+    beta = cfg.model.inputs
+    model = cfg.model
     p = internal_model_order(cfg)
     r = len(model.regulated)
     s = len(cfg.control.structure.G0)
@@ -158,6 +189,9 @@ def check_semantics(cfg: JobConfig) -> None:
             f"control.initial_gains: got unknown gain(s) {unknown}; expected names from control.structure {sorted(names)}"
         )
 
+
+def _check_poles(cfg: JobConfig) -> None:
+    """The selected poles and every pole case: the closed loop's order, inside the unit circle."""
     poles = cfg.control.pole_list()
     where = "control.poles" if cfg.control.poles is not None else f"control.pole_cases[{cfg.control.pole_case}]"
     big_m, formula = closed_loop_order(cfg)
@@ -185,6 +219,9 @@ def check_semantics(cfg: JobConfig) -> None:
                     f"control.pole_cases[{case}]: got pole radius r = {sp.r:.4g}; expected r < 1 (inside the unit circle)"
                 )
 
+
+def _check_timing(cfg: JobConfig) -> None:
+    """The set point's frequency, the control period in whole samples, the ring's length."""
     if cfg.setpoint.kind == "sinusoid":
         nyquist = 0.5 / cfg.control.period_s
         if cfg.setpoint.frequency_hz >= nyquist:
@@ -204,30 +241,18 @@ def check_semantics(cfg: JobConfig) -> None:
             f"timing.ring_samples: got {cfg.timing.ring_samples}; expected at least 4 control periods ({4 * round(spc)})"
         )
 
+
+def _check_channels(cfg: JobConfig) -> tuple[str, ...]:
+    """Every measured output reads a channel the backend provides; returns those channels."""
     name = cfg.backend.name
-    if name in _SIM_CHANNELS:
-        available = _SIM_CHANNELS[name]
-        sim = cfg.backend.sim
-        assert sim is not None
-        want = "robot" if name == "robot_sim" else "cutting"
-        if sim.plant != want:
-            raise ConfigError(f"backend.sim.plant: got {sim.plant!r}; expected {want!r} for backend {name!r}")
-    elif name == "can":
-        assert cfg.backend.can is not None
-        available = tuple(cfg.backend.can.channels)
-    elif name == "linuxcnc":
-        assert cfg.backend.linuxcnc is not None
-        available = tuple(cfg.backend.linuxcnc.channels)
-    else:
-        assert cfg.backend.serial is not None
-        available = tuple(cfg.backend.serial.channels)
+    available = backend_channels(cfg)
     for i, out in enumerate(cfg.measurement.outputs):
         if out.channel not in available:
             raise ConfigError(
                 f"measurement.outputs[{i}].channel: got {out.channel!r}; expected one of the "
                 f"{name} backend's channels {list(available)}"
             )
-    check_safety(cfg, available)
+    return available
 
 
 #: The hard force limit must exceed the largest force set point by this fraction of it: the
@@ -261,11 +286,11 @@ def check_safety(cfg: JobConfig, available: tuple[str, ...]) -> None:
             f"actuator.manual_v: got {a.manual_v}; expected a command within [actuator.min_v, actuator.max_v] = "
             f"[{a.min_v}, {a.max_v}]"
         )
-    for name in ("can", "serial", "linuxcnc"):
-        section = getattr(cfg.backend, name)
-        if section is not None and section.safe_command_v != FEED_STOP_V:
+    for key, section in cfg.backend.sections().items():
+        safe = section.get("safe_command_v", FEED_STOP_V)
+        if safe != FEED_STOP_V:
             raise ConfigError(
-                f"backend.{name}.safe_command_v: got {section.safe_command_v}; expected {FEED_STOP_V}, the command "
+                f"backend.{key}.safe_command_v: got {safe}; expected {FEED_STOP_V}, the command "
                 f"that stops the feed (feed = actuator.feed_per_volt_mm_min × command): feed hold always writes it"
             )
 

@@ -34,7 +34,7 @@ from typing import Any, Protocol
 
 import structlog
 
-from arsc_rt.runtime import rt
+from arsc_rt.runtime import scheduling
 from arsc_rt.runtime.clock import MonotonicClock
 from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.procsampler import ESTIMATOR_BUSY, GAIN_BUSY, SamplerProcess
@@ -83,6 +83,7 @@ class RealtimeRunner:
         status_every_s: float = 1.0,
         stop: threading.Event | None = None,
         on_reload: Callable[[], None] | None = None,
+        reload_requested: threading.Event | None = None,
     ) -> None:
         self.job = job
         self.duration_s = duration_s
@@ -91,7 +92,9 @@ class RealtimeRunner:
         self.pinger: Any = None
         self.status_every_s = status_every_s
         self.stop = stop or threading.Event()
-        self.reload_requested = threading.Event()
+        #: Set (by a signal handler, or :meth:`request_reload`) to run ``on_reload`` on the main
+        #: thread, between two supervision checks; ``on_reload`` applies it with ``Job.reload``.
+        self.reload_requested = reload_requested or threading.Event()
         self.on_reload = on_reload
         self.rt_problems: list[str] = []
         self.rt_applied: list[str] = []
@@ -122,13 +125,17 @@ class RealtimeRunner:
                 on_host_stop=self.stop.set)
         else:
             self.loop = SamplerLoop(
-                job.sampler,
+                job.local_sampler,
                 MonotonicClock(spin_s=cfg.spin_us * 1e-6),
                 job.period_s,
                 self._queue.put,
                 busy=self._workers_busy,
                 on_start=lambda: self._thread_rt("sampler", cfg.sampler_priority, cfg.sampler_cpu),
             )
+
+    def request_reload(self) -> None:
+        """Ask for ``on_reload`` to run on the main thread (what SIGHUP does)."""
+        self.reload_requested.set()
 
     def _workers_busy(self) -> bool:
         g = self.job.gain_task
@@ -137,10 +144,10 @@ class RealtimeRunner:
     def _thread_rt(self, name: str, priority: int, cpu: int = -1) -> None:
         cfg = self.job.cfg.timing.realtime
         if cfg.sched_fifo:
-            ok, why = rt.set_fifo(priority)
+            ok, why = scheduling.set_fifo(priority)
             (self.rt_applied if ok else self.rt_problems).append(f"{name}: {why}")
         if cpu >= 0:
-            ok, why = rt.pin_cpu(cpu)
+            ok, why = scheduling.pin_cpu(cpu)
             (self.rt_applied if ok else self.rt_problems).append(f"{name}: {why}")
 
     def _guarded(self, task: str, target: Callable[[], None]) -> Callable[[], None]:
@@ -153,7 +160,7 @@ class RealtimeRunner:
                 if task == "sampler" and self.process is None:
                     # The sampler thread owned the backend: write the hold here, on its way out.
                     try:
-                        self.job.sampler._fault("task_failed", task=task, error=f"{type(err).__name__}: {err}")
+                        self.job.local_sampler.fail("task_failed", task=task, error=f"{type(err).__name__}: {err}")
                     except Exception:  # noqa: BLE001 - the backend is broken too: the supervisor holds
                         pass
                 self.job.task_failed(task, err)  # (a no-op when the line above reported it)
@@ -185,19 +192,8 @@ class RealtimeRunner:
 
     def _flag_gain_solves(self, proc: SamplerProcess) -> None:
         """Publish when the gain task computes, so the child can count wakes that coincide."""
-        gain_task = self.job.gain_task
-        if gain_task is None:
-            return
-        solve = gain_task.solve
-
-        def flagged(request: Any) -> Any:
-            proc.set_worker_busy(GAIN_BUSY, True)
-            try:
-                return solve(request)
-            finally:
-                proc.set_worker_busy(GAIN_BUSY, False)
-
-        gain_task.solve = flagged
+        if self.job.gain_task is not None:
+            self.job.gain_task.on_busy(lambda busy: proc.set_worker_busy(GAIN_BUSY, busy))
 
     def run(self) -> dict[str, Any]:
         """Run the job; in process mode the sampler process is reaped whatever happens."""
@@ -222,9 +218,9 @@ class RealtimeRunner:
 
             self.pinger = WatchdogPinger(self.notifier, self._healthy, self.watchdog_period_s)
         # The GIL hand-over period matters only while the sampler is a thread of this interpreter.
-        old_switch = rt.set_switch_interval(cfg.timing.realtime.switch_interval_s) if self.process is None else None
+        old_switch = scheduling.set_switch_interval(cfg.timing.realtime.switch_interval_s) if self.process is None else None
         if cfg.timing.realtime.mlockall:
-            ok, why = rt.mlockall()
+            ok, why = scheduling.mlockall()
             (self.rt_applied if ok else self.rt_problems).append(f"process: {why}")
         threads = [threading.Thread(target=self._guarded("estimator", self._estimator_thread),
                                     name="arsc-estimator", daemon=True)]
@@ -270,7 +266,7 @@ class RealtimeRunner:
             job.gain_task.stats.overrun_log.final()
         job.shutdown(reason)
         if old_switch is not None:
-            rt.set_switch_interval(old_switch)
+            scheduling.set_switch_interval(old_switch)
         job.wall_s = time.perf_counter() - t_start
         if self.process is not None:
             self.rt_applied += self.process.rt_applied

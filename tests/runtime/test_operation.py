@@ -14,8 +14,8 @@ import pytest
 
 from arsc_rt.runtime import build
 from arsc_rt.runtime.engine import Job
+from arsc_rt.sim.backend import SimBench
 from hal.base import Backend, Operation
-from hal.sim_bench import SimBench
 from tests.conftest import CUTTING, load
 
 
