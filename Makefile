@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 OUT ?= runs/default
 JOB ?= configs/end_milling_al2024.yaml
 
-.PHONY: run test quick lint bench check clean presets
+.PHONY: run test quick lint bench check clean presets linuxcnc
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -18,8 +18,8 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/arsc-rt simulate $(JOB) --out $(OUT)
 
-## Install what the tests need, lint, and run every test.
-test: lint
+## Install what the tests need (LinuxCNC too), lint, and run every test.
+test: lint linuxcnc
 	$(BIN)/python -m pytest -q
 
 ## The quick loop while editing: every test not marked slow (under a minute).
@@ -49,3 +49,13 @@ presets: $(STAMP)
 	for f in configs/hil_serial.yaml configs/hil_can.yaml; do \
 	  $(BIN)/python -c "import sys; from arsc_rt.commission import sync_sections; sync_sections(*sys.argv[1:])" \
 	    configs/end_milling_al2024.yaml $$f || exit 1; done
+
+## LinuxCNC (linuxcnc-uspace) for the LinuxCNC tests: installed with apt-get when missing. Where it
+## cannot be installed (no root, no apt-get, no package), the LinuxCNC tests skip and say so.
+linuxcnc:
+	@if command -v linuxcnc >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	  apt-get install -y --no-install-recommends linuxcnc-uspace \
+	  || { apt-get update && apt-get install -y --no-install-recommends linuxcnc-uspace; } \
+	  || echo "linuxcnc-uspace cannot be installed here: the LinuxCNC tests will skip"; \
+	else echo "linuxcnc-uspace is missing and cannot be installed without root and apt-get: the LinuxCNC tests will skip"; fi

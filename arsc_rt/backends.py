@@ -28,6 +28,7 @@ BACKENDS: dict[str, tuple[str, str]] = {
     "robot_sim": ("arsc_rt.sim.backend", "RobotSim"),
     "can": ("hal.can_bus", "CanBackend"),
     "serial": ("hal.serial_daq", "SerialBackend"),
+    "linuxcnc": ("hal.linuxcnc", "LinuxcncBackend"),
 }
 
 
