@@ -1,4 +1,4 @@
-"""The hardware-in-the-loop runs of issue 5 as one table: regulation, link counters, timing.
+"""The hardware-in-the-loop runs as one table: regulation, link counters, timing.
 
 Rows (each run lasts ``--duration-s`` of real time, 20 s by default, as in the acceptance):
 

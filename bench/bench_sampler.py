@@ -29,7 +29,7 @@ Every row uses the sampler's rule: lateness = wake time − deadline; an overrun
 
 Host stalls (the rule behind ``p99*``)
 ---------------------------------------
-This VM stalls by itself (issue 4: both vCPUs pause for up to ~60 ms). During every row a
+This VM stalls by itself (both vCPUs pause for up to ~60 ms). During every row a
 monitor runs beside it: the same C loop at 1 kHz under SCHED_FIFO priority 70 (below the
 sampler's 80, above the estimator's 60, so neither the daemon's workers nor the hog can
 make it late, and it never preempts the sampler). A *host stall* is a monitor wake more
@@ -40,7 +40,7 @@ a host stall; ``p99*`` is the p99 of the other ticks, and ``stall %`` the share 
 Without gcc there is no monitor and ``p99*`` is not computed.
 
 Only ratios mean anything on this VM: each row's p50, p99, p99* and overruns are divided
-by those of the bare Python loop (``/py``) and of the C loop (``/C``). The goal (issue 4) is
+by those of the bare Python loop (``/py``) and of the C loop (``/C``). The goal is
 the daemon's p99* within 1.5× of the bare Python loop's, with and without the hog.
 ``busy``: sampler wakes that landed while an estimator or gain computation was running
 (``JitterStats.wakes_while_busy``; thread mode: holding the sampler's interpreter; process
@@ -529,7 +529,7 @@ def print_table(rows: list[dict[str, Any]]) -> None:
                      f"; end state {'/'.join(row['final_states'])}; late commands {row['late_commands']}; "
                      f"estimator p99 {_fmt(row['estimator_exec_p99_us'])} µs, gain p99 {_fmt(row['gain_exec_p99_us'])} µs")
         print(f"  {row['name']:<26} {row['note']}{extra}")
-    print(f"goal (issue 4): the daemon's p99* within {GOAL_RATIO}x of the bare Python loop, with and without the hog")
+    print(f"goal: the daemon's p99* within {GOAL_RATIO}x of the bare Python loop, with and without the hog")
     for line in verdict(rows):
         print(line)
 

@@ -87,14 +87,14 @@ limits:
                              # default: 6000.0
 
 # ----------------------------------------------------------------------------- model
-# ARMA model of the plant (ARSC_NOTES section 1):
+# ARMA model of the plant (docs/arsc.md, section 1):
 #   y(t) = -A1 y(t-1) - ... - An y(t-n) + B0 u(t-d) + ... + Bm u(t-d-m) + w(t)
 model:
   n: 1                       # Order of the output (A) polynomial, 1..8. default: 2
   m: 0                       # Order of the input (B) polynomial, 0..8. default: 0
   d: 1                       # Plant delay in samples of the control period, 1..8. default: 1
   computational_delay: 1     # Extra delay of the computation, control periods, 0..4: the command
-                             # computed at tick t is applied at t+1 (ARSC_NOTES section 2). default: 1
+                             # computed at tick t is applied at t+1 (docs/arsc.md, section 2). default: 1
   inputs: 1                  # Number of inputs beta, 1..8. default: 1
   regulated: [0]             # Indices into measurement.outputs of the regulated outputs (r of them),
                              # distinct, each below the number of outputs. default: [0]
@@ -115,7 +115,7 @@ model:
                              # respond to the drive voltage within one period. null = none. default: null
 
 # ------------------------------------------------------------------------- estimator
-# Recursive least squares with a dead zone (ARSC_NOTES section 1).
+# Recursive least squares with a dead zone (docs/arsc.md, section 1).
 estimator:
   forgetting: [0.9, 1.0]     # Forgetting factor: one number for every output, or one per output;
                              # each in (0, 1]; 1 = no forgetting. default: 1.0
@@ -159,7 +159,7 @@ control:
       - {r: 0}
       - {r: 0.3, deg: 51.8, times: 3}
   structure:                 # Required. Gain structure of the stabilising compensator and the feedback
-                             # law (ARSC_NOTES section 4); each entry is a fixed number or the name of
+                             # law (docs/arsc.md, section 4); each entry is a fixed number or the name of
                              # a free gain that the pole assignment solves for (each name used once):
                              #   eps(t+1) = G0 eps(t) + G1 y_m(t) + G2 eta(t)
                              #   u(t)     = Ky y_m(t) + Ke eps(t) + Kn eta(t)

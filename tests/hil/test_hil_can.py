@@ -1,6 +1,6 @@
 """Hardware in the loop over python-can's ``virtual`` bus: the daemon's job and the CAN DAQ emulator.
 
-The acceptance of issue 5 for the CAN backend: the job of ``configs/hil_can.yaml`` regulates
+What this shows for the CAN backend: the job of ``configs/hil_can.yaml`` regulates
 the simulated bench served by :class:`arsc_rt.daqsim.CanDaqSim` for 20 s of real time, within
 the same bound as the in-process simulation. A virtual bus exists only inside one process,
 so the emulator runs in a thread and the daemon's :class:`Job` and :class:`RealtimeRunner`

@@ -1,6 +1,6 @@
 """Hardware in the loop, broken on purpose: a link lost mid-run, and bad input on a live link.
 
-The acceptance of issue 5:
+What it shows:
 
 - *Mid-run failure*: a pty closed or a CAN bus gone mid-run gives feed hold within one sample,
   the FAULT state, one clear log event and an intact record. The sampler meets the

@@ -1,6 +1,6 @@
 """Hardware in the loop over a real pseudo-terminal: the daemon and ``daq-sim`` as two processes.
 
-The acceptance of issue 5 for the serial DAQ: ``arsc-rt daq-sim configs/hil_serial.yaml
+What this shows for the serial DAQ: ``arsc-rt daq-sim configs/hil_serial.yaml
 --serial`` serves the simulated bench behind the framed protocol on a new pty, and
 ``arsc-rt run configs/hil_serial.yaml --set backend.serial.port=/dev/pts/N`` regulates it for
 20 s of real time. The force must stay within the regulation bound, and the link must show

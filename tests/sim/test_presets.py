@@ -1,4 +1,4 @@
-"""The seeds' experiments on the simulated bench (issue 3 acceptance)."""
+"""The seeds' experiments on the simulated bench: force regulation and robot tracking."""
 
 from __future__ import annotations
 
