@@ -75,9 +75,12 @@ def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true", help="the first 8 members only")
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
+    p.add_argument("--only", nargs="+", default=None, help="members whose label contains one of these words")
     args = p.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL))
     members = MEMBERS[:8] if args.quick else MEMBERS
+    if args.only:
+        members = [m for m in members if any(w in m[0] for w in args.only)]
     head = "max %  rms % entry%  sat%  state"
     print(f"{'member (pole case 1)':<44} sd | {'ARSC commissioned by learn':^33} | {'frozen-time oracle':^33} | ratio")
     print(f"{'':<44}    | {head} | {head} |  rms")

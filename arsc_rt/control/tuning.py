@@ -112,6 +112,19 @@ class DesignSpec:
     #: (e.g. the two learning cuts), interpolated and extrapolated linearly in λ. None = the
     #: design model itself (``theta0`` moved along ``direction``).
     plant_thetas: tuple[np.ndarray, np.ndarray] | None = None
+    #: The adaptation direction of every other row (None = the row is not moved by λ and its
+    #: estimator adapts freely). The regulated row always takes ``direction``.
+    other_directions: tuple[np.ndarray | None, ...] | None = None
+
+    def row_directions(self) -> list[np.ndarray | None]:
+        """Per output, the direction that λ moves (the regulated row's is ``direction``)."""
+        st = self.structure
+        out: list[np.ndarray | None] = [None] * st.n_outputs
+        if self.other_directions is not None:
+            for i, d in enumerate(self.other_directions):
+                out[i] = None if d is None else np.asarray(d, dtype=float)
+        out[st.regulated[0]] = np.asarray(self.direction, dtype=float)
+        return out
 
     def plant_at(self, lam: float) -> np.ndarray:
         if self.plant_thetas is None:
@@ -121,7 +134,9 @@ class DesignSpec:
 
     def theta_at(self, lam: float) -> np.ndarray:
         th = np.array(self.theta0, dtype=float)
-        th[self.structure.regulated[0]] += lam * np.asarray(self.direction, dtype=float)
+        for i, d in enumerate(self.row_directions()):
+            if d is not None:
+                th[i] += lam * d
         return th
 
 
@@ -252,8 +267,7 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
     y = _steady_output(spec, th, spec.u_entry)
     u0 = spec.u_entry * min(1.0, spec.y_ref / (3.0 * y[reg])) if y[reg] > 0 else spec.u_entry
     y = _steady_output(spec, th, u0)
-    dirs: list[Any] = [None] * st.n_outputs
-    dirs[reg] = [np.asarray(spec.direction, dtype=float)]
+    dirs: list[Any] = [None if d is None else [d] for d in spec.row_directions()]
     try:
         servo = AdaptiveServo(st, spec.internal_model, _gain_structure(cand.fixed), spec.theta0, list(cand.poles),
                               u_min=spec.u_min, u_max=spec.u_max, y_ref=spec.y_ref, policy=spec.policy,

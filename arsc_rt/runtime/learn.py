@@ -275,25 +275,26 @@ def run_learning(cfg: JobConfig, *, steps: int | None = None, seed: int | None =
     reg = base.regulated[0]
     theta0 = fits[0].theta.copy()
     notes: list[str] = []
+    directions: list[Any] = [None] * st.n_outputs
     if len(cuts) >= 2:
-        # The rows not regulated are held at the average over the cuts.
-        for i in range(st.n_outputs):
-            if i != reg:
-                theta0[i] = np.mean([f.theta[i] for f in fits], axis=0)
         deep = int(np.argmax([c.depth_mm for c in cuts]))
         shallow = 0 if deep != 0 else int(np.argmin([c.depth_mm for c in cuts]))
-        direction = (fits[deep].theta[reg] - fits[shallow].theta[reg])
-        # Normalized so that weight 1 moves the model from the first depth to the deepest one.
-        if deep == 0:
-            direction = -direction
-        source = (f"force row: θ({cuts[deep].depth_mm:g} mm) − θ({cuts[shallow].depth_mm:g} mm), fitted from the "
-                  f"two learning cuts; other rows held at their average over the cuts")
+        # Every row moves with the depth (the force reacts on the feed drive, and the window-averaged
+        # feed row carries the force's dynamics): each row adapts along its own θ(deep) − θ(shallow),
+        # normalized so that weight 1 moves the model from the first depth to the deepest one. A row
+        # left free would drift in closed loop, where force and feed are nearly proportional.
+        sign = -1.0 if deep == 0 else 1.0
+        for i in range(st.n_outputs):
+            d_i = sign * (fits[deep].theta[i] - fits[shallow].theta[i])
+            if np.any(d_i != 0.0):
+                directions[i] = [d_i.tolist()]
+        source = (f"every row: θ({cuts[deep].depth_mm:g} mm) − θ({cuts[shallow].depth_mm:g} mm), fitted from the "
+                  f"two learning cuts")
     else:
         direction = process_gain_direction(st, theta0[reg], reg)
+        directions[reg] = [direction.tolist()]
         source = ("force row: the process-gain direction (every force-row parameter multiplying the feed or the "
                   "drive input, scaled together), from a single learning cut")
-    directions: list[Any] = [None] * st.n_outputs
-    directions[reg] = [direction.tolist()]
     for cut, fit in zip(cuts, fits, strict=True):
         white_bound = 1.96 / np.sqrt(max(fit.n_samples, 1))
         if fit.whiteness[reg] > 2 * white_bound:
