@@ -159,7 +159,7 @@ def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSp
         noise_sd=noise_n / y_scale, period_s=cfg.control.period_s,
         parameter_uncertainty=cfg.commission.parameter_uncertainty,
         max_compensator_radius=min(cfg.control.acceptance.max_compensator_radius, 0.95),
-        plant_thetas=_plant_thetas(cfg), other_directions=others,
+        plant_thetas=_plant_thetas(cfg), other_directions=others, y_limit=cfg.safety.hard_force_limit_n / y_scale,
         policy=build.policy(cfg), lam_double=_lam_double(cfg), forgetting=_forgetting(cfg, structure.n_outputs),
     )
 
@@ -207,6 +207,7 @@ def auto_design(cfg: JobConfig, poles: list[complex] | None = None) -> dict[str,
             "compensator_radius": round(float(c.compensator_radius), 6),
             "robust_radius": round(float(c.robust_radius), 6),
             "other_parameters_radius": round(float(c.other_radius), 6),
+            "depth_step_radius": round(float(c.step_radius), 6),
             "max_abs_gain": round(float(c.max_gain), 6),
             "simulated": {k: round(float(v), 6) for k, v in c.sim.items()},
             "entry_ramp_s": c.entry_ramp_s,

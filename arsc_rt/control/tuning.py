@@ -115,6 +115,9 @@ class DesignSpec:
     #: The adaptation direction of every other row (None = the row is not moved by λ and its
     #: estimator adapts freely). The regulated row always takes ``direction``.
     other_directions: tuple[np.ndarray | None, ...] | None = None
+    #: The hard limit of the regulated output (nondimensional, like ``y_ref``): a simulated
+    #: transient that reaches it would stop the job.
+    y_limit: float = math.inf
 
     def row_directions(self) -> list[np.ndarray | None]:
         """Per output, the direction that λ moves (the regulated row's is ``direction``)."""
@@ -150,6 +153,7 @@ class Candidate:
     robust_radius: float = math.inf
     other_radius: float = math.inf
     max_gain: float = math.inf
+    step_radius: float = math.inf
     cost: float = math.inf
     sim: dict[str, float] = field(default_factory=dict)
     gains: list[np.ndarray] = field(default_factory=list)
@@ -214,6 +218,7 @@ def _linear_checks(spec: DesignSpec, cand: Candidate) -> None:
             other = max(other, float(np.abs(np.linalg.eigvals(A)).max()))
     cand.gains, cand.lams = gains, lams
     cand.compensator_radius, cand.robust_radius, cand.other_radius, cand.max_gain = comp, rob, other, big
+    cand.step_radius = _step_radius(spec, cl, desired, lams, gains)
     if comp > spec.max_compensator_radius:
         cand.reason = (f"compensator unstable or without margin: spectral radius of G0 {comp:.3g} > "
                        f"{spec.max_compensator_radius:.3g}")
@@ -221,6 +226,30 @@ def _linear_checks(spec: DesignSpec, cand: Candidate) -> None:
         cand.reason = f"no robust margin: a ±{u:.0%} process-gain error gives closed-loop radius {rob:.3g} ≥ 1"
     else:
         cand.reason = "ok"
+
+
+def _step_radius(spec: DesignSpec, cl: ClosedLoop, desired: np.ndarray, lams: np.ndarray,
+                 gains: list[np.ndarray]) -> float:
+    """The largest closed-loop radius when the depth doubles (or halves) under gains held fixed.
+
+    λ is linear in the depth: the depth at λ doubles at ``2λ + lam_double``. For every grid
+    point whose doubled depth is still in the declared range, the gains placed at one depth
+    run the plant at the other, as they do for the few periods after a step, until the
+    estimator has followed it.
+    """
+    lo, hi = spec.lam_range
+    worst = 0.0
+    for lam, k in zip(lams, gains, strict=True):
+        lam2 = 2.0 * float(lam) + spec.lam_double
+        if not lo - 1e-9 <= lam2 <= hi + 1e-9:
+            continue
+        res = place_poles_theta(cl, spec.theta_at(lam2), desired, k)
+        if not spec.policy.judge(res).accepted:
+            return math.inf
+        k2 = np.array(res.gains)
+        for plant, kk in ((spec.plant_at(lam2), k), (spec.plant_at(float(lam)), k2)):
+            worst = max(worst, float(np.abs(np.linalg.eigvals(cl.assemble_theta(plant, kk))).max()))
+    return worst
 
 
 def _interp_gains(cand: Candidate, lam: float) -> np.ndarray:
@@ -386,6 +415,11 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
         cand.reason = (f"limit cycle under saturation: the drive is saturated {max(w['sat'], w['step_sat']):.0%} of "
                        f"the regulated time in a simulation of the learned model")
         return
+    if w["step_peak"] * spec.y_ref > 0.9 * spec.y_limit:
+        cand.feasible = False
+        cand.reason = (f"a 2× depth step overshoots to {w['step_peak']:.2f}× the set point in a simulation of the "
+                       f"learned model, beyond 90 % of the hard limit ({spec.y_limit / spec.y_ref:.2f}×)")
+        return
     if w["u_noise"] > 0.05:
         cand.feasible = False
         cand.reason = f"noise gain too high: the measurement noise moves the drive by {w['u_noise']:.1%} of its range"
@@ -395,7 +429,8 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
     cand.cost = (w["rms"] + 0.25 * w["max"] + 2.0 * max(0.0, w["entry_peak"] - 1.05) + 0.5 * w["step_rms"]
                  + 0.5 * w["rms_after_entry"]
                  + 0.5 * w["range_rms"] + 0.5 * w["u_noise"] + 0.05 * max(0.0, cand.robust_radius - 0.8)
-                 + 0.05 * max(0.0, cand.other_radius - 1.0) + 0.01 * w["rejected"])
+                 + 0.05 * max(0.0, cand.other_radius - 1.0) + 0.05 * max(0.0, cand.step_radius - 0.9)
+                 + 0.01 * w["rejected"])
 
 
 def _evaluate(spec: DesignSpec, fixed: Sequence[float], poles: Sequence[complex], *, simulate: bool = True,
@@ -417,7 +452,7 @@ def _choose_ramp(spec: DesignSpec, cand: Candidate, ramps: Sequence[float] = (0.
         else:
             trial = Candidate(cand.fixed, cand.poles, compensator_radius=cand.compensator_radius,
                               robust_radius=cand.robust_radius, other_radius=cand.other_radius,
-                              max_gain=cand.max_gain, gains=cand.gains, lams=cand.lams)
+                              max_gain=cand.max_gain, step_radius=cand.step_radius, gains=cand.gains, lams=cand.lams)
             _sim_checks(spec, trial, ramp, scenarios=(0,), previous=cand.per_scenario)
         if trial.feasible and trial.sim["entry_peak"] <= 1.05:
             return trial
@@ -438,7 +473,7 @@ def _search(spec: DesignSpec, poles: Sequence[complex], n_random: int, n_sim: in
         # Report the most nearly feasible: the smallest compensator radius.
         return min(linear, key=lambda c: (c.compensator_radius, c.robust_radius)), evaluated
     ok.sort(key=lambda c: (max(c.robust_radius, 0.5) + 0.5 * max(c.compensator_radius, 0.5)
-                           + 0.2 * max(c.other_radius - 1.0, 0.0)))
+                           + 0.2 * max(c.other_radius - 1.0, 0.0) + 0.5 * max(c.step_radius - 0.9, 0.0)))
     sims = [_evaluate(spec, c.fixed, poles) for c in ok[:n_sim]]
     evaluated += len(sims)
     feasible = [c for c in sims if c.feasible]
