@@ -106,6 +106,8 @@ def auto_job(path: str | Path, overrides: list[str] | None = None, *,
             raise ConfigError(f"{model_fragment}: got no model section; expected a fragment from `arsc-rt learn --out`")
         com = frag.get("commission") or {}
         raw = merge_learned(raw, frag["model"], com.get("noise_n"), com.get("learned_thetas"))
+        if isinstance(frag.get("estimator"), dict):
+            raw["estimator"] = {**(raw.get("estimator") or {}), **frag["estimator"]}
     data = apply_case_settings(raw, list(overrides or []))
     cfg = validate(data)
     rep = auto_design(cfg)

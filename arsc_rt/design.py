@@ -161,6 +161,7 @@ def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSp
         max_compensator_radius=min(cfg.control.acceptance.max_compensator_radius, 0.95),
         plant_thetas=_plant_thetas(cfg), other_directions=others, y_limit=cfg.safety.hard_force_limit_n / y_scale,
         policy=build.policy(cfg), lam_double=_lam_double(cfg), forgetting=_forgetting(cfg, structure.n_outputs),
+        k0=cfg.estimator.k0, reset_period=cfg.estimator.reset_period,
     )
 
 
@@ -316,6 +317,7 @@ def tune(raw: dict[str, Any], *, cases: list[int] | None = None) -> tuple[dict[s
     reg = learned.structure.regulated[0]
     noise_n = float(learned.fits[0].rms_error[reg] * cfg.measurement.outputs[reg].scale)
     out = merge_learned(raw, learned.model_block(cfg), noise_n, learned.commission_block()["learned_thetas"])
+    out["estimator"] = {**(out.get("estimator") or {}), **learned.estimator}
     control = out["control"]
     designs: dict[int, Any] = {}
     todo = sorted(control.get("pole_cases") or {}) or [None]

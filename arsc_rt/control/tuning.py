@@ -108,6 +108,9 @@ class DesignSpec:
     lam_double: float = 1.0
     #: Forgetting factor of each output's estimator (as configured for the job).
     forgetting: tuple[float, ...] = (0.9, 1.0)
+    #: The estimator's covariance scale and reset period (as configured for the job).
+    k0: float = 1.0
+    reset_period: int = 0
     #: The plant family the simulation checks run on: the full models fitted at λ = 0 and λ = 1
     #: (e.g. the two learning cuts), interpolated and extrapolated linearly in λ. None = the
     #: design model itself (``theta0`` moved along ``direction``).
@@ -300,7 +303,8 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
     try:
         servo = AdaptiveServo(st, spec.internal_model, _gain_structure(cand.fixed), spec.theta0, list(cand.poles),
                               u_min=spec.u_min, u_max=spec.u_max, y_ref=spec.y_ref, policy=spec.policy,
-                              forgetting=list(spec.forgetting), adapt_directions=dirs)
+                              forgetting=list(spec.forgetting), adapt_directions=dirs, k0=spec.k0,
+                              reset_period=spec.reset_period)
     except GainRejectedError:
         return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf, "floor": 1.0,
                 "rms_all": math.inf}

@@ -26,6 +26,7 @@ feed or the drive input, scaled together).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ import yaml
 
 from arsc_rt.config.schema import JobConfig
 from arsc_rt.control import FitResult, ModelStructure, fit_records, process_gain_mask, select_structure
+from arsc_rt.control.model import Regressor
 from arsc_rt.runtime import build
 from arsc_rt.runtime.engine import Job
 
@@ -71,6 +73,9 @@ class LearnResult:
     direction_source: str
     notes: list[str] = field(default_factory=list)
     force_scale: float = 1.0
+    #: Estimator settings derived from the learning cuts (``estimator:`` keys), see
+    #: :func:`estimator_settings`.
+    estimator: dict[str, Any] = field(default_factory=dict)
 
     # Kept for callers of the former single-record interface.
     @property
@@ -146,8 +151,12 @@ class LearnResult:
         }
 
     def snippet(self, cfg: JobConfig) -> dict[str, Any]:
-        """A job fragment: the ``model:`` block and what the design needs under ``commission:``."""
-        return {"model": self.model_block(cfg), "commission": self.commission_block()}
+        """A job fragment: the ``model:`` block, the estimator settings and what the design needs."""
+        out: dict[str, Any] = {"model": self.model_block(cfg)}
+        if self.estimator:
+            out["estimator"] = dict(self.estimator)
+        out["commission"] = self.commission_block()
+        return out
 
 
 def _r(v: float) -> float:
@@ -260,6 +269,42 @@ def process_gain_direction(structure: ModelStructure, theta_row: np.ndarray, out
     return np.where(process_gain_mask(structure, output), np.asarray(theta_row, dtype=float), 0.0)
 
 
+#: How far round-off may grow, relative to the estimate, between two covariance resets.
+_ROUNDOFF_GROWTH = 1.0e6
+
+
+def estimator_settings(structure: ModelStructure, records: list[tuple[np.ndarray, np.ndarray]],
+                       directions: list[Any], forgetting: float | list[float]) -> dict[str, Any]:
+    """``estimator.k0`` and ``estimator.reset_period`` for adaptation along learned directions.
+
+    With forgetting λ < 1 the covariance of an adapted direction settles at about
+    ``(1 − λ)/(d̂ᵀφ)²``, with φ the regressor at the operating point; every other direction
+    of the covariance is zero in exact arithmetic, but its round-off grows by 1/λ per period
+    and would, after a few hundred periods, let the estimate leave the learned line (the
+    force and feed of a closed loop are nearly proportional: nothing in the data holds it).
+    So the covariance is reset every ``reset_period`` periods, before round-off has grown by
+    more than :data:`_ROUNDOFF_GROWTH`, and the reset value ``1/k0`` along the direction is
+    the settled one measured on the learning cuts (a reset then changes nothing else).
+    """
+    lams = [float(v) for v in forgetting] if isinstance(forgetting, list) else [float(forgetting)] * structure.n_outputs
+    lam = min(lams)
+    reg = structure.regulated[0]
+    if lam >= 1.0 or directions[reg] is None:
+        return {}
+    d = np.asarray(directions[reg][0], dtype=float)
+    d = d / np.linalg.norm(d)
+    proj = []
+    for y, u in records:
+        regr = Regressor(structure)
+        for t in range(len(y)):
+            if regr.ready:
+                proj.append(float(d @ regr.phi()))
+            regr.push(y[t], u[t])
+    s = float(np.mean(np.square(proj))) if proj else 1.0
+    k0 = s / (1.0 - lams[reg])
+    return {"k0": _r(k0), "reset_period": int(math.log(_ROUNDOFF_GROWTH) / -math.log(lam))}
+
+
 def run_learning(cfg: JobConfig, *, steps: int | None = None, seed: int | None = None,
                  candidates: tuple[tuple[int, int, int], ...] = CANDIDATES) -> LearnResult:
     """Run the learning cut(s) of ``cfg`` and fit the model the design will use."""
@@ -303,7 +348,8 @@ def run_learning(cfg: JobConfig, *, steps: int | None = None, seed: int | None =
         if fit.r2[reg] < 0.9:
             notes.append(f"cut at {cut.depth_mm} mm: force R² {fit.r2[reg]:.3f} < 0.9; the fit explains little")
     return LearnResult(st, choice.reason, choice.validation, theta0, directions, fits, cuts, source, notes,
-                       force_scale=float(cfg.measurement.outputs[reg].scale))
+                       force_scale=float(cfg.measurement.outputs[reg].scale),
+                       estimator=estimator_settings(st, records, directions, cfg.estimator.forgetting))
 
 
 def write_snippet(result: LearnResult, cfg: JobConfig, path: str | Path | None) -> str:
