@@ -6,22 +6,21 @@
 #    m=1, d=1));
 #  - model.theta0: the least-squares fit of the learning cut at 0.2 mm (the job's starting
 #    depth), the rows not adapted averaged over the cuts;
-#  - model.directions: force row: θ(1 mm) − θ(0.2 mm), fitted from the two learning cuts; other rows held at their
-#    average over the cuts;
+#  - model.directions: every row: θ(1 mm) − θ(0.2 mm), fitted from the two learning cuts;
 #  - commission.noise_n / learned_thetas: the learning cut's force residual and per-cut fits;
 #  - control.structure and control.pole_cases[N].set: the automatic robust design of each pole
 #    case (fixed gains searched for a stable compensator, a robust margin over the declared
 #    process-gain range, no limit cycle under saturation and a bounded noise gain; soft entry
 #    chosen from the simulated entry peak);
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes; the nearest feasible design
-#    moves the poles of case 1: radii × 1.2, angles × 1 (no robust design at the requested poles: limit cycle under
-#    saturation: the drive is saturated 23% of the regulated time in a simulation of the learned model); case 3:
-#    radii × 1.2, angles × 0.7 (no robust design at the requested poles: limit cycle behind a feed limit: the drive
-#    hits its lower limit 2% of the regulated time when a supervisor caps the feed below the set point's need).
+#    moves the poles of case 1: radii × 1.5, angles × 1 (no robust design at the requested poles: limit cycle under
+#    saturation: the drive is saturated 19% of the regulated time in a simulation of the learned model); case 3:
+#    radii × 1.2, angles × 0.7 (no robust design at the requested poles: limit cycle under saturation: the drive is
+#    saturated 100% of the regulated time in a simulation of the learned model).
 # Learning: 0.2 mm: R² 0.9992/1.0000, whiteness 0.396 (5 % bound 0.148); 1.0 mm: R² 0.9993/0.9999, whiteness 0.33 (5
 #    % bound 0.148)
 job: {name: end_milling_al2024, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300, path_length_mm: 1000}
-setpoint: {kind: constant, value: 150.0, entry_ramp_s: 6.0}
+setpoint: {kind: constant, value: 150.0, entry_ramp_s: 4.0}
 measurement:
   outputs:
   - {kind: force_peak, channel: force_n, scale: 150.0}
@@ -38,17 +37,17 @@ model:
   regulated: [0]
   theta0:
   - [0.444137, 0.118954, 0.0125964, 0.024221]
-  - [-0.267597, 0.433341, 0.244861, 0.181918]
+  - [-0.278672, 0.507417, 0.249653, 0.193612]
   adapt: null
   known: null
   directions:
   - - [-0.108796, 0.423557, 0.0511301, 0.0939801]
-  - null
+  - - [0.0221505, -0.148152, -0.00958513, -0.0233889]
 estimator:
   dead_zone: 0.0
-  reset_period: 0
-  k0: 1.0
-  forgetting: [0.9, 1.0]
+  reset_period: 131
+  k0: 68.864
+  forgetting: [0.9, 0.9]
 control:
   period_s: 0.15
   pole_case: 1
@@ -56,24 +55,24 @@ control:
     1:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.252, times: 6}
+      - {r: 0.315, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, 0.5]
-        - [0.0, 0.1]
+        - [g01, 0.371764]
+        - [0.0, -0.383844]
         control.structure.G1: &id002
-        - [g11, 1.0]
+        - [g11, 2.719052]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [1.0]
+        - [0.037984]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [1.0, 1.0]
+        - [0.065333, 1.518181]
         control.structure.Kn: &id006
         - [k]
-        setpoint.entry_ramp_s: 6.0
+        setpoint.entry_ramp_s: 4.0
     2:
       poles:
       - {r: 0.0, times: 3}
@@ -94,25 +93,25 @@ control:
         - [-0.464109, -1.793931]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 4.0
+        setpoint.entry_ramp_s: 2.0
     3:
       poles:
       - {r: 0.0, times: 3}
       - {r: 0.24, deg: 48.16, times: 3}
       set:
         control.structure.G0:
-        - [g01, 3.133192]
-        - [0.0, -0.270014]
+        - [g01, 1.337578]
+        - [0.0, -0.233313]
         control.structure.G1:
-        - [g11, -2.856496]
+        - [g11, -1.810576]
         - [0.0, g13]
         control.structure.G2:
-        - [-2.019095]
+        - [-1.487878]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-1.400994, 0.645933]
+        - [-2.092256, 2.675829]
         control.structure.Kn:
         - [k]
         setpoint.entry_ramp_s: 4.0
@@ -122,21 +121,21 @@ control:
       - {r: 0.3, deg: 51.8, times: 3}
       set:
         control.structure.G0:
-        - [g01, 1.984565]
-        - [0.0, -0.410855]
+        - [g01, 1.770024]
+        - [0.0, -0.197516]
         control.structure.G1:
-        - [g11, -1.94506]
+        - [g11, -3.029117]
         - [0.0, g13]
         control.structure.G2:
-        - [-1.70724]
+        - [-2.187024]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-1.453181, 1.578771]
+        - [-1.142932, 2.189816]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 8.0
+        setpoint.entry_ramp_s: 4.0
   structure:
     G0: *id001
     G1: *id002

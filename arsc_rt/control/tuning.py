@@ -28,7 +28,7 @@ Everything is deterministic (seeded).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 from collections.abc import Sequence
 
@@ -121,6 +121,8 @@ class DesignSpec:
     #: The hard limit of the regulated output (nondimensional, like ``y_ref``): a simulated
     #: transient that reaches it would stop the job.
     y_limit: float = math.inf
+    #: Refuse a design whose simulated 2× depth step reaches 90 % of ``y_limit``.
+    check_step_peak: bool = True
 
     def row_directions(self) -> list[np.ndarray | None]:
         """Per output, the direction that λ moves (the regulated row's is ``direction``)."""
@@ -419,7 +421,7 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
         cand.reason = (f"limit cycle under saturation: the drive is saturated {max(w['sat'], w['step_sat']):.0%} of "
                        f"the regulated time in a simulation of the learned model")
         return
-    if w["step_peak"] * spec.y_ref > 0.9 * spec.y_limit:
+    if spec.check_step_peak and w["step_peak"] * spec.y_ref > 0.9 * spec.y_limit:
         cand.feasible = False
         cand.reason = (f"a 2× depth step overshoots to {w['step_peak']:.2f}× the set point in a simulation of the "
                        f"learned model, beyond 90 % of the hard limit ({spec.y_limit / spec.y_ref:.2f}×)")
@@ -519,14 +521,9 @@ POLE_MOVES: tuple[tuple[float, float], ...] = (
     (2.0, 1.0), (2.5, 0.4), (2.5, 1.0), (3.0, 0.4), (3.0, 1.0))
 
 
-def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
-                  moves: Sequence[tuple[float, float]] = POLE_MOVES) -> DesignResult:
-    """Search the fixed entries (and, if needed, the pole radius and angle) for a robust design."""
-    notes: list[str] = []
-    requested = tuple(spec.poles)
-    seeds = _evaluate(spec, SEEDS_FIXED, requested)
-    if not seeds.feasible:
-        notes.append(f"the seeds' fixed gains (000 eq. 32) at the requested poles: {seeds.reason}")
+def _over_moves(spec: DesignSpec, requested: tuple[complex, ...], moves: Sequence[tuple[float, float]],
+                n_random: int, n_sim: int, notes: list[str]) -> tuple[Candidate, tuple[float, float], int]:
+    """The requested poles, then each move in turn, until a feasible design is found."""
     evaluated = 1
     best: Candidate | None = None
     used = (1.0, 1.0)
@@ -548,6 +545,32 @@ def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
                 notes.append(f"the nearest feasible design moves the poles: radii × {r_scale:g}, angles × {a_scale:g}")
             break
     assert best is not None
-    notes = [n for n in notes if n]
+    return best, used, evaluated
+
+
+def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
+                  moves: Sequence[tuple[float, float]] = POLE_MOVES) -> DesignResult:
+    """Search the fixed entries (and, if needed, the pole radius and angle) for a robust design."""
+    head: list[str] = []
+    notes: list[str] = []
+    requested = tuple(spec.poles)
+    seeds = _evaluate(spec, SEEDS_FIXED, requested)
+    if not seeds.feasible:
+        head.append(f"the seeds' fixed gains (000 eq. 32) at the requested poles: {seeds.reason}")
+    best, used, evaluated = _over_moves(spec, requested, moves, n_random, n_sim, notes)
+    if not best.feasible and spec.check_step_peak and math.isfinite(spec.y_limit):
+        # No design keeps a simulated 2× depth step under the hard limit: the best design that meets
+        # every other check, said so (a job without such a step runs well; one with it may stop).
+        relaxed = replace(spec, check_step_peak=False)
+        alt_notes: list[str] = []
+        alt, alt_used, n = _over_moves(relaxed, requested, moves, n_random, n_sim, alt_notes)
+        evaluated += n
+        if alt.feasible:
+            peak = alt.sim.get("step_peak", math.nan)
+            notes = [f"no design keeps a simulated 2× depth step under 90 % of the hard limit ({best.reason}); this "
+                     f"one meets every other check, its 2× step reaches {peak:.2f}× the set point "
+                     f"(hard limit {spec.y_limit / spec.y_ref:.2f}×)", *alt_notes]
+            best, used = alt, alt_used
+    notes = [n for n in head + notes if n]
     return DesignResult(best=best, seeds=seeds, requested_poles=requested, pole_scale=float(used[0]),
                         evaluated=evaluated, notes=notes, angle_scale=float(used[1]))
