@@ -39,9 +39,9 @@ model:
   - - [0.0221505, -0.148152, -0.00958513, -0.0233889]
 estimator:
   dead_zone: 0.0
-  reset_period: 131
-  k0: 68.864
-  forgetting: [0.9, 0.9]
+  reset_period: 61
+  k0: 34.432
+  forgetting: [0.8, 0.8]
 control:
   period_s: 0.15
   pole_case: 1
@@ -73,18 +73,18 @@ control:
       - {r: 0.3, times: 6}
       set:
         control.structure.G0:
-        - [g01, -1.201544]
-        - [0.0, -0.020328]
+        - [g01, -0.891467]
+        - [0.0, 0.080509]
         control.structure.G1:
-        - [g11, -1.875233]
+        - [g11, 0.459271]
         - [0.0, g13]
         control.structure.G2:
-        - [1.477273]
+        - [-0.004054]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-0.464109, -1.793931]
+        - [-0.453218, 0.454231]
         control.structure.Kn:
         - [k]
         setpoint.entry_ramp_s: 2.0
@@ -94,39 +94,39 @@ control:
       - {r: 0.24, deg: 48.16, times: 3}
       set:
         control.structure.G0:
-        - [g01, 1.337578]
-        - [0.0, -0.233313]
+        - [g01, 1.984565]
+        - [0.0, -0.410855]
         control.structure.G1:
-        - [g11, -1.810576]
+        - [g11, -1.94506]
         - [0.0, g13]
         control.structure.G2:
-        - [-1.487878]
+        - [-1.70724]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-2.092256, 2.675829]
+        - [-1.453181, 1.578771]
         control.structure.Kn:
         - [k]
         setpoint.entry_ramp_s: 4.0
     4:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.3, deg: 51.8, times: 3}
+      - {r: 0.36, deg: 36.26, times: 3}
       set:
         control.structure.G0:
-        - [g01, 1.770024]
-        - [0.0, -0.197516]
+        - [g01, 0.371764]
+        - [0.0, -0.383844]
         control.structure.G1:
-        - [g11, -3.029117]
+        - [g11, 2.719052]
         - [0.0, g13]
         control.structure.G2:
-        - [-2.187024]
+        - [0.037984]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-1.142932, 2.189816]
+        - [0.065333, 1.518181]
         control.structure.Kn:
         - [k]
         setpoint.entry_ramp_s: 4.0

@@ -156,12 +156,14 @@ def test_the_acceptance_policy_keeps_the_last_good_gains():
 
 
 # ----------------------------------------------------------------- a family of plants
-#: One member per axis of the family that the product meets (bench/bench_family.py prints the
-#: whole table, including the members it does not meet yet: 3x cutting coefficient, 2x depth steps).
+#: One member per axis of the family (bench/bench_family.py prints the whole table).
 FAMILY = [
     ("servo and cutting time constants 2x", ["sim.servo.time_constant_s=0.5", "sim.cutting.time_constant_s=0.4"]),
     ("spindle 600 rpm, noise 3 %", ["job.spindle_rpm=600", "sim.noise_pct=3"]),
     ("spindle 150 rpm, coefficient 0.5x", ["job.spindle_rpm=150", "sim.cutting.coefficient=0.125"]),
+    ("coefficient 3x", ["sim.cutting.coefficient=0.75"]),
+    ("depth 2x steps 0.4/0.8 mm", ["sim.depth_profile=[[0,0.4],[300,0.4],[300.5,0.8],[700,0.8],[700.5,0.4],[1000,0.4]]",
+                                   "commission.depths_mm=[0.4,0.8]"]),
 ]
 
 
@@ -192,8 +194,55 @@ def test_the_learned_preset_model_is_the_bench_s_control_rate_model():
                             force_scale_n=cfg.measurement.outputs[0].scale,
                             feed_scale_mm_min=cfg.measurement.outputs[1].scale, u_scale_v=cfg.actuator.scale_v)
 
-    np.testing.assert_allclose(cfg.model.theta0[0], theta(0.2)[0], atol=0.01)
-    np.testing.assert_allclose(cfg.model.directions[0][0], (theta(1.0) - theta(0.2))[0], atol=0.02)
-    # The feed row is held at its average over the two depths: between the two.
-    lo, hi = np.minimum(theta(0.2)[1], theta(1.0)[1]), np.maximum(theta(0.2)[1], theta(1.0)[1])
-    assert np.all(np.asarray(cfg.model.theta0[1]) >= lo - 0.02) and np.all(np.asarray(cfg.model.theta0[1]) <= hi + 0.02)
+    # Both rows: the model at the starting depth and its move to the deepest one. The feed row moves
+    # too (the force reacts on the drive): adapted freely it drifts, held fixed it is wrong at depth.
+    for row in (0, 1):
+        np.testing.assert_allclose(cfg.model.theta0[row], theta(0.2)[row], atol=0.01)
+        np.testing.assert_allclose(cfg.model.directions[row][0], (theta(1.0) - theta(0.2))[row], atol=0.02)
+
+
+# ----------------------------------------------------------------- adaptation along the learned lines
+def test_the_commissioned_estimate_stays_on_the_learned_lines(tmp_path):
+    """Every row adapts along its learned direction only, for the whole job (no round-off drift)."""
+    import csv
+
+    cfg, _ = load_job(CUTTING)
+    assert cfg.estimator.reset_period > 0 and cfg.estimator.k0 > 1.0  # from the learning cuts
+    Job(cfg, None, tmp_path).run_virtual()
+    rows = list(csv.DictReader((tmp_path / "steps.csv").open()))
+    assert len(rows) > 300
+    for i in (0, 1):
+        names = [k for k in rows[0] if k.startswith(f"theta{i}_")]
+        d = np.asarray(cfg.model.directions[i][0], dtype=float)
+        d /= np.linalg.norm(d)
+        dev = np.array([[float(r[k]) for k in names] for r in rows]) - np.asarray(cfg.model.theta0[i])
+        off_line = dev - np.outer(dev @ d, d)
+        assert np.abs(off_line).max() < 1e-6, (i, np.abs(off_line).max())
+        assert np.ptp(dev @ d) > 0.1  # and it does move along the line as the depth changes
+
+
+@pytest.mark.parametrize("forgetting", [0.9, 0.8])
+def test_estimator_settings_reset_to_the_settled_covariance(forgetting):
+    """k0 is the settled covariance along the direction; the reset comes before round-off has grown."""
+    from arsc_rt.control import ModelStructure, RLSEstimator
+    from arsc_rt.runtime.learn import estimator_settings
+
+    st = ModelStructure(n_outputs=2, n_inputs=1, n=1, m=1, d=1, comp_delay=1, regulated=(0,))
+    th0 = np.array([[0.44, 0.12, 0.013, 0.025], [-0.28, 0.51, 0.25, 0.19]])
+    dirs = [[np.array([-0.11, 0.42, 0.05, 0.095])], [np.array([0.025, -0.15, -0.01, -0.023])]]
+    rng = np.random.default_rng(3)
+    u = 1.5 + 0.05 * rng.standard_normal((400, 1))
+    y = np.zeros((400, 2))
+    for t in range(1, 400):
+        phi = np.concatenate([y[t - 1], u[t - 1], u[t - 2] if t >= 2 else u[0]])
+        y[t] = th0 @ phi + [0.01 * rng.standard_normal(), 0.0]
+    es = estimator_settings(st, [(y, u)], dirs, [forgetting, forgetting])
+    assert es["reset_period"] == int(np.log(1e6) / -np.log(forgetting))
+    est = RLSEstimator(st, th0, forgetting=[forgetting, forgetting], adapt_directions=dirs, k0=1.0)
+    for t in range(2, 400):
+        est.update(np.concatenate([y[t - 1], u[t - 1], u[t - 2]]), y[t])
+    d = dirs[0][0] / np.linalg.norm(dirs[0][0])
+    settled = float(d @ est.P_full[0] @ d)
+    assert 0.7 < settled * es["k0"] < 1.4, (settled, 1.0 / es["k0"])
+    # Without adaptation along a learned direction (no forgetting) there is nothing to set.
+    assert estimator_settings(st, [(y, u)], dirs, [1.0, 1.0]) == {}

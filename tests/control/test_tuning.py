@@ -1,0 +1,47 @@
+"""The automatic robust design's checks on a learned model (the commissioned cutting preset)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from arsc_rt.config import load_job
+from tests.conftest import CUTTING
+
+
+@pytest.fixture(scope="module")
+def spec_and_fixed():
+    from arsc_rt.design import design_spec
+
+    cfg, _ = load_job(CUTTING, ["control.pole_case=1"])
+    s = cfg.control.structure
+    fixed = (s.G0[0][1], s.G0[1][1], s.G1[0][1], s.G2[0][0], s.Ke[0][0], s.Ke[0][1])
+    return design_spec(cfg), tuple(float(v) for v in fixed)
+
+
+def test_every_row_moves_with_the_process_gain(spec_and_fixed):
+    """The design's model family moves the feed row too, as the learned plant family does."""
+    spec, _ = spec_and_fixed
+    assert spec.row_directions()[1] is not None
+    np.testing.assert_allclose(spec.theta_at(1.0), spec.plant_at(1.0), atol=1e-5)
+    np.testing.assert_allclose(spec.theta_at(0.0), spec.plant_at(0.0), atol=1e-5)
+
+
+def test_a_design_whose_depth_step_reaches_the_hard_limit_is_refused(spec_and_fixed):
+    from arsc_rt.control.tuning import _evaluate
+
+    spec, fixed = spec_and_fixed
+    ok = _evaluate(spec, fixed, spec.poles)
+    assert ok.feasible, ok.reason
+    assert math.isfinite(ok.step_radius) and ok.step_radius > 0.0
+    peak = ok.sim["step_peak"]
+    assert 1.0 < peak * spec.y_ref < 0.9 * spec.y_limit
+    # The same design with a hard limit just above its simulated 2x-step transient: refused, with the reason.
+    tight = replace(spec, y_limit=peak * spec.y_ref / 0.95)
+    bad = _evaluate(tight, fixed, spec.poles)
+    assert not bad.feasible and "2× depth step" in bad.reason and "hard limit" in bad.reason
+    # Without that check it would pass: the refusal is the step transient alone.
+    assert _evaluate(replace(tight, check_step_peak=False), fixed, spec.poles).feasible
