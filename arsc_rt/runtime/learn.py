@@ -271,26 +271,32 @@ def process_gain_direction(structure: ModelStructure, theta_row: np.ndarray, out
 
 #: How far round-off may grow, relative to the estimate, between two covariance resets.
 _ROUNDOFF_GROWTH = 1.0e6
+#: Forgetting factor of a row that adapts along a learned direction: one weight per row is
+#: well determined by a few periods of closed-loop data, so the memory can be short (about
+#: five control periods) and the estimate follows a depth ramp or step closely.
+LINE_FORGETTING = 0.8
 
 
 def estimator_settings(structure: ModelStructure, records: list[tuple[np.ndarray, np.ndarray]],
                        directions: list[Any], forgetting: float | list[float]) -> dict[str, Any]:
-    """``estimator.k0`` and ``estimator.reset_period`` for adaptation along learned directions.
+    """``estimator:`` settings for adaptation along learned directions.
 
-    With forgetting λ < 1 the covariance of an adapted direction settles at about
-    ``(1 − λ)/(d̂ᵀφ)²``, with φ the regressor at the operating point; every other direction
-    of the covariance is zero in exact arithmetic, but its round-off grows by 1/λ per period
-    and would, after a few hundred periods, let the estimate leave the learned line (the
-    force and feed of a closed loop are nearly proportional: nothing in the data holds it).
-    So the covariance is reset every ``reset_period`` periods, before round-off has grown by
-    more than :data:`_ROUNDOFF_GROWTH`, and the reset value ``1/k0`` along the direction is
-    the settled one measured on the learning cuts (a reset then changes nothing else).
+    Rows with a learned direction forget with :data:`LINE_FORGETTING`; the others keep
+    ``forgetting`` (as configured). With forgetting λ < 1 the covariance along a direction
+    settles at about ``(1 − λ)/(d̂ᵀφ)²``, with φ the regressor at the operating point; every
+    other direction of the covariance is zero in exact arithmetic, but its round-off grows by
+    1/λ per period and would, after a few hundred periods, let the estimate leave the learned
+    line (the force and feed of a closed loop are nearly proportional: nothing in the data
+    holds it). So the covariance is reset every ``reset_period`` periods, before round-off has
+    grown by more than :data:`_ROUNDOFF_GROWTH`, and the reset value ``1/k0`` along the
+    regulated row's direction is the settled one measured on the learning cuts (a reset then
+    changes nothing else).
     """
-    lams = [float(v) for v in forgetting] if isinstance(forgetting, list) else [float(forgetting)] * structure.n_outputs
-    lam = min(lams)
+    given = [float(v) for v in forgetting] if isinstance(forgetting, list) else [float(forgetting)] * structure.n_outputs
     reg = structure.regulated[0]
-    if lam >= 1.0 or directions[reg] is None:
+    if directions[reg] is None:
         return {}
+    lams = [LINE_FORGETTING if directions[i] is not None else given[i] for i in range(structure.n_outputs)]
     d = np.asarray(directions[reg][0], dtype=float)
     d = d / np.linalg.norm(d)
     proj = []
@@ -301,8 +307,12 @@ def estimator_settings(structure: ModelStructure, records: list[tuple[np.ndarray
                 proj.append(float(d @ regr.phi()))
             regr.push(y[t], u[t])
     s = float(np.mean(np.square(proj))) if proj else 1.0
-    k0 = s / (1.0 - lams[reg])
-    return {"k0": _r(k0), "reset_period": int(math.log(_ROUNDOFF_GROWTH) / -math.log(lam))}
+    lam = min(lams)
+    out: dict[str, Any] = {"forgetting": lams}
+    if lam < 1.0:
+        out["k0"] = _r(s / (1.0 - lams[reg]))
+        out["reset_period"] = int(math.log(_ROUNDOFF_GROWTH) / -math.log(lam))
+    return out
 
 
 def run_learning(cfg: JobConfig, *, steps: int | None = None, seed: int | None = None,

@@ -35,7 +35,7 @@ model:
     - [0.0, 0.0, 0.0]
     - [0.0, 0.0, 0.0]
 
-estimator: {dead_zone: 0.0, reset_period: 0, k0: 1.0, forgetting: [0.8, 0.8]}
+estimator: {dead_zone: 0.0, reset_period: 0, k0: 1.0, forgetting: [0.9, 1.0]}
 
 control:
   period_s: 0.15

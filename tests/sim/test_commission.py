@@ -221,11 +221,11 @@ def test_the_commissioned_estimate_stays_on_the_learned_lines(tmp_path):
         assert np.ptp(dev @ d) > 0.1  # and it does move along the line as the depth changes
 
 
-@pytest.mark.parametrize("forgetting", [0.9, 0.8])
-def test_estimator_settings_reset_to_the_settled_covariance(forgetting):
+@pytest.mark.parametrize("noise", [0.01, 0.05])
+def test_estimator_settings_reset_to_the_settled_covariance(noise):
     """k0 is the settled covariance along the direction; the reset comes before round-off has grown."""
     from arsc_rt.control import ModelStructure, RLSEstimator
-    from arsc_rt.runtime.learn import estimator_settings
+    from arsc_rt.runtime.learn import LINE_FORGETTING, estimator_settings
 
     st = ModelStructure(n_outputs=2, n_inputs=1, n=1, m=1, d=1, comp_delay=1, regulated=(0,))
     th0 = np.array([[0.44, 0.12, 0.013, 0.025], [-0.28, 0.51, 0.25, 0.19]])
@@ -235,14 +235,16 @@ def test_estimator_settings_reset_to_the_settled_covariance(forgetting):
     y = np.zeros((400, 2))
     for t in range(1, 400):
         phi = np.concatenate([y[t - 1], u[t - 1], u[t - 2] if t >= 2 else u[0]])
-        y[t] = th0 @ phi + [0.01 * rng.standard_normal(), 0.0]
-    es = estimator_settings(st, [(y, u)], dirs, [forgetting, forgetting])
-    assert es["reset_period"] == int(np.log(1e6) / -np.log(forgetting))
-    est = RLSEstimator(st, th0, forgetting=[forgetting, forgetting], adapt_directions=dirs, k0=1.0)
+        y[t] = th0 @ phi + [noise * rng.standard_normal(), 0.0]
+    es = estimator_settings(st, [(y, u)], dirs, [0.9, 1.0])
+    assert es["forgetting"] == [LINE_FORGETTING, LINE_FORGETTING]
+    assert es["reset_period"] == int(np.log(1e6) / -np.log(LINE_FORGETTING))
+    est = RLSEstimator(st, th0, forgetting=es["forgetting"], adapt_directions=dirs, k0=1.0)
     for t in range(2, 400):
         est.update(np.concatenate([y[t - 1], u[t - 1], u[t - 2]]), y[t])
     d = dirs[0][0] / np.linalg.norm(dirs[0][0])
     settled = float(d @ est.P_full[0] @ d)
     assert 0.7 < settled * es["k0"] < 1.4, (settled, 1.0 / es["k0"])
-    # Without adaptation along a learned direction (no forgetting) there is nothing to set.
-    assert estimator_settings(st, [(y, u)], dirs, [1.0, 1.0]) == {}
+    # A row without a learned direction keeps its configured forgetting; no force direction, nothing set.
+    assert estimator_settings(st, [(y, u)], [dirs[0], None], [0.9, 1.0])["forgetting"] == [LINE_FORGETTING, 1.0]
+    assert estimator_settings(st, [(y, u)], [None, dirs[1]], [0.9, 1.0]) == {}
