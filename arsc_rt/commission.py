@@ -25,13 +25,16 @@ HEADER = """\
 #  - model.n, m, d: chosen from data, by the hold-out simulation error of the learning cuts
 #    ({why});
 #  - model.theta0: the least-squares fit of the learning cut at {first} (the job's starting
-#    depth), the rows not adapted averaged over the cuts;
+#    depth);
 #  - model.directions: {direction};
+#  - estimator.forgetting / k0 / reset_period: short memory for rows adapted along a learned
+#    direction, the covariance along it as settled on the learning cuts, reset before round-off
+#    outside it has grown;
 #  - commission.noise_n / learned_thetas: the learning cut's force residual and per-cut fits;
 #  - control.structure and control.pole_cases[N].set: the automatic robust design of each pole
 #    case (fixed gains searched for a stable compensator, a robust margin over the declared
-#    process-gain range, no limit cycle under saturation and a bounded noise gain; soft entry
-#    chosen from the simulated entry peak);
+#    process-gain range, no limit cycle under saturation, a bounded noise gain and a simulated
+#    2× depth step under 90 % of the hard limit; soft entry chosen from the simulated entry peak);
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes{moved}.
 # Learning: {learn_summary}
 """

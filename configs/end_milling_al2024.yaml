@@ -5,13 +5,16 @@
 #    (n=1, m=1, d=1 is the smallest structure within 5% of the best hold-out error (0.03573 against 0.03568 for n=2,
 #    m=1, d=1));
 #  - model.theta0: the least-squares fit of the learning cut at 0.2 mm (the job's starting
-#    depth), the rows not adapted averaged over the cuts;
+#    depth);
 #  - model.directions: every row: θ(1 mm) − θ(0.2 mm), fitted from the two learning cuts;
+#  - estimator.forgetting / k0 / reset_period: short memory for rows adapted along a learned
+#    direction, the covariance along it as settled on the learning cuts, reset before round-off
+#    outside it has grown;
 #  - commission.noise_n / learned_thetas: the learning cut's force residual and per-cut fits;
 #  - control.structure and control.pole_cases[N].set: the automatic robust design of each pole
 #    case (fixed gains searched for a stable compensator, a robust margin over the declared
-#    process-gain range, no limit cycle under saturation and a bounded noise gain; soft entry
-#    chosen from the simulated entry peak);
+#    process-gain range, no limit cycle under saturation, a bounded noise gain and a simulated
+#    2× depth step under 90 % of the hard limit; soft entry chosen from the simulated entry peak);
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes; the nearest feasible design
 #    moves the poles of case 1: radii × 1.5, angles × 1 (no robust design at the requested poles: limit cycle under
 #    saturation: the drive is saturated 28% of the regulated time in a simulation of the learned model); case 3:
