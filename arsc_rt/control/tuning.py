@@ -223,7 +223,6 @@ def _linear_checks(spec: DesignSpec, cand: Candidate) -> None:
             other = max(other, float(np.abs(np.linalg.eigvals(A)).max()))
     cand.gains, cand.lams = gains, lams
     cand.compensator_radius, cand.robust_radius, cand.other_radius, cand.max_gain = comp, rob, other, big
-    cand.step_radius = _step_radius(spec, cl, desired, lams, gains)
     if comp > spec.max_compensator_radius:
         cand.reason = (f"compensator unstable or without margin: spectral radius of G0 {comp:.3g} > "
                        f"{spec.max_compensator_radius:.3g}")
@@ -231,6 +230,7 @@ def _linear_checks(spec: DesignSpec, cand: Candidate) -> None:
         cand.reason = f"no robust margin: a ±{u:.0%} process-gain error gives closed-loop radius {rob:.3g} ≥ 1"
     else:
         cand.reason = "ok"
+        cand.step_radius = _step_radius(spec, cl, desired, lams, gains)
 
 
 def _step_radius(spec: DesignSpec, cl: ClosedLoop, desired: np.ndarray, lams: np.ndarray,
