@@ -411,6 +411,11 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
     if not all(math.isfinite(m["rms"]) for m in per.values()):
         cand.feasible, cand.reason = False, "the simulated loop on the learned model diverges"
         return
+    if w["entry_peak"] * spec.y_ref > 0.95 * spec.y_limit:
+        cand.feasible = False
+        cand.reason = (f"the simulated job reaches {w['entry_peak']:.2f}× the set point, beyond 95 % of the hard limit "
+                       f"({spec.y_limit / spec.y_ref:.2f}×)")
+        return
     if w["clamped_floor"] > 0.02:
         cand.feasible = False
         cand.reason = (f"limit cycle behind a feed limit: the drive hits its lower limit {w['clamped_floor']:.0%} of the "

@@ -45,3 +45,16 @@ def test_a_design_whose_depth_step_reaches_the_hard_limit_is_refused(spec_and_fi
     assert not bad.feasible and "2× depth step" in bad.reason and "hard limit" in bad.reason
     # Without that check it would pass: the refusal is the step transient alone.
     assert _evaluate(replace(tight, check_step_peak=False), fixed, spec.poles).feasible
+
+
+def test_a_design_whose_own_job_reaches_the_hard_limit_is_refused(spec_and_fixed):
+    """The job scenario itself (soft entry, the depth ramp) must stay under 95 % of the hard limit; not relaxed."""
+    from arsc_rt.control.tuning import _evaluate
+
+    spec, fixed = spec_and_fixed
+    ok = _evaluate(spec, fixed, spec.poles)
+    peak = ok.sim["entry_peak"]
+    tight = replace(spec, y_limit=peak * spec.y_ref / 0.97, check_step_peak=False)
+    bad = _evaluate(tight, fixed, spec.poles)
+    assert not bad.feasible and "simulated job reaches" in bad.reason
+    assert _evaluate(replace(spec, y_limit=peak * spec.y_ref / 0.93, check_step_peak=False), fixed, spec.poles).feasible
