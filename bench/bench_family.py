@@ -67,6 +67,9 @@ def fmt(r: dict) -> str:
 
     moved = r["design"]["pole_scale"], r["design"]["angle_scale"]
     note = "" if moved == (1.0, 1.0) else f" poles x{moved[0]:g}"
+    if not r["design"]["accepted"]:
+        # No candidate met every check: the least bad one ran (`arsc-rt tune` exits 3 with the reason).
+        note += " design refused"
     return (f"{r['label'][:44]:<44} {r['seed']:>2} | {cell(a)} | {cell(o)} | "
             f"{a['error_rms_pct'] / o['error_rms_pct']:5.2f} {'PASS' if r['ok'] else 'FAIL'}{note}")
 
