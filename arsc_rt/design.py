@@ -156,6 +156,8 @@ def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSp
         from arsc_rt.control import process_gain_mask
 
         direction = np.where(process_gain_mask(structure, reg), theta0[reg], 0.0)
+    others = tuple(None if (dirs is None or i == reg or not dirs[i]) else np.array(dirs[i][0], dtype=float)
+                   for i in range(structure.n_outputs))
     outs = cfg.measurement.outputs
     y_scale = outs[reg].scale
     sp = cfg.setpoint.value
@@ -179,10 +181,9 @@ def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSp
         period_s=cfg.control.period_s,
         parameter_uncertainty=cfg.commission.parameter_uncertainty,
         max_compensator_radius=min(cfg.control.acceptance.max_compensator_radius, 0.95),
-        plant_thetas=_plant_thetas(cfg),
-        policy=build.policy(cfg),
-        lam_double=_lam_double(cfg),
-        forgetting=_forgetting(cfg, structure.n_outputs),
+        plant_thetas=_plant_thetas(cfg), other_directions=others, y_limit=cfg.safety.hard_force_limit_n / y_scale,
+        policy=build.policy(cfg), lam_double=_lam_double(cfg), forgetting=_forgetting(cfg, structure.n_outputs),
+        k0=cfg.estimator.k0, reset_period=cfg.estimator.reset_period,
     )
 
 
@@ -229,6 +230,8 @@ def auto_design(cfg: JobConfig, poles: list[complex] | None = None) -> dict[str,
             "compensator_radius": round(float(c.compensator_radius), 6),
             "robust_radius": round(float(c.robust_radius), 6),
             "other_parameters_radius": round(float(c.other_radius), 6),
+            # None where the candidate failed an earlier check (JSON has no infinity).
+            "depth_step_radius": round(float(c.step_radius), 6) if np.isfinite(c.step_radius) else None,
             "max_abs_gain": round(float(c.max_gain), 6),
             "simulated": {k: round(float(v), 6) for k, v in c.sim.items()},
             "entry_ramp_s": c.entry_ramp_s,
@@ -349,6 +352,7 @@ def tune(raw: dict[str, Any], *, cases: list[int] | None = None) -> tuple[dict[s
     reg = learned.structure.regulated[0]
     noise_n = float(learned.fits[0].rms_error[reg] * cfg.measurement.outputs[reg].scale)
     out = merge_learned(raw, learned.model_block(cfg), noise_n, learned.commission_block()["learned_thetas"])
+    out["estimator"] = {**(out.get("estimator") or {}), **learned.estimator}
     control = out["control"]
     designs: dict[int, Any] = {}
     todo = sorted(control.get("pole_cases") or {}) or [None]

@@ -67,6 +67,9 @@ def fmt(r: dict) -> str:
 
     moved = r["design"]["pole_scale"], r["design"]["angle_scale"]
     note = "" if moved == (1.0, 1.0) else f" poles x{moved[0]:g}"
+    if not r["design"]["accepted"]:
+        # No candidate met every check: the least bad one ran (`arsc-rt tune` exits 3 with the reason).
+        note += " design refused"
     return (f"{r['label'][:44]:<44} {r['seed']:>2} | {cell(a)} | {cell(o)} | "
             f"{a['error_rms_pct'] / o['error_rms_pct']:5.2f} {'PASS' if r['ok'] else 'FAIL'}{note}")
 
@@ -75,9 +78,12 @@ def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true", help="the first 8 members only")
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
+    p.add_argument("--only", nargs="+", default=None, help="members whose label contains one of these words")
     args = p.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL))
     members = MEMBERS[:8] if args.quick else MEMBERS
+    if args.only:
+        members = [m for m in members if any(w in m[0] for w in args.only)]
     head = "max %  rms % entry%  sat%  state"
     print(f"{'member (pole case 1)':<44} sd | {'ARSC commissioned by learn':^33} | {'frozen-time oracle':^33} | ratio")
     print(f"{'':<44}    | {head} | {head} |  rms")

@@ -14,7 +14,7 @@
 # Sections setpoint, measurement, actuator, limits, model, estimator, control, safety, run, commission: copied from configs/end_milling_al2024.yaml by `make presets`.
 job: {name: end_milling_al2024_hil_can, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300,
   path_length_mm: 1000}
-setpoint: {kind: constant, value: 150.0, entry_ramp_s: 6.0}
+setpoint: {kind: constant, value: 150.0, entry_ramp_s: 4.0}
 measurement:
   outputs:
   - {kind: force_peak, channel: force_n, scale: 150.0}
@@ -31,17 +31,17 @@ model:
   regulated: [0]
   theta0:
   - [0.444137, 0.118954, 0.0125964, 0.024221]
-  - [-0.267597, 0.433341, 0.244861, 0.181918]
+  - [-0.278672, 0.507417, 0.249653, 0.193612]
   adapt: null
   known: null
   directions:
   - - [-0.108796, 0.423557, 0.0511301, 0.0939801]
-  - null
+  - - [0.0221505, -0.148152, -0.00958513, -0.0233889]
 estimator:
   dead_zone: 0.0
-  reset_period: 0
-  k0: 1.0
-  forgetting: [0.9, 1.0]
+  reset_period: 61
+  k0: 34.432
+  forgetting: [0.8, 0.8]
 control:
   period_s: 0.15
   pole_case: 1
@@ -49,70 +49,49 @@ control:
     1:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.252, times: 6}
+      - {r: 0.315, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, 0.5]
-        - [0.0, 0.1]
+        - [g01, 0.371764]
+        - [0.0, -0.383844]
         control.structure.G1: &id002
-        - [g11, 1.0]
+        - [g11, 2.719052]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [1.0]
+        - [0.037984]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [1.0, 1.0]
+        - [0.065333, 1.518181]
         control.structure.Kn: &id006
         - [k]
-        setpoint.entry_ramp_s: 6.0
+        setpoint.entry_ramp_s: 4.0
     2:
       poles:
       - {r: 0.0, times: 3}
       - {r: 0.3, times: 6}
       set:
         control.structure.G0:
-        - [g01, -1.201544]
-        - [0.0, -0.020328]
+        - [g01, -0.891467]
+        - [0.0, 0.080509]
         control.structure.G1:
-        - [g11, -1.875233]
+        - [g11, 0.459271]
         - [0.0, g13]
         control.structure.G2:
-        - [1.477273]
+        - [-0.004054]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-0.464109, -1.793931]
+        - [-0.453218, 0.454231]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 4.0
+        setpoint.entry_ramp_s: 2.0
     3:
       poles:
       - {r: 0.0, times: 3}
       - {r: 0.24, deg: 48.16, times: 3}
-      set:
-        control.structure.G0:
-        - [g01, 3.133192]
-        - [0.0, -0.270014]
-        control.structure.G1:
-        - [g11, -2.856496]
-        - [0.0, g13]
-        control.structure.G2:
-        - [-2.019095]
-        - [g22]
-        control.structure.Ky:
-        - [g31, g32]
-        control.structure.Ke:
-        - [-1.400994, 0.645933]
-        control.structure.Kn:
-        - [k]
-        setpoint.entry_ramp_s: 4.0
-    4:
-      poles:
-      - {r: 0.0, times: 3}
-      - {r: 0.3, deg: 51.8, times: 3}
       set:
         control.structure.G0:
         - [g01, 1.984565]
@@ -129,7 +108,28 @@ control:
         - [-1.453181, 1.578771]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 8.0
+        setpoint.entry_ramp_s: 4.0
+    4:
+      poles:
+      - {r: 0.0, times: 3}
+      - {r: 0.36, deg: 36.26, times: 3}
+      set:
+        control.structure.G0:
+        - [g01, 0.371764]
+        - [0.0, -0.383844]
+        control.structure.G1:
+        - [g11, 2.719052]
+        - [0.0, g13]
+        control.structure.G2:
+        - [0.037984]
+        - [g22]
+        control.structure.Ky:
+        - [g31, g32]
+        control.structure.Ke:
+        - [0.065333, 1.518181]
+        control.structure.Kn:
+        - [k]
+        setpoint.entry_ramp_s: 4.0
   structure:
     G0: *id001
     G1: *id002

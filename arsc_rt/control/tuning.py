@@ -28,7 +28,7 @@ Everything is deterministic (seeded).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 from collections.abc import Sequence
 
@@ -108,10 +108,31 @@ class DesignSpec:
     lam_double: float = 1.0
     #: Forgetting factor of each output's estimator (as configured for the job).
     forgetting: tuple[float, ...] = (0.9, 1.0)
+    #: The estimator's covariance scale and reset period (as configured for the job).
+    k0: float = 1.0
+    reset_period: int = 0
     #: The plant family the simulation checks run on: the full models fitted at λ = 0 and λ = 1
     #: (e.g. the two learning cuts), interpolated and extrapolated linearly in λ. None = the
     #: design model itself (``theta0`` moved along ``direction``).
     plant_thetas: tuple[np.ndarray, np.ndarray] | None = None
+    #: The adaptation direction of every other row (None = the row is not moved by λ and its
+    #: estimator adapts freely). The regulated row always takes ``direction``.
+    other_directions: tuple[np.ndarray | None, ...] | None = None
+    #: The hard limit of the regulated output (nondimensional, like ``y_ref``): a simulated
+    #: transient that reaches it would stop the job.
+    y_limit: float = math.inf
+    #: Refuse a design whose simulated 2× depth step reaches 90 % of ``y_limit``.
+    check_step_peak: bool = True
+
+    def row_directions(self) -> list[np.ndarray | None]:
+        """Per output, the direction that λ moves (the regulated row's is ``direction``)."""
+        st = self.structure
+        out: list[np.ndarray | None] = [None] * st.n_outputs
+        if self.other_directions is not None:
+            for i, d in enumerate(self.other_directions):
+                out[i] = None if d is None else np.asarray(d, dtype=float)
+        out[st.regulated[0]] = np.asarray(self.direction, dtype=float)
+        return out
 
     def plant_at(self, lam: float) -> np.ndarray:
         if self.plant_thetas is None:
@@ -121,7 +142,9 @@ class DesignSpec:
 
     def theta_at(self, lam: float) -> np.ndarray:
         th = np.array(self.theta0, dtype=float)
-        th[self.structure.regulated[0]] += lam * np.asarray(self.direction, dtype=float)
+        for i, d in enumerate(self.row_directions()):
+            if d is not None:
+                th[i] += lam * d
         return th
 
 
@@ -135,6 +158,7 @@ class Candidate:
     robust_radius: float = math.inf
     other_radius: float = math.inf
     max_gain: float = math.inf
+    step_radius: float = math.inf
     cost: float = math.inf
     sim: dict[str, float] = field(default_factory=dict)
     gains: list[np.ndarray] = field(default_factory=list)
@@ -206,6 +230,31 @@ def _linear_checks(spec: DesignSpec, cand: Candidate) -> None:
         cand.reason = f"no robust margin: a ±{u:.0%} process-gain error gives closed-loop radius {rob:.3g} ≥ 1"
     else:
         cand.reason = "ok"
+        cand.step_radius = _step_radius(spec, cl, desired, lams, gains)
+
+
+def _step_radius(spec: DesignSpec, cl: ClosedLoop, desired: np.ndarray, lams: np.ndarray,
+                 gains: list[np.ndarray]) -> float:
+    """The largest closed-loop radius when the depth doubles (or halves) under gains held fixed.
+
+    λ is linear in the depth: the depth at λ doubles at ``2λ + lam_double``. For every grid
+    point whose doubled depth is still in the declared range, the gains placed at one depth
+    run the plant at the other, as they do for the few periods after a step, until the
+    estimator has followed it.
+    """
+    lo, hi = spec.lam_range
+    worst = 0.0
+    for lam, k in zip(lams, gains, strict=True):
+        lam2 = 2.0 * float(lam) + spec.lam_double
+        if not lo - 1e-9 <= lam2 <= hi + 1e-9:
+            continue
+        res = place_poles_theta(cl, spec.theta_at(lam2), desired, k)
+        if not spec.policy.judge(res).accepted:
+            return math.inf
+        k2 = np.array(res.gains)
+        for plant, kk in ((spec.plant_at(lam2), k), (spec.plant_at(float(lam)), k2)):
+            worst = max(worst, float(np.abs(np.linalg.eigvals(cl.assemble_theta(plant, kk))).max()))
+    return worst
 
 
 def _interp_gains(cand: Candidate, lam: float) -> np.ndarray:
@@ -252,12 +301,12 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
     y = _steady_output(spec, th, spec.u_entry)
     u0 = spec.u_entry * min(1.0, spec.y_ref / (3.0 * y[reg])) if y[reg] > 0 else spec.u_entry
     y = _steady_output(spec, th, u0)
-    dirs: list[Any] = [None] * st.n_outputs
-    dirs[reg] = [np.asarray(spec.direction, dtype=float)]
+    dirs: list[Any] = [None if d is None else [d] for d in spec.row_directions()]
     try:
         servo = AdaptiveServo(st, spec.internal_model, _gain_structure(cand.fixed), spec.theta0, list(cand.poles),
                               u_min=spec.u_min, u_max=spec.u_max, y_ref=spec.y_ref, policy=spec.policy,
-                              forgetting=list(spec.forgetting), adapt_directions=dirs)
+                              forgetting=list(spec.forgetting), adapt_directions=dirs, k0=spec.k0,
+                              reset_period=spec.reset_period)
     except GainRejectedError:
         return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf, "floor": 1.0,
                 "rms_all": math.inf}
@@ -362,6 +411,11 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
     if not all(math.isfinite(m["rms"]) for m in per.values()):
         cand.feasible, cand.reason = False, "the simulated loop on the learned model diverges"
         return
+    if w["entry_peak"] * spec.y_ref > 0.95 * spec.y_limit:
+        cand.feasible = False
+        cand.reason = (f"the simulated job reaches {w['entry_peak']:.2f}× the set point, beyond 95 % of the hard limit "
+                       f"({spec.y_limit / spec.y_ref:.2f}×)")
+        return
     if w["clamped_floor"] > 0.02:
         cand.feasible = False
         cand.reason = (f"limit cycle behind a feed limit: the drive hits its lower limit {w['clamped_floor']:.0%} of the "
@@ -372,6 +426,11 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
         cand.reason = (f"limit cycle under saturation: the drive is saturated {max(w['sat'], w['step_sat']):.0%} of "
                        f"the regulated time in a simulation of the learned model")
         return
+    if spec.check_step_peak and w["step_peak"] * spec.y_ref > 0.9 * spec.y_limit:
+        cand.feasible = False
+        cand.reason = (f"a 2× depth step overshoots to {w['step_peak']:.2f}× the set point in a simulation of the "
+                       f"learned model, beyond 90 % of the hard limit ({spec.y_limit / spec.y_ref:.2f}×)")
+        return
     if w["u_noise"] > 0.05:
         cand.feasible = False
         cand.reason = f"noise gain too high: the measurement noise moves the drive by {w['u_noise']:.1%} of its range"
@@ -381,7 +440,8 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
     cand.cost = (w["rms"] + 0.25 * w["max"] + 2.0 * max(0.0, w["entry_peak"] - 1.05) + 0.5 * w["step_rms"]
                  + 0.5 * w["rms_after_entry"]
                  + 0.5 * w["range_rms"] + 0.5 * w["u_noise"] + 0.05 * max(0.0, cand.robust_radius - 0.8)
-                 + 0.05 * max(0.0, cand.other_radius - 1.0) + 0.01 * w["rejected"])
+                 + 0.05 * max(0.0, cand.other_radius - 1.0) + 0.05 * max(0.0, cand.step_radius - 0.9)
+                 + 0.01 * w["rejected"])
 
 
 def _evaluate(spec: DesignSpec, fixed: Sequence[float] | np.ndarray, poles: Sequence[complex], *, simulate: bool = True,
@@ -403,7 +463,7 @@ def _choose_ramp(spec: DesignSpec, cand: Candidate, ramps: Sequence[float] = (0.
         else:
             trial = Candidate(cand.fixed, cand.poles, compensator_radius=cand.compensator_radius,
                               robust_radius=cand.robust_radius, other_radius=cand.other_radius,
-                              max_gain=cand.max_gain, gains=cand.gains, lams=cand.lams)
+                              max_gain=cand.max_gain, step_radius=cand.step_radius, gains=cand.gains, lams=cand.lams)
             _sim_checks(spec, trial, ramp, scenarios=(0,), previous=cand.per_scenario)
         if trial.feasible and trial.sim["entry_peak"] <= 1.05:
             return trial
@@ -424,7 +484,7 @@ def _search(spec: DesignSpec, poles: Sequence[complex], n_random: int, n_sim: in
         # Report the most nearly feasible: the smallest compensator radius.
         return min(linear, key=lambda c: (c.compensator_radius, c.robust_radius)), evaluated
     ok.sort(key=lambda c: (max(c.robust_radius, 0.5) + 0.5 * max(c.compensator_radius, 0.5)
-                           + 0.2 * max(c.other_radius - 1.0, 0.0)))
+                           + 0.2 * max(c.other_radius - 1.0, 0.0) + 0.5 * max(c.step_radius - 0.9, 0.0)))
     sims = [_evaluate(spec, c.fixed, poles) for c in ok[:n_sim]]
     evaluated += len(sims)
     feasible = [c for c in sims if c.feasible]
@@ -466,14 +526,9 @@ POLE_MOVES: tuple[tuple[float, float], ...] = (
     (2.0, 1.0), (2.5, 0.4), (2.5, 1.0), (3.0, 0.4), (3.0, 1.0))
 
 
-def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
-                  moves: Sequence[tuple[float, float]] = POLE_MOVES) -> DesignResult:
-    """Search the fixed entries (and, if needed, the pole radius and angle) for a robust design."""
-    notes: list[str] = []
-    requested = tuple(spec.poles)
-    seeds = _evaluate(spec, SEEDS_FIXED, requested)
-    if not seeds.feasible:
-        notes.append(f"the seeds' fixed gains (000 eq. 32) at the requested poles: {seeds.reason}")
+def _over_moves(spec: DesignSpec, requested: tuple[complex, ...], moves: Sequence[tuple[float, float]],
+                n_random: int, n_sim: int, notes: list[str]) -> tuple[Candidate, tuple[float, float], int]:
+    """The requested poles, then each move in turn, until a feasible design is found."""
     evaluated = 1
     best: Candidate | None = None
     used = (1.0, 1.0)
@@ -495,6 +550,32 @@ def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
                 notes.append(f"the nearest feasible design moves the poles: radii × {r_scale:g}, angles × {a_scale:g}")
             break
     assert best is not None
-    notes = [n for n in notes if n]
+    return best, used, evaluated
+
+
+def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
+                  moves: Sequence[tuple[float, float]] = POLE_MOVES) -> DesignResult:
+    """Search the fixed entries (and, if needed, the pole radius and angle) for a robust design."""
+    head: list[str] = []
+    notes: list[str] = []
+    requested = tuple(spec.poles)
+    seeds = _evaluate(spec, SEEDS_FIXED, requested)
+    if not seeds.feasible:
+        head.append(f"the seeds' fixed gains (000 eq. 32) at the requested poles: {seeds.reason}")
+    best, used, evaluated = _over_moves(spec, requested, moves, n_random, n_sim, notes)
+    if not best.feasible and spec.check_step_peak and math.isfinite(spec.y_limit):
+        # No design keeps a simulated 2× depth step under the hard limit: the best design that meets
+        # every other check, said so (a job without such a step runs well; one with it may stop).
+        relaxed = replace(spec, check_step_peak=False)
+        alt_notes: list[str] = []
+        alt, alt_used, n = _over_moves(relaxed, requested, moves, n_random, n_sim, alt_notes)
+        evaluated += n
+        if alt.feasible:
+            peak = alt.sim.get("step_peak", math.nan)
+            notes = [f"no design keeps a simulated 2× depth step under 90 % of the hard limit ({best.reason}); this "
+                     f"one meets every other check, its 2× step reaches {peak:.2f}× the set point "
+                     f"(hard limit {spec.y_limit / spec.y_ref:.2f}×)", *alt_notes]
+            best, used = alt, alt_used
+    notes = [n for n in head + notes if n]
     return DesignResult(best=best, seeds=seeds, requested_poles=requested, pole_scale=float(used[0]),
                         evaluated=evaluated, notes=notes, angle_scale=float(used[1]))

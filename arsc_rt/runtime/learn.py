@@ -26,6 +26,7 @@ feed or the drive input, scaled together).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ import yaml
 
 from arsc_rt.config.schema import JobConfig
 from arsc_rt.control import FitResult, ModelStructure, fit_records, process_gain_mask, select_structure
+from arsc_rt.control.model import Regressor
 from arsc_rt.runtime import build
 from arsc_rt.runtime.engine import Job
 
@@ -71,6 +73,9 @@ class LearnResult:
     direction_source: str
     notes: list[str] = field(default_factory=list)
     force_scale: float = 1.0
+    #: Estimator settings derived from the learning cuts (``estimator:`` keys), see
+    #: :func:`estimator_settings`.
+    estimator: dict[str, Any] = field(default_factory=dict)
 
     # Kept for callers of the former single-record interface.
     @property
@@ -146,8 +151,12 @@ class LearnResult:
         }
 
     def snippet(self, cfg: JobConfig) -> dict[str, Any]:
-        """A job fragment: the ``model:`` block and what the design needs under ``commission:``."""
-        return {"model": self.model_block(cfg), "commission": self.commission_block()}
+        """A job fragment: the ``model:`` block, the estimator settings and what the design needs."""
+        out: dict[str, Any] = {"model": self.model_block(cfg)}
+        if self.estimator:
+            out["estimator"] = dict(self.estimator)
+        out["commission"] = self.commission_block()
+        return out
 
 
 def _r(v: float) -> float:
@@ -260,6 +269,52 @@ def process_gain_direction(structure: ModelStructure, theta_row: np.ndarray, out
     return np.where(process_gain_mask(structure, output), np.asarray(theta_row, dtype=float), 0.0)
 
 
+#: How far round-off may grow, relative to the estimate, between two covariance resets.
+_ROUNDOFF_GROWTH = 1.0e6
+#: Forgetting factor of a row that adapts along a learned direction: one weight per row is
+#: well determined by a few periods of closed-loop data, so the memory can be short (about
+#: five control periods) and the estimate follows a depth ramp or step closely.
+LINE_FORGETTING = 0.8
+
+
+def estimator_settings(structure: ModelStructure, records: list[tuple[np.ndarray, np.ndarray]],
+                       directions: list[Any], forgetting: float | list[float]) -> dict[str, Any]:
+    """``estimator:`` settings for adaptation along learned directions.
+
+    Rows with a learned direction forget with :data:`LINE_FORGETTING`; the others keep
+    ``forgetting`` (as configured). With forgetting λ < 1 the covariance along a direction
+    settles at about ``(1 − λ)/(d̂ᵀφ)²``, with φ the regressor at the operating point; every
+    other direction of the covariance is zero in exact arithmetic, but its round-off grows by
+    1/λ per period and would, after a few hundred periods, let the estimate leave the learned
+    line (the force and feed of a closed loop are nearly proportional: nothing in the data
+    holds it). So the covariance is reset every ``reset_period`` periods, before round-off has
+    grown by more than :data:`_ROUNDOFF_GROWTH`, and the reset value ``1/k0`` along the
+    regulated row's direction is the settled one measured on the learning cuts (a reset then
+    changes nothing else).
+    """
+    given = [float(v) for v in forgetting] if isinstance(forgetting, list) else [float(forgetting)] * structure.n_outputs
+    reg = structure.regulated[0]
+    if directions[reg] is None:
+        return {}
+    lams = [LINE_FORGETTING if directions[i] is not None else given[i] for i in range(structure.n_outputs)]
+    d = np.asarray(directions[reg][0], dtype=float)
+    d = d / np.linalg.norm(d)
+    proj = []
+    for y, u in records:
+        regr = Regressor(structure)
+        for t in range(len(y)):
+            if regr.ready:
+                proj.append(float(d @ regr.phi()))
+            regr.push(y[t], u[t])
+    s = float(np.mean(np.square(proj))) if proj else 1.0
+    lam = min(lams)
+    out: dict[str, Any] = {"forgetting": lams}
+    if lam < 1.0:
+        out["k0"] = _r(s / (1.0 - lams[reg]))
+        out["reset_period"] = int(math.log(_ROUNDOFF_GROWTH) / -math.log(lam))
+    return out
+
+
 def run_learning(cfg: JobConfig, *, steps: int | None = None, seed: int | None = None,
                  candidates: tuple[tuple[int, int, int], ...] = CANDIDATES) -> LearnResult:
     """Run the learning cut(s) of ``cfg`` and fit the model the design will use."""
@@ -275,25 +330,26 @@ def run_learning(cfg: JobConfig, *, steps: int | None = None, seed: int | None =
     reg = base.regulated[0]
     theta0 = fits[0].theta.copy()
     notes: list[str] = []
+    directions: list[Any] = [None] * st.n_outputs
     if len(cuts) >= 2:
-        # The rows not regulated are held at the average over the cuts.
-        for i in range(st.n_outputs):
-            if i != reg:
-                theta0[i] = np.mean([f.theta[i] for f in fits], axis=0)
         deep = int(np.argmax([c.depth_mm for c in cuts]))
         shallow = 0 if deep != 0 else int(np.argmin([c.depth_mm for c in cuts]))
-        direction = (fits[deep].theta[reg] - fits[shallow].theta[reg])
-        # Normalized so that weight 1 moves the model from the first depth to the deepest one.
-        if deep == 0:
-            direction = -direction
-        source = (f"force row: θ({cuts[deep].depth_mm:g} mm) − θ({cuts[shallow].depth_mm:g} mm), fitted from the "
-                  f"two learning cuts; other rows held at their average over the cuts")
+        # Every row moves with the depth (the force reacts on the feed drive, and the window-averaged
+        # feed row carries the force's dynamics): each row adapts along its own θ(deep) − θ(shallow),
+        # normalized so that weight 1 moves the model from the first depth to the deepest one. A row
+        # left free would drift in closed loop, where force and feed are nearly proportional.
+        sign = -1.0 if deep == 0 else 1.0
+        for i in range(st.n_outputs):
+            d_i = sign * (fits[deep].theta[i] - fits[shallow].theta[i])
+            if np.any(d_i != 0.0):
+                directions[i] = [d_i.tolist()]
+        source = (f"every row: θ({cuts[deep].depth_mm:g} mm) − θ({cuts[shallow].depth_mm:g} mm), fitted from the "
+                  f"two learning cuts")
     else:
         direction = process_gain_direction(st, theta0[reg], reg)
+        directions[reg] = [direction.tolist()]
         source = ("force row: the process-gain direction (every force-row parameter multiplying the feed or the "
                   "drive input, scaled together), from a single learning cut")
-    directions: list[Any] = [None] * st.n_outputs
-    directions[reg] = [direction.tolist()]
     for cut, fit in zip(cuts, fits, strict=True):
         white_bound = 1.96 / np.sqrt(max(fit.n_samples, 1))
         if fit.whiteness[reg] > 2 * white_bound:
@@ -302,7 +358,8 @@ def run_learning(cfg: JobConfig, *, steps: int | None = None, seed: int | None =
         if fit.r2[reg] < 0.9:
             notes.append(f"cut at {cut.depth_mm} mm: force R² {fit.r2[reg]:.3f} < 0.9; the fit explains little")
     return LearnResult(st, choice.reason, choice.validation, theta0, directions, fits, cuts, source, notes,
-                       force_scale=float(cfg.measurement.outputs[reg].scale))
+                       force_scale=float(cfg.measurement.outputs[reg].scale),
+                       estimator=estimator_settings(st, records, directions, cfg.estimator.forgetting))
 
 
 def write_snippet(result: LearnResult, cfg: JobConfig, path: str | Path | None) -> str:
