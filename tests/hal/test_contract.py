@@ -72,6 +72,15 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
         r.peer.stop()
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _end_hal_session() -> Iterator[None]:
+    yield
+    if "linuxcnc" in backends.BACKENDS:
+        from tests.linuxcnc.machine import end_hal_session
+
+        end_hal_session()  # give the one-per-host LinuxCNC lock back for the machine tests
+
+
 def test_registry_covers_the_five_backends() -> None:
     assert set(backends.BACKENDS) == {"sim", "robot_sim", "can", "serial", "linuxcnc"}
     for name in backends.BACKENDS:

@@ -69,6 +69,7 @@ def rtapi_uid() -> int:
 
 @contextmanager
 def machine_lock() -> Iterator[None]:
+    end_hal_session()  # this process's component-only HAL session would hold the lock against us
     with open(LOCK_PATH, "w") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
         try:
@@ -357,6 +358,21 @@ def hal_session() -> None:
         shutil.rmtree(fifo_dir, ignore_errors=True)
         fcntl.flock(lock, fcntl.LOCK_UN)
         lock.close()
+        for key in ("RTAPI_UID", "RTAPI_FIFO_PATH"):
+            os.environ.pop(key, None)
 
-    atexit.register(end)
+    atexit.register(end_hal_session)
     _SESSION["lock"] = lock
+    _SESSION["end"] = end
+
+
+def end_hal_session() -> None:
+    """End this process's :func:`hal_session`, if any: clear HAL and give the machine lock back.
+
+    A machine started later in the same process takes the lock anew (flock locks of two open
+    files conflict even within one process, so the session must end first).
+    """
+    end = _SESSION.pop("end", None)
+    _SESSION.clear()
+    if end is not None:
+        end()  # type: ignore[operator]
