@@ -68,9 +68,7 @@ def backend_class(name: str) -> type[Backend]:
     try:
         module = importlib.import_module(module_name)
     except ImportError as err:
-        raise BackendUnavailable(
-            f"backend {name!r} is unavailable: cannot import {module_name} ({err})"
-        ) from None
+        raise BackendUnavailable(f"backend {name!r} is unavailable: cannot import {module_name} ({err})") from None
     try:
         return _backend_in(module, module_name, class_name)
     except BackendUnavailable as err:

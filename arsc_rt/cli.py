@@ -15,8 +15,14 @@ EXIT_CONFIG = 2
 
 #: The lowest level logged by commands whose result is a report on stdout (the others: info).
 #: ``compare`` logs nothing below critical: the faults of its runs are rows of its table.
-LOG_LEVELS = {"check": "warning", "design": "warning", "learn": "warning", "tune": "warning",
-              "report": "warning", "compare": "critical"}
+LOG_LEVELS = {
+    "check": "warning",
+    "design": "warning",
+    "learn": "warning",
+    "tune": "warning",
+    "report": "warning",
+    "compare": "critical",
+}
 
 
 def _version() -> str:
@@ -73,29 +79,49 @@ def build_parser() -> argparse.ArgumentParser:
     # The virtual clock always runs as fast as the CPU; --fast is accepted for old scripts.
     p.add_argument("--fast", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--out", default=None, help="run directory (default: record.dir/<job name>)")
-    p.add_argument("--law", default="arsc", choices=["arsc", "fixed_servo", "pi", "constant_feed", "oracle"],
-                   help="control law (baselines for comparison)")
+    p.add_argument(
+        "--law",
+        default="arsc",
+        choices=["arsc", "fixed_servo", "pi", "constant_feed", "oracle"],
+        help="control law (baselines for comparison)",
+    )
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
-    p = sub.add_parser("design", parents=common, help="offline preparation: assumption checks, initial gains, closed-loop poles")
+    p = sub.add_parser(
+        "design", parents=common, help="offline preparation: assumption checks, initial gains, closed-loop poles"
+    )
     _add_job(p)
     p.add_argument("--json", action="store_true", help="print the design as JSON")
-    p.add_argument("--auto", action="store_true",
-                   help="automatic robust design of the fixed gains (and, if needed, the poles) from the job's model")
+    p.add_argument(
+        "--auto",
+        action="store_true",
+        help="automatic robust design of the fixed gains (and, if needed, the poles) from the job's model",
+    )
     p.add_argument("--model", default=None, help="with --auto: a fragment written by `arsc-rt learn --out` to use")
     p.add_argument("--out", default=None, help="with --auto: write the designed job YAML to this file")
 
-    p = sub.add_parser("learn", parents=common, help="learning cut(s): bounded excitation at the entry feed, a fit of the model")
+    p = sub.add_parser(
+        "learn", parents=common, help="learning cut(s): bounded excitation at the entry feed, a fit of the model"
+    )
     _add_job(p)
     p.add_argument("--steps", type=int, default=None, help="control periods of excitation per cut (commission.steps)")
     p.add_argument("--seed", type=int, default=None, help="seed of the excitation sequence (commission.seed)")
     p.add_argument("--out", default=None, help="write the model fragment (YAML) to this file")
 
-    p = sub.add_parser("tune", parents=common, help="commission a job: learning cut(s), then the automatic robust design of every pole case")
+    p = sub.add_parser(
+        "tune",
+        parents=common,
+        help="commission a job: learning cut(s), then the automatic robust design of every pole case",
+    )
     _add_job(p)
     p.add_argument("--out", required=True, help="write the commissioned job YAML to this file")
-    p.add_argument("--case", type=int, action="append", default=None,
-                   help="design only this pole case (repeatable; default: every case)")
+    p.add_argument(
+        "--case",
+        type=int,
+        action="append",
+        default=None,
+        help="design only this pole case (repeatable; default: every case)",
+    )
     p.add_argument("--json", action="store_true", help="print the learning and design reports as JSON")
 
     p = sub.add_parser("compare", parents=common, help="ARSC against the baselines on the simulated bench: one table")
@@ -105,22 +131,35 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", parents=common, help="write the figures of a run directory")
     p.add_argument("run_dir", help="a run directory holding steps.csv")
 
-    p = sub.add_parser("daq-sim", parents=common, help="DAQ emulator: the simulated bench behind the serial or CAN protocol")
+    p = sub.add_parser(
+        "daq-sim", parents=common, help="DAQ emulator: the simulated bench behind the serial or CAN protocol"
+    )
     from arsc_rt import daqsim
 
     daqsim.add_arguments(p)
 
-    p = sub.add_parser("history", parents=common, help="the savings and wear history of a record folder: a table, a PNG plot")
+    p = sub.add_parser(
+        "history", parents=common, help="the savings and wear history of a record folder: a table, a PNG plot"
+    )
     from arsc_rt.shop import cli as shop_cli
 
     shop_cli.add_arguments(p)
 
     p = sub.add_parser("run", parents=common, help="run the daemon in real time on the configured backend")
     _add_job(p)
-    p.add_argument("--duration-s", type=float, default=None,
-                   help="stop after this many seconds of wall time from the start of sampling")
+    p.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        help="stop after this many seconds of wall time from the start of sampling",
+    )
     p.add_argument("--out", default=None, help="run directory (default: record.dir/<job name>-<UTC time>)")
-    p.add_argument("--law", default="arsc", choices=["arsc", "fixed_servo", "pi", "constant_feed", "oracle"], help=argparse.SUPPRESS)
+    p.add_argument(
+        "--law",
+        default="arsc",
+        choices=["arsc", "fixed_servo", "pi", "constant_feed", "oracle"],
+        help=argparse.SUPPRESS,
+    )
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures (record.figures)")
     return parser
 
@@ -143,9 +182,21 @@ def _fault_text(fault: dict) -> str:
 
 
 def _print_summary(summary: dict) -> None:
-    keys = ["job", "law", "pole_case", "error_max_pct", "error_rms_pct", "error_rms_all_pct", "entry_peak_pct",
-            "saturated_fraction", "machining_time_s" if "machining_time_s" in summary else "run_time_s",
-            "gain_updates_accepted", "gain_updates_rejected", "final_state", "realtime_factor"]
+    keys = [
+        "job",
+        "law",
+        "pole_case",
+        "error_max_pct",
+        "error_rms_pct",
+        "error_rms_all_pct",
+        "entry_peak_pct",
+        "saturated_fraction",
+        "machining_time_s" if "machining_time_s" in summary else "run_time_s",
+        "gain_updates_accepted",
+        "gain_updates_rejected",
+        "final_state",
+        "realtime_factor",
+    ]
     for key in keys:
         if key in summary:
             value = summary[key]
@@ -255,12 +306,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         notifier = SdNotifier.from_env()
         timeout = notifier.watchdog_interval_s()
         period = timeout / 2 if timeout else (cfg.service.watchdog_s / 2 if notifier.enabled else None)
+
         def reload() -> None:
             try:
                 new_cfg, _ = load_checked(args.job, args.overrides)
             except ConfigError as err:
-                log.error("reload_refused", reason="invalid config", error=str(err),
-                          note="the running job keeps its config")
+                log.error(
+                    "reload_refused", reason="invalid config", error=str(err), note="the running job keeps its config"
+                )
                 return
             applied, fields = job.reload(new_cfg)
             if applied:
@@ -268,9 +321,16 @@ def cmd_run(args: argparse.Namespace) -> int:
             else:
                 log.warning("reload_refused", **fields, note="the running job keeps its config")
 
-        runner = RealtimeRunner(job, duration_s=args.duration_s, notifier=notifier, watchdog_period_s=period,
-                                status_every_s=cfg.service.status_every_s, stop=stop,
-                                on_reload=reload, reload_requested=reload_requested)
+        runner = RealtimeRunner(
+            job,
+            duration_s=args.duration_s,
+            notifier=notifier,
+            watchdog_period_s=period,
+            status_every_s=cfg.service.status_every_s,
+            stop=stop,
+            on_reload=reload,
+            reload_requested=reload_requested,
+        )
         from arsc_rt.service.metrics import LawProvider, ShopAttributes, start_metrics
 
         provider = ShopAttributes(job.shop, LawProvider(job)) if job.shop is not None else None
@@ -368,8 +428,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     if not steps.is_file() or steps.stat().st_size == 0:
         what = "does not exist" if not Path(args.run_dir).is_dir() else "holds no steps.csv"
         what = "holds an empty steps.csv" if steps.is_file() else what
-        print(f"arsc-rt: report: {args.run_dir!r} {what}; expected a run directory written by "
-              "`arsc-rt simulate` or `arsc-rt run`", file=sys.stderr)
+        print(
+            f"arsc-rt: report: {args.run_dir!r} {what}; expected a run directory written by "
+            "`arsc-rt simulate` or `arsc-rt run`",
+            file=sys.stderr,
+        )
         return EXIT_CONFIG
     try:
         paths = write_figures(args.run_dir)

@@ -156,8 +156,10 @@ def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSp
         from arsc_rt.control import process_gain_mask
 
         direction = np.where(process_gain_mask(structure, reg), theta0[reg], 0.0)
-    others = tuple(None if (dirs is None or i == reg or not dirs[i]) else np.array(dirs[i][0], dtype=float)
-                   for i in range(structure.n_outputs))
+    others = tuple(
+        None if (dirs is None or i == reg or not dirs[i]) else np.array(dirs[i][0], dtype=float)
+        for i in range(structure.n_outputs)
+    )
     outs = cfg.measurement.outputs
     y_scale = outs[reg].scale
     sp = cfg.setpoint.value
@@ -181,9 +183,14 @@ def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSp
         period_s=cfg.control.period_s,
         parameter_uncertainty=cfg.commission.parameter_uncertainty,
         max_compensator_radius=min(cfg.control.acceptance.max_compensator_radius, 0.95),
-        plant_thetas=_plant_thetas(cfg), other_directions=others, y_limit=cfg.safety.hard_force_limit_n / y_scale,
-        policy=build.policy(cfg), lam_double=_lam_double(cfg), forgetting=_forgetting(cfg, structure.n_outputs),
-        k0=cfg.estimator.k0, reset_period=cfg.estimator.reset_period,
+        plant_thetas=_plant_thetas(cfg),
+        other_directions=others,
+        y_limit=cfg.safety.hard_force_limit_n / y_scale,
+        policy=build.policy(cfg),
+        lam_double=_lam_double(cfg),
+        forgetting=_forgetting(cfg, structure.n_outputs),
+        k0=cfg.estimator.k0,
+        reset_period=cfg.estimator.reset_period,
     )
 
 

@@ -51,8 +51,13 @@ def run(quick: bool = False) -> list[dict]:
     learn, one, every = measure(1 if quick else 2)
     return [
         {"name": "learning cuts", "median_us": learn * 1e6, "p99_us": learn * 1e6},
-        {"name": "learn -> design, one job", "median_us": one * 1e6, "p99_us": one * 1e6,
-         "budget_s": BUDGET_S, "ok": one <= BUDGET_S},
+        {
+            "name": "learn -> design, one job",
+            "median_us": one * 1e6,
+            "p99_us": one * 1e6,
+            "budget_s": BUDGET_S,
+            "ok": one <= BUDGET_S,
+        },
         {"name": "learn -> design, 4 cases", "median_us": every * 1e6, "p99_us": every * 1e6},
     ]
 
@@ -64,8 +69,10 @@ def main() -> int:
     learn, one, every = measure(args.repeat)
     learn_s, one_s, all_s = [learn], [one], [every]
     print(f"{'learning cuts (2 depths, 180 periods each)':<52} {min(learn_s):7.2f} s")
-    print(f"{'learn -> automatic design, pole case 1 (one job)':<52} {min(one_s):7.2f} s"
-          f"   budget {BUDGET_S:.0f} s: {'PASS' if min(one_s) <= BUDGET_S else 'FAIL'}")
+    print(
+        f"{'learn -> automatic design, pole case 1 (one job)':<52} {min(one_s):7.2f} s"
+        f"   budget {BUDGET_S:.0f} s: {'PASS' if min(one_s) <= BUDGET_S else 'FAIL'}"
+    )
     print(f"{'learn -> automatic design, all four pole cases':<52} {min(all_s):7.2f} s")
     return 0 if min(one_s) <= BUDGET_S else 1
 

@@ -27,17 +27,30 @@ MEMBERS: list[tuple[str, list[str]]] = [
     ("coefficient 0.5x", ["sim.cutting.coefficient=0.125"]),
     ("coefficient 3x", ["sim.cutting.coefficient=0.75"]),
     ("servo + cutting time constants 2x", ["sim.servo.time_constant_s=0.5", "sim.cutting.time_constant_s=0.4"]),
-    ("Tv 0.4 s, Tf 0.35 s (the chattering plant)", ["sim.servo.time_constant_s=0.4", "sim.cutting.time_constant_s=0.35"]),
+    (
+        "Tv 0.4 s, Tf 0.35 s (the chattering plant)",
+        ["sim.servo.time_constant_s=0.4", "sim.cutting.time_constant_s=0.35"],
+    ),
     ("spindle 150 rpm", ["job.spindle_rpm=150"]),
     ("spindle 600 rpm", ["job.spindle_rpm=600"]),
     ("noise 5 %", ["sim.noise_pct=5"]),
-    ("depth 2x steps 0.4/0.8 mm", ["sim.depth_profile=[[0,0.4],[300,0.4],[300.5,0.8],[700,0.8],[700.5,0.4],[1000,0.4]]",
-                                   "commission.depths_mm=[0.4,0.8]"]),
-    ("depth 0.1 -> 2 -> 0.1 mm", ["sim.depth_profile=[[0,0.1],[500,2.0],[1000,0.1]]", "commission.depths_mm=[0.1,2.0]"]),
+    (
+        "depth 2x steps 0.4/0.8 mm",
+        [
+            "sim.depth_profile=[[0,0.4],[300,0.4],[300.5,0.8],[700,0.8],[700.5,0.4],[1000,0.4]]",
+            "commission.depths_mm=[0.4,0.8]",
+        ],
+    ),
+    (
+        "depth 0.1 -> 2 -> 0.1 mm",
+        ["sim.depth_profile=[[0,0.1],[500,2.0],[1000,0.1]]", "commission.depths_mm=[0.1,2.0]"],
+    ),
     ("set point 250 N", ["setpoint.value=250"]),
     ("set point 100 N", ["setpoint.value=100"]),
-    ("coefficient 2x, Tv 2x, 450 rpm, noise 3 %", ["sim.cutting.coefficient=0.5", "sim.servo.time_constant_s=0.5",
-                                                   "job.spindle_rpm=450", "sim.noise_pct=3"]),
+    (
+        "coefficient 2x, Tv 2x, 450 rpm, noise 3 %",
+        ["sim.cutting.coefficient=0.5", "sim.servo.time_constant_s=0.5", "job.spindle_rpm=450", "sim.noise_pct=3"],
+    ),
 ]
 
 
@@ -50,10 +63,16 @@ def row(label: str, overrides: list[str], seed: int = 1) -> dict:
     sat_ok = a["saturated_fraction"] <= 0.05 or o["saturated_fraction"] > 0.05
     # An oracle that faults where ARSC finishes has no rms to compare with: ARSC did better.
     rms_ok = a["error_rms_pct"] <= 2.0 * o["error_rms_pct"] or (
-        o["final_state"] == "FAULT" and a["final_state"] == "FINALIZED")
+        o["final_state"] == "FAULT" and a["final_state"] == "FINALIZED"
+    )
     return {
-        "label": label, "seed": seed, "arsc": a, "oracle": o, "design": res["design"],
-        "ok": a["final_state"] == "FINALIZED" and sat_ok and rms_ok, "wall_s": time.perf_counter() - t0,
+        "label": label,
+        "seed": seed,
+        "arsc": a,
+        "oracle": o,
+        "design": res["design"],
+        "ok": a["final_state"] == "FINALIZED" and sat_ok and rms_ok,
+        "wall_s": time.perf_counter() - t0,
     }
 
 
@@ -62,16 +81,20 @@ def fmt(r: dict) -> str:
 
     def cell(s: dict) -> str:
         state = "FIN" if s["final_state"] == "FINALIZED" else "FAULT"
-        return (f"{s['error_max_pct']:6.1f} {s['error_rms_pct']:5.2f} {s['entry_peak_pct']:6.1f} "
-                f"{s['saturated_fraction'] * 100:5.1f} {state:>5}")
+        return (
+            f"{s['error_max_pct']:6.1f} {s['error_rms_pct']:5.2f} {s['entry_peak_pct']:6.1f} "
+            f"{s['saturated_fraction'] * 100:5.1f} {state:>5}"
+        )
 
     moved = r["design"]["pole_scale"], r["design"]["angle_scale"]
     note = "" if moved == (1.0, 1.0) else f" poles x{moved[0]:g}"
     if not r["design"]["accepted"]:
         # No candidate met every check: the least bad one ran (`arsc-rt tune` exits 3 with the reason).
         note += " design refused"
-    return (f"{r['label'][:44]:<44} {r['seed']:>2} | {cell(a)} | {cell(o)} | "
-            f"{a['error_rms_pct'] / o['error_rms_pct']:5.2f} {'PASS' if r['ok'] else 'FAIL'}{note}")
+    return (
+        f"{r['label'][:44]:<44} {r['seed']:>2} | {cell(a)} | {cell(o)} | "
+        f"{a['error_rms_pct'] / o['error_rms_pct']:5.2f} {'PASS' if r['ok'] else 'FAIL'}{note}"
+    )
 
 
 def main() -> int:

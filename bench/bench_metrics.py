@@ -103,8 +103,12 @@ def worker(mode: str, on: bool, duration_s: float, out: Path, scrape_s: float = 
 
     overrides = [f"timing.sampler={mode}"]
     if on:
-        overrides += ["metrics.enabled=true", "metrics.port=0", f"metrics.textfile={out.with_suffix('.prom')}",
-                      "metrics.textfile_every_s=1"]
+        overrides += [
+            "metrics.enabled=true",
+            "metrics.port=0",
+            f"metrics.textfile={out.with_suffix('.prom')}",
+            "metrics.textfile_every_s=1",
+        ]
     cfg, raw = load_job(JOB, overrides)
     configure_logging("json")
     job = Job(cfg, raw, out.parent / f"record-{out.stem}")
@@ -114,8 +118,12 @@ def worker(mode: str, on: bool, duration_s: float, out: Path, scrape_s: float = 
     count_path = out.with_suffix(".scrapes")
     if scrape_s > 0:
         port = metrics.port if metrics is not None else _stand_in(out.with_suffix(".port"), helpers)
-        helpers.append(subprocess.Popen([sys.executable, "-c", SCRAPER, f"http://127.0.0.1:{port}/metrics",
-                                         str(count_path), str(scrape_s)], stdin=subprocess.DEVNULL))
+        helpers.append(
+            subprocess.Popen(
+                [sys.executable, "-c", SCRAPER, f"http://127.0.0.1:{port}/metrics", str(count_path), str(scrape_s)],
+                stdin=subprocess.DEVNULL,
+            )
+        )
     t0 = time.monotonic()
     try:
         summary = runner.run()
@@ -129,15 +137,23 @@ def worker(mode: str, on: bool, duration_s: float, out: Path, scrape_s: float = 
     late_us = np.frombuffer(runner.loop.stats.late_us, dtype=np.float64).copy()
     deadlines = deadlines_from_lateness(late_us, job.period_s, job.sampler.last_tick_s)
     scrapes = int(count_path.read_text()) if count_path.exists() else 0
-    info = {"overruns": summary["sample_overruns"], "final_state": summary["final_state"], "scrapes": scrapes,
-            "textfile": out.with_suffix(".prom").exists() if on else None, "wall_s": wall_s,
-            "cpu_s": dict(metrics.cpu_s) if metrics is not None else {}}
+    info = {
+        "overruns": summary["sample_overruns"],
+        "final_state": summary["final_state"],
+        "scrapes": scrapes,
+        "textfile": out.with_suffix(".prom").exists() if on else None,
+        "wall_s": wall_s,
+        "cpu_s": dict(metrics.cpu_s) if metrics is not None else {},
+    }
     np.savez(out, deadlines_s=deadlines, late_us=late_us, info=json.dumps(info))
 
 
 def _stand_in(port_path: Path, helpers: list[subprocess.Popen[bytes]]) -> int:
-    helpers.append(subprocess.Popen([sys.executable, "-c", STAND_IN, str(STAND_IN_BYTES), str(port_path)],
-                                    stdin=subprocess.DEVNULL))
+    helpers.append(
+        subprocess.Popen(
+            [sys.executable, "-c", STAND_IN, str(STAND_IN_BYTES), str(port_path)], stdin=subprocess.DEVNULL
+        )
+    )
     deadline = time.monotonic() + 30.0
     while not port_path.exists():
         if time.monotonic() > deadline:
@@ -146,17 +162,31 @@ def _stand_in(port_path: Path, helpers: list[subprocess.Popen[bytes]]) -> int:
     return int(port_path.read_text())
 
 
-def _round(mode: str, on: bool, duration_s: float, tag: str, tmp: Path, children: Children,
-           c_exe: Path | None, scrape_s: float) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+def _round(
+    mode: str, on: bool, duration_s: float, tag: str, tmp: Path, children: Children, c_exe: Path | None, scrape_s: float
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """One round with its host-stall monitor: lateness (µs), host-stall mask, info."""
     monitor_proc = None
     if c_exe is not None:
-        monitor_proc = children.start([str(c_exe), str(duration_s + 120.0), str(MONITOR_HZ), str(MONITOR_PRIORITY),
-                                       str(tmp / f"{tag}.monitor")], log=tmp / f"{tag}.monitor.log")
+        monitor_proc = children.start(
+            [str(c_exe), str(duration_s + 120.0), str(MONITOR_HZ), str(MONITOR_PRIORITY), str(tmp / f"{tag}.monitor")],
+            log=tmp / f"{tag}.monitor.log",
+        )
     out = tmp / f"{tag}.npz"
     try:
-        argv = [sys.executable, str(Path(__file__).resolve()), "--worker", mode, "on" if on else "off",
-                "--duration-s", str(duration_s), "--out", str(out), "--scrape-s", str(scrape_s)]
+        argv = [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "--worker",
+            mode,
+            "on" if on else "off",
+            "--duration-s",
+            str(duration_s),
+            "--out",
+            str(out),
+            "--scrape-s",
+            str(scrape_s),
+        ]
         proc = children.start(argv, log=tmp / f"{tag}.log")
         try:
             code = proc.wait(duration_s * 3 + 60.0)
@@ -181,13 +211,22 @@ def _round(mode: str, on: bool, duration_s: float, tag: str, tmp: Path, children
 def _stats(late: list[np.ndarray], drop: list[np.ndarray]) -> dict[str, float]:
     a, d = np.concatenate(late), np.concatenate(drop)
     kept = a[~d]
-    return {"ticks": int(a.size), "p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99)),
-            "p99_nostall_us": float(np.percentile(kept, 99)) if kept.size else float("nan"),
-            "stall_pct": float(d.mean() * 100.0)}
+    return {
+        "ticks": int(a.size),
+        "p50_us": float(np.percentile(a, 50)),
+        "p99_us": float(np.percentile(a, 99)),
+        "p99_nostall_us": float(np.percentile(kept, 99)) if kept.size else float("nan"),
+        "stall_pct": float(d.mean() * 100.0),
+    }
 
 
-def run(quick: bool = False, rounds: int | None = None, duration_s: float | None = None,
-        scrape_s: float = SCRAPE_S, modes: tuple[str, ...] = MODES) -> list[dict[str, Any]]:
+def run(
+    quick: bool = False,
+    rounds: int | None = None,
+    duration_s: float | None = None,
+    scrape_s: float = SCRAPE_S,
+    modes: tuple[str, ...] = MODES,
+) -> list[dict[str, Any]]:
     """Both modes, ``rounds`` rounds each (half on, half off, ABBA); one row per mode and condition."""
     n = int(rounds if rounds is not None else (4 if quick else 24))
     duration = float(duration_s if duration_s is not None else (2.5 if quick else 3.0))
@@ -208,17 +247,28 @@ def run(quick: bool = False, rounds: int | None = None, duration_s: float | None
                     acc[on]["drop"].append(drop)
                     info["p99_us"] = float(np.percentile(late, 99))
                     acc[on]["info"].append(info)
-                    print(f"  {mode} round {i}: metrics {'on ' if on else 'off'} ticks={late.size} "
-                          f"p99={np.percentile(late, 99):.0f}µs scrapes={info['scrapes']}", flush=True)
+                    print(
+                        f"  {mode} round {i}: metrics {'on ' if on else 'off'} ticks={late.size} "
+                        f"p99={np.percentile(late, 99):.0f}µs scrapes={info['scrapes']}",
+                        flush=True,
+                    )
                 figures = {on: _stats(acc[on]["late"], acc[on]["drop"]) for on in (False, True)}
                 for on in (False, True):
                     infos = acc[on]["info"]
-                    rows.append({"name": f"{mode}, metrics {'on' if on else 'off'}", "median_us": figures[on]["p50_us"],
-                                 **figures[on], "rounds": len(infos), "overruns": sum(x["overruns"] for x in infos),
-                                 "scrapes": sum(x["scrapes"] for x in infos),
-                                 "round_p99_median_us": float(np.median([x["p99_us"] for x in infos])),
-                                 "metrics_cpu_ms_per_s": 1e3 * sum(sum(x["cpu_s"].values()) for x in infos)
-                                 / sum(x["wall_s"] for x in infos)})
+                    rows.append(
+                        {
+                            "name": f"{mode}, metrics {'on' if on else 'off'}",
+                            "median_us": figures[on]["p50_us"],
+                            **figures[on],
+                            "rounds": len(infos),
+                            "overruns": sum(x["overruns"] for x in infos),
+                            "scrapes": sum(x["scrapes"] for x in infos),
+                            "round_p99_median_us": float(np.median([x["p99_us"] for x in infos])),
+                            "metrics_cpu_ms_per_s": 1e3
+                            * sum(sum(x["cpu_s"].values()) for x in infos)
+                            / sum(x["wall_s"] for x in infos),
+                        }
+                    )
                 off, on_ = figures[False], figures[True]
                 rows[-1]["p99_ratio"] = on_["p99_us"] / off["p99_us"]
                 rows[-1]["p99_nostall_ratio"] = on_["p99_nostall_us"] / off["p99_nostall_us"]
@@ -236,7 +286,7 @@ def record_cost_ns(n: int = 200_000) -> dict[str, float]:
 
     out = {}
     for name, rec in (("local", LoopRecorder("sampler")), ("shared", LoopRecorder.shared("sampler"))):
-        out[name] = timeit.timeit(lambda: rec.record(1.0, 2e-5, 1e-5), number=n) / n * 1e9
+        out[name] = timeit.timeit(lambda rec=rec: rec.record(1.0, 2e-5, 1e-5), number=n) / n * 1e9
         rec.close()
     return out
 
@@ -256,25 +306,35 @@ def main() -> int:
         return 0
     t0 = time.monotonic()
     rows = run(args.quick, args.rounds, args.duration_s, args.scrape_s, tuple(args.mode or MODES))
-    print(f"\n{'row':<22} {'rounds':>6} {'ticks':>6} {'p50 µs':>8} {'p99 µs':>8} {'p99* µs':>8} {'stall %':>7} "
-          f"{'overruns':>8} {'scrapes':>7}")
+    print(
+        f"\n{'row':<22} {'rounds':>6} {'ticks':>6} {'p50 µs':>8} {'p99 µs':>8} {'p99* µs':>8} {'stall %':>7} "
+        f"{'overruns':>8} {'scrapes':>7}"
+    )
     for r in rows:
-        print(f"{r['name']:<22} {r['rounds']:>6} {r['ticks']:>6} {r['p50_us']:>8.0f} {r['p99_us']:>8.0f} "
-              f"{r['p99_nostall_us']:>8.0f} {r['stall_pct']:>7.2f} {r['overruns']:>8} {r['scrapes']:>7}")
+        print(
+            f"{r['name']:<22} {r['rounds']:>6} {r['ticks']:>6} {r['p50_us']:>8.0f} {r['p99_us']:>8.0f} "
+            f"{r['p99_nostall_us']:>8.0f} {r['stall_pct']:>7.2f} {r['overruns']:>8} {r['scrapes']:>7}"
+        )
     ok = True
     for r in rows:
         if "p99_ratio" in r:
             mode = r["name"].split(",")[0]
             met = r["p99_nostall_ratio"] <= GOAL_RATIO
             ok &= met
-            print(f"{mode}: the metrics' own CPU time: {r['metrics_cpu_ms_per_s']:.2f} ms per s "
-                  f"(exporter thread and HTTP answers)")
-            print(f"{mode}: p99 on/off = {r['p99_ratio']:.3f}, p99* on/off = {r['p99_nostall_ratio']:.3f}, "
-                  f"median of the rounds' p99 on/off = {r['round_p99_median_ratio']:.3f} "
-                  f"(goal ≤ {GOAL_RATIO}: {'met' if met else 'NOT met'})")
+            print(
+                f"{mode}: the metrics' own CPU time: {r['metrics_cpu_ms_per_s']:.2f} ms per s "
+                f"(exporter thread and HTTP answers)"
+            )
+            print(
+                f"{mode}: p99 on/off = {r['p99_ratio']:.3f}, p99* on/off = {r['p99_nostall_ratio']:.3f}, "
+                f"median of the rounds' p99 on/off = {r['round_p99_median_ratio']:.3f} "
+                f"(goal ≤ {GOAL_RATIO}: {'met' if met else 'NOT met'})"
+            )
     cost = record_cost_ns()
-    print(f"hot-loop cost of the recorder: {cost['local']:.0f} ns per cycle in process memory, "
-          f"{cost['shared']:.0f} ns in shared memory (the sampler's period: {1e9 / 400:.0f} ns)")
+    print(
+        f"hot-loop cost of the recorder: {cost['local']:.0f} ns per cycle in process memory, "
+        f"{cost['shared']:.0f} ns in shared memory (the sampler's period: {1e9 / 400:.0f} ns)"
+    )
     print(f"({time.monotonic() - t0:.0f} s)")
     return 0 if ok else 1
 

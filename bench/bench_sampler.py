@@ -96,12 +96,24 @@ class Children:
     def start(self, argv: list[str], *, log: Path | None = None) -> subprocess.Popen[bytes]:
         """Start ``argv`` as the leader of a new session (its own children join its group)."""
         if log is None:
-            proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                    stdin=subprocess.DEVNULL, start_new_session=True, cwd=ROOT)
+            proc = subprocess.Popen(
+                argv,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+                cwd=ROOT,
+            )
         else:
             with open(log, "wb") as out:
-                proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                        start_new_session=True, cwd=ROOT)
+                proc = subprocess.Popen(
+                    argv,
+                    stdout=out,
+                    stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL,
+                    start_new_session=True,
+                    cwd=ROOT,
+                )
         self.procs.append(proc)
         return proc
 
@@ -212,8 +224,11 @@ def worker(kind: str, duration_s: float, out: Path) -> None:
     mode, _, variant = kind.partition("_")
     cfg, raw = load_job(JOB, [] if kind == "py_floor" else [f"timing.sampler={mode}"])
     if kind == "py_floor":
-        applied = rt.set_fifo(cfg.timing.realtime.sampler_priority) if cfg.timing.realtime.sched_fifo else (
-            False, "sched_fifo off")
+        applied = (
+            rt.set_fifo(cfg.timing.realtime.sampler_priority)
+            if cfg.timing.realtime.sched_fifo
+            else (False, "sched_fifo off")
+        )
         deadlines, late_us, overruns = bare_python_loop(duration_s, PERIOD_S)
         info: dict[str, Any] = {"fifo": applied[0], "rt": applied[1]}
         np.savez(out, deadlines_s=deadlines, late_us=late_us, overruns=overruns, info=json.dumps(info))
@@ -231,11 +246,26 @@ def worker(kind: str, duration_s: float, out: Path) -> None:
     summary = runner.run()
     late_us = np.frombuffer(runner.loop.stats.late_us, dtype=np.float64).copy()
     deadlines = deadlines_from_lateness(late_us, job.period_s, job.sampler.last_tick_s)
-    keys = ("sample_overruns", "wakes_while_worker_busy", "late_commands", "estimator_exec_p99_us",
-            "gain_exec_p99_us", "final_state", "realtime_applied", "realtime_unavailable", "control_steps")
+    keys = (
+        "sample_overruns",
+        "wakes_while_worker_busy",
+        "late_commands",
+        "estimator_exec_p99_us",
+        "gain_exec_p99_us",
+        "final_state",
+        "realtime_applied",
+        "realtime_unavailable",
+        "control_steps",
+    )
     info = {k: summary.get(k) for k in keys}
-    np.savez(out, deadlines_s=deadlines, late_us=late_us, overruns=summary["sample_overruns"],
-             info=json.dumps(info), worker_spans=np.frombuffer(spans, dtype=np.float64).reshape(-1, 2))
+    np.savez(
+        out,
+        deadlines_s=deadlines,
+        late_us=late_us,
+        overruns=summary["sample_overruns"],
+        info=json.dumps(info),
+        worker_spans=np.frombuffer(spans, dtype=np.float64).reshape(-1, 2),
+    )
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -274,16 +304,17 @@ def in_stalls(deadlines: np.ndarray, windows: np.ndarray) -> np.ndarray:
     return inside
 
 
-def row_stats(name: str, late_us: np.ndarray, overruns: int, drop: np.ndarray | None,
-              note: str = "") -> dict[str, Any]:
+def row_stats(name: str, late_us: np.ndarray, overruns: int, drop: np.ndarray | None, note: str = "") -> dict[str, Any]:
     """p50/p99/max, and p99* over the ticks not discarded by ``drop`` (None: no monitor)."""
     row: dict[str, Any] = {"name": name, "ticks": int(late_us.size), "overruns": int(overruns), "note": note}
     if late_us.size == 0:
-        row.update(median_us=math.nan, p99_us=math.nan, max_us=math.nan, p99_nostall_us=None,
-                   stall_discarded_pct=None)
+        row.update(median_us=math.nan, p99_us=math.nan, max_us=math.nan, p99_nostall_us=None, stall_discarded_pct=None)
         return row
-    row.update(median_us=float(np.percentile(late_us, 50)), p99_us=float(np.percentile(late_us, 99)),
-               max_us=float(late_us.max()))
+    row.update(
+        median_us=float(np.percentile(late_us, 50)),
+        p99_us=float(np.percentile(late_us, 99)),
+        max_us=float(late_us.max()),
+    )
     if drop is None:
         row.update(p99_nostall_us=None, stall_discarded_pct=None)
         return row
@@ -300,12 +331,18 @@ def _ratio(a: float | int | None, b: float | int | None) -> float | None:
 
 
 def add_ratios(rows: list[dict[str, Any]]) -> None:
-    floors = {"py": next((r for r in rows if r["name"] == "bare Python loop"), None),
-              "c": next((r for r in rows if r["name"] == "C SCHED_FIFO loop" and r["ticks"]), None)}
+    floors = {
+        "py": next((r for r in rows if r["name"] == "bare Python loop"), None),
+        "c": next((r for r in rows if r["name"] == "C SCHED_FIFO loop" and r["ticks"]), None),
+    }
     for row in rows:
         for tag, floor in floors.items():
-            for key, short in (("median_us", "p50"), ("p99_us", "p99"), ("p99_nostall_us", "p99_nostall"),
-                               ("overruns", "overruns")):
+            for key, short in (
+                ("median_us", "p50"),
+                ("p99_us", "p99"),
+                ("p99_nostall_us", "p99_nostall"),
+                ("overruns", "overruns"),
+            ):
                 row[f"{short}_ratio_{tag}"] = _ratio(row.get(key), floor.get(key)) if floor else None
 
 
@@ -325,23 +362,34 @@ def _c_records(path: Path) -> np.ndarray:
     return np.fromfile(path, dtype=np.float64).reshape(-1, 2) if path.exists() else np.empty((0, 2))
 
 
-def _measure(kind: str, duration_s: float, tag: str, tmp: Path, children: Children, c_exe: Path | None,
-             hog: bool) -> tuple[np.ndarray, np.ndarray, int, dict[str, Any], np.ndarray | None]:
+def _measure(
+    kind: str, duration_s: float, tag: str, tmp: Path, children: Children, c_exe: Path | None, hog: bool
+) -> tuple[np.ndarray, np.ndarray, int, dict[str, Any], np.ndarray | None]:
     """One chunk of a row with its monitor (and hog): deadlines, lateness, overruns, info, monitor records."""
     hog_proc = children.start([sys.executable, "-c", HOG]) if hog else None
     monitor_proc = None
     if c_exe is not None:
         # Long enough for any row's start-up; stopped by SIGTERM once the row has ended.
-        monitor_proc = children.start([str(c_exe), str(duration_s + 120.0), str(MONITOR_HZ), str(MONITOR_PRIORITY),
-                                       str(tmp / f"{tag}.monitor")], log=tmp / f"{tag}.monitor.log")
+        monitor_proc = children.start(
+            [str(c_exe), str(duration_s + 120.0), str(MONITOR_HZ), str(MONITOR_PRIORITY), str(tmp / f"{tag}.monitor")],
+            log=tmp / f"{tag}.monitor.log",
+        )
     try:
         out = tmp / f"{tag}.npz"
         if kind == "c_floor":
             assert c_exe is not None
             argv = [str(c_exe), str(duration_s), str(RATE_HZ), str(_sampler_priority()), str(tmp / f"{tag}.bin")]
         else:
-            argv = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, "--duration-s",
-                    str(duration_s), "--out", str(out)]
+            argv = [
+                sys.executable,
+                str(Path(__file__).resolve()),
+                "--worker",
+                kind,
+                "--duration-s",
+                str(duration_s),
+                "--out",
+                str(out),
+            ]
         proc = children.start(argv, log=tmp / f"{tag}.log")
         try:
             code = proc.wait(duration_s * 3 + 60.0)
@@ -379,10 +427,16 @@ def _sampler_priority() -> int:
 #: (name, worker kind, hog beside it). The last two are beyond the issue's rows: a gain task
 #: 5 ms longer, so that its computation overlaps sampler deadlines (in this job the workers
 #: otherwise finish within one sample period of the boundary that woke them).
-PLAN = [("bare Python loop", "py_floor", False), ("C SCHED_FIFO loop", "c_floor", False),
-        ("daemon thread", "thread", False), ("daemon thread + hog", "thread", True),
-        ("daemon process", "process", False), ("daemon process + hog", "process", True),
-        ("daemon thread, gain+5ms", "thread_heavy", False), ("daemon process, gain+5ms", "process_heavy", False)]
+PLAN = [
+    ("bare Python loop", "py_floor", False),
+    ("C SCHED_FIFO loop", "c_floor", False),
+    ("daemon thread", "thread", False),
+    ("daemon thread + hog", "thread", True),
+    ("daemon process", "process", False),
+    ("daemon process + hog", "process", True),
+    ("daemon thread, gain+5ms", "thread_heavy", False),
+    ("daemon process, gain+5ms", "process_heavy", False),
+]
 
 
 def run(quick: bool = False, duration_s: float | None = None) -> list[dict[str, Any]]:
@@ -395,8 +449,10 @@ def run(quick: bool = False, duration_s: float | None = None) -> list[dict[str, 
     n_chunks = 2 if quick else 4
     chunk_s = duration / n_chunks
     children = Children()
-    parts: dict[str, dict[str, Any]] = {name: {"late": [], "deadlines": [], "drop": [], "busy": [], "overruns": 0,
-                                               "infos": [], "monitor": True} for name, _, _ in PLAN}
+    parts: dict[str, dict[str, Any]] = {
+        name: {"late": [], "deadlines": [], "drop": [], "busy": [], "overruns": 0, "infos": [], "monitor": True}
+        for name, _, _ in PLAN
+    }
     with tempfile.TemporaryDirectory(prefix="bench_sampler_") as tmp_name:
         tmp = Path(tmp_name)
         try:
@@ -406,7 +462,8 @@ def run(quick: bool = False, duration_s: float | None = None) -> list[dict[str, 
                     if kind == "c_floor" and c_exe is None:
                         continue
                     deadlines, late_us, overruns, info, monitor = _measure(
-                        kind, chunk_s, f"r{i}c{chunk}", tmp, children, c_exe, hog)
+                        kind, chunk_s, f"r{i}c{chunk}", tmp, children, c_exe, hog
+                    )
                     acc = parts[name]
                     acc["late"].append(late_us)
                     acc["deadlines"].append(deadlines)
@@ -430,8 +487,17 @@ def run(quick: bool = False, duration_s: float | None = None) -> list[dict[str, 
 def _row(name: str, kind: str, acc: dict[str, Any], have_c: bool, c_note: str) -> dict[str, Any]:
     """Statistics of one row over all its chunks."""
     if not acc["late"]:
-        return {"name": name, "ticks": 0, "median_us": math.nan, "p99_us": math.nan, "max_us": math.nan,
-                "overruns": 0, "p99_nostall_us": None, "stall_discarded_pct": None, "note": f"skipped: {c_note}"}
+        return {
+            "name": name,
+            "ticks": 0,
+            "median_us": math.nan,
+            "p99_us": math.nan,
+            "max_us": math.nan,
+            "overruns": 0,
+            "p99_nostall_us": None,
+            "stall_discarded_pct": None,
+            "note": f"skipped: {c_note}",
+        }
     late_us = np.concatenate(acc["late"])
     drop = np.concatenate(acc["drop"]) if have_c else None
     infos = acc["infos"]
@@ -488,31 +554,69 @@ def verdict(rows: list[dict[str, Any]]) -> list[str]:
         lines.append(f"  {name:<26} {key} = {ratio:.2f}x the bare Python loop {met}")
     if len(worst) == 2:
         # No winner is named: on this VM the p99 tail moves between runs by more than the modes differ.
-        lines.append(f"  worst-case {key} ratio over the issue's rows: thread {worst['thread']:.2f}x, "
-                     f"process {worst['process']:.2f}x")
+        lines.append(
+            f"  worst-case {key} ratio over the issue's rows: thread {worst['thread']:.2f}x, "
+            f"process {worst['process']:.2f}x"
+        )
     heavy = {r["name"].split()[1].rstrip(","): r.get("busy_median_us") for r in rows if "gain+" in r["name"]}
     if heavy.get("thread") is not None and heavy.get("process") is not None:
-        lines.append(f"  deadlines inside a worker computation (gain+5ms rows): median lateness thread "
-                     f"{heavy['thread']:.0f} µs, process {heavy['process']:.0f} µs")
+        lines.append(
+            f"  deadlines inside a worker computation (gain+5ms rows): median lateness thread "
+            f"{heavy['thread']:.0f} µs, process {heavy['process']:.0f} µs"
+        )
     return lines
 
 
 def print_table(rows: list[dict[str, Any]]) -> None:
-    cols = [("name", 26, 0), ("ticks", 6, 0), ("median_us", 5, 0), ("p99_us", 5, 0), ("max_us", 7, 0),
-            ("overruns", 4, 0), ("p99_nostall_us", 5, 0), ("stall_discarded_pct", 6, 1),
-            ("p50_ratio_py", 6, 2), ("p99_ratio_py", 6, 2), ("p99_nostall_ratio_py", 7, 2),
-            ("overruns_ratio_py", 6, 2), ("p50_ratio_c", 5, 2), ("p99_ratio_c", 5, 2),
-            ("p99_nostall_ratio_c", 6, 2), ("overruns_ratio_c", 5, 2), ("wakes_while_busy", 5, 0),
-            ("busy_median_us", 6, 0)]
-    heads = ["", "ticks", "p50", "p99", "max", "ovr", "p99*", "stall%", "p50/py", "p99/py", "p99*/py", "ovr/py",
-             "p50/C", "p99/C", "p99*/C", "ovr/C", "busy", "busyp50"]
+    cols = [
+        ("name", 26, 0),
+        ("ticks", 6, 0),
+        ("median_us", 5, 0),
+        ("p99_us", 5, 0),
+        ("max_us", 7, 0),
+        ("overruns", 4, 0),
+        ("p99_nostall_us", 5, 0),
+        ("stall_discarded_pct", 6, 1),
+        ("p50_ratio_py", 6, 2),
+        ("p99_ratio_py", 6, 2),
+        ("p99_nostall_ratio_py", 7, 2),
+        ("overruns_ratio_py", 6, 2),
+        ("p50_ratio_c", 5, 2),
+        ("p99_ratio_c", 5, 2),
+        ("p99_nostall_ratio_c", 6, 2),
+        ("overruns_ratio_c", 5, 2),
+        ("wakes_while_busy", 5, 0),
+        ("busy_median_us", 6, 0),
+    ]
+    heads = [
+        "",
+        "ticks",
+        "p50",
+        "p99",
+        "max",
+        "ovr",
+        "p99*",
+        "stall%",
+        "p50/py",
+        "p99/py",
+        "p99*/py",
+        "ovr/py",
+        "p50/C",
+        "p99/C",
+        "p99*/C",
+        "ovr/C",
+        "busy",
+        "busyp50",
+    ]
     duration = rows[0]["duration_s"] if rows else 0.0
     chunks = rows[0].get("chunks", 1) if rows else 1
-    print(f"Sampler wake-up lateness in µs: {duration:g} s per row at {RATE_HZ:g} Hz, in {chunks} round-robin chunks. "
-          f"p99* = host stalls removed; x/py, x/C = ratio to the bare Python / C floor of this run; "
-          f"'–' = undefined (e.g. a floor with 0 overruns); busy = wakes while a worker computed "
-          f"(JitterStats.wakes_while_busy); busyp50 = median lateness of the ticks whose deadline fell inside "
-          f"an estimator step or gain solve")
+    print(
+        f"Sampler wake-up lateness in µs: {duration:g} s per row at {RATE_HZ:g} Hz, in {chunks} round-robin chunks. "
+        f"p99* = host stalls removed; x/py, x/C = ratio to the bare Python / C floor of this run; "
+        f"'–' = undefined (e.g. a floor with 0 overruns); busy = wakes while a worker computed "
+        f"(JitterStats.wakes_while_busy); busyp50 = median lateness of the ticks whose deadline fell inside "
+        f"an estimator step or gain solve"
+    )
     print("  ".join(f"{h:>{w}}" if i else f"{h:<{w}}" for i, (h, (_, w, _)) in enumerate(zip(heads, cols))))
     for row in rows:
         cells = []
@@ -524,10 +628,12 @@ def print_table(rows: list[dict[str, Any]]) -> None:
     for row in rows:
         extra = ""
         if "late_commands" in row:
-            extra = (f"; {row['busy_deadlines']} deadlines inside a worker computation, median lateness "
-                     f"{_fmt(row['busy_median_us'])} µs there and {_fmt(row['idle_median_us'])} µs elsewhere"
-                     f"; end state {'/'.join(row['final_states'])}; late commands {row['late_commands']}; "
-                     f"estimator p99 {_fmt(row['estimator_exec_p99_us'])} µs, gain p99 {_fmt(row['gain_exec_p99_us'])} µs")
+            extra = (
+                f"; {row['busy_deadlines']} deadlines inside a worker computation, median lateness "
+                f"{_fmt(row['busy_median_us'])} µs there and {_fmt(row['idle_median_us'])} µs elsewhere"
+                f"; end state {'/'.join(row['final_states'])}; late commands {row['late_commands']}; "
+                f"estimator p99 {_fmt(row['estimator_exec_p99_us'])} µs, gain p99 {_fmt(row['gain_exec_p99_us'])} µs"
+            )
         print(f"  {row['name']:<26} {row['note']}{extra}")
     print(f"goal: the daemon's p99* within {GOAL_RATIO}x of the bare Python loop, with and without the hog")
     for line in verdict(rows):

@@ -27,12 +27,19 @@ WEAR_PER_M, REF, WARNING, LIMIT = 0.12, 0.25, 1.3, 1.5
 
 
 def wear(seeds: list[int], jobs: int, png: Path | None) -> None:
-    print(f"wear series: {jobs} jobs of 1000 mm at 0.5 mm, wear_per_m {WEAR_PER_M}, reference {REF}, "
-          f"warning {WARNING}x, limit {LIMIT}x")
+    print(
+        f"wear series: {jobs} jobs of 1000 mm at 0.5 mm, wear_per_m {WEAR_PER_M}, reference {REF}, "
+        f"warning {WARNING}x, limit {LIMIT}x"
+    )
     for seed in seeds:
         tmp = Path(tempfile.mkdtemp(prefix=f"bench_shop_{seed}_"))
-        series = wear_series(tmp, jobs=jobs, seed=seed, wear_per_m=WEAR_PER_M,
-                             tool={"wear": {"reference_coefficient": REF, "warning": WARNING, "limit": LIMIT}})
+        series = wear_series(
+            tmp,
+            jobs=jobs,
+            seed=seed,
+            wear_per_m=WEAR_PER_M,
+            tool={"wear": {"reference_coefficient": REF, "warning": WARNING, "limit": LIMIT}},
+        )
         print(f"  seed {seed}:  job  true Kc   est Kc   err %   est sd   events")
         worst = 0.0
         for i, j in enumerate(series):
@@ -40,16 +47,39 @@ def wear(seeds: list[int], jobs: int, png: Path | None) -> None:
             err = (t["coefficient"] - j["true_median"]) / j["true_median"] * 100
             worst = max(worst, abs(err))
             events = ",".join(e["event"] for e in j["summary"]["shop"]["events"]) or "-"
-            print(f"          {i:>4}  {j['true_median']:.4f}  {t['coefficient']:.4f}  {err:+6.2f}  "
-                  f"{t['coefficient_std']:.4f}   {events}")
+            print(
+                f"          {i:>4}  {j['true_median']:.4f}  {t['coefficient']:.4f}  {err:+6.2f}  "
+                f"{t['coefficient_std']:.4f}   {events}"
+            )
         true_limit = next(i for i, j in enumerate(series) if j["true_end"] >= LIMIT * REF)
-        fired = next((i for i, j in enumerate(series)
-                      if any(e["event"] == "wear_limit" for e in j["summary"]["shop"]["events"])), None)
-        print(f"          worst estimate error {worst:.2f} %; true limit crossing in job {true_limit}, "
-              f"wear_limit fired in job {fired}")
+        fired = next(
+            (
+                i
+                for i, j in enumerate(series)
+                if any(e["event"] == "wear_limit" for e in j["summary"]["shop"]["events"])
+            ),
+            None,
+        )
+        print(
+            f"          worst estimate error {worst:.2f} %; true limit crossing in job {true_limit}, "
+            f"wear_limit fired in job {fired}"
+        )
         if png is not None and seed == seeds[0]:
-            subprocess.run([sys.executable, "-m", "arsc_rt", "history", str(tmp / "runs"), "--plot", str(png),
-                            "--tools", str(tmp / "tools.yaml")], check=True, stdout=subprocess.DEVNULL)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "arsc_rt",
+                    "history",
+                    str(tmp / "runs"),
+                    "--plot",
+                    str(png),
+                    "--tools",
+                    str(tmp / "tools.yaml"),
+                ],
+                check=True,
+                stdout=subprocess.DEVNULL,
+            )
             print(f"          plot: {png}")
 
 
@@ -60,9 +90,11 @@ def reactions(seeds: list[int]) -> None:
             tmp = Path(tempfile.mkdtemp(prefix="bench_shop_r_"))
             _, s = run(bench_job(tmp, kind, seed, HARD_SPOT))
             ev = [e for e in s["shop"]["events"] if e["event"] == "overload_reaction"]
-            print(f"  {kind:<15} seed {seed}: events {len(ev)}, at t = {ev[0]['t_s'] if ev else '-'} s, "
-                  f"force {ev[0]['force_n'] if ev else '-'} N, end {s['finished_reason']} / {s['final_state']}, "
-                  f"peak {s['peak_output']:.1f} N")
+            print(
+                f"  {kind:<15} seed {seed}: events {len(ev)}, at t = {ev[0]['t_s'] if ev else '-'} s, "
+                f"force {ev[0]['force_n'] if ev else '-'} N, end {s['finished_reason']} / {s['final_state']}, "
+                f"peak {s['peak_output']:.1f} N"
+            )
 
 
 def savings() -> None:
@@ -70,10 +102,12 @@ def savings() -> None:
     _, s = run(write_job(tmp, tool_table()))
     print("savings of the two-tool job (configs/tools_job.yaml), conservative feed = the lowest reached:")
     for t in s["shop"]["tools"]:
-        print(f"  tool {t['tool']}: time {t['machining_time_s']:.1f} s, under control {t['control_time_s']:.1f} s, "
-              f"saved {t['time_saved_s']:.1f} s vs {t['conservative_feed_mm_min']:.0f} mm/min, "
-              f"force peak {t['force_peak_n']:.1f} N mean {t['force_mean_n']:.1f} N, feed min "
-              f"{t['feed_min_mm_min']:.0f} mm/min")
+        print(
+            f"  tool {t['tool']}: time {t['machining_time_s']:.1f} s, under control {t['control_time_s']:.1f} s, "
+            f"saved {t['time_saved_s']:.1f} s vs {t['conservative_feed_mm_min']:.0f} mm/min, "
+            f"force peak {t['force_peak_n']:.1f} N mean {t['force_mean_n']:.1f} N, feed min "
+            f"{t['feed_min_mm_min']:.0f} mm/min"
+        )
 
 
 def main() -> int:

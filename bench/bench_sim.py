@@ -36,15 +36,17 @@ def run(quick: bool = False) -> list[dict]:
             walls.append(time.perf_counter() - t0)
             sim_s, samples = summary["machining_time_s"], job.sampler.n
     wall = statistics.median(walls)
-    return [{
-        "name": f"seed cutting job, {sim_s:.1f} s simulated, {samples} samples at 400 Hz (with steps.csv)",
-        "median_us": wall * 1e6,
-        "p99_us": max(walls) * 1e6,
-        "wall_s": wall,
-        "realtime_factor": sim_s / wall,
-        "goal": "<= 1 s wall",
-        "met": wall <= 1.0,
-    }]
+    return [
+        {
+            "name": f"seed cutting job, {sim_s:.1f} s simulated, {samples} samples at 400 Hz (with steps.csv)",
+            "median_us": wall * 1e6,
+            "p99_us": max(walls) * 1e6,
+            "wall_s": wall,
+            "realtime_factor": sim_s / wall,
+            "goal": "<= 1 s wall",
+            "met": wall <= 1.0,
+        }
+    ]
 
 
 def main() -> None:
@@ -52,8 +54,10 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     rows = run(parser.parse_args().quick)
     for r in rows:
-        print(f"{r['name']}: wall {r['wall_s']:.3f} s (worst {r['p99_us'] / 1e6:.3f} s), "
-              f"real-time factor {r['realtime_factor']:.1f}x, goal {r['goal']}: {'met' if r['met'] else 'NOT met'}")
+        print(
+            f"{r['name']}: wall {r['wall_s']:.3f} s (worst {r['p99_us'] / 1e6:.3f} s), "
+            f"real-time factor {r['realtime_factor']:.1f}x, goal {r['goal']}: {'met' if r['met'] else 'NOT met'}"
+        )
 
 
 if __name__ == "__main__":

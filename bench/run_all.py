@@ -19,8 +19,15 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
-MODULES = ["bench_control", "bench_sim", "bench_pty_latency", "bench_sampler", "bench_hil", "bench_commission",
-           "bench_metrics"]
+MODULES = [
+    "bench_control",
+    "bench_sim",
+    "bench_pty_latency",
+    "bench_sampler",
+    "bench_hil",
+    "bench_commission",
+    "bench_metrics",
+]
 
 
 def main() -> int:

@@ -142,9 +142,7 @@ class Backend(ABC):
 
     def __init__(self, section: Mapping[str, Any], *, sample_period_s: float) -> None:
         if not sample_period_s > 0:
-            raise HalConfigError(
-                f"sample_period_s: got {sample_period_s!r}; expected a positive number of seconds"
-            )
+            raise HalConfigError(f"sample_period_s: got {sample_period_s!r}; expected a positive number of seconds")
         self.section = dict(section)
         self.sample_period_s = float(sample_period_s)
         self._state = LifecycleState.UNCONFIGURED
@@ -223,9 +221,7 @@ class Backend(ABC):
         self._require(LifecycleState.ACTIVE, "write")
         values = tuple(float(v) for v in command)
         if len(values) != self.n_commands:
-            raise HalError(
-                f"command has {len(values)} values; expected n_commands={self.n_commands}"
-            )
+            raise HalError(f"command has {len(values)} values; expected n_commands={self.n_commands}")
         if not all(math.isfinite(v) for v in values):
             # A non-finite command never reaches an actuator: feed hold instead.
             values = self.safe_command()
@@ -270,6 +266,7 @@ class Backend(ABC):
     @classmethod
     def check_job(cls, own: Mapping[str, Any], job: Mapping[str, Any]) -> None:
         """Cross-checks of the backend's section against the job; raise :class:`HalConfigError`."""
+        return None
 
     #: What a field of the backend's own section expects, in words, for the one-line error of
     #: a field validator: (field, expectation) pairs.
@@ -337,10 +334,7 @@ class Backend(ABC):
 
     def _require(self, state: LifecycleState, action: str) -> None:
         if self._state is not state:
-            raise HalError(
-                f"cannot {action} a backend in state {self._state.value}; "
-                f"expected {state.value}"
-            )
+            raise HalError(f"cannot {action} a backend in state {self._state.value}; expected {state.value}")
 
 
 class StreamingBackend(Backend):

@@ -140,11 +140,15 @@ def open_bus(interface: str, channel: str, bitrate: int) -> can.BusABC:
     interface of this host, is a wrong job (:class:`HalConfigError`, naming the key).
     """
     if interface not in can.VALID_INTERFACES:
-        raise HalConfigError(f"backend.can.interface: got {interface!r}; expected one of python-can's "
-                             f"interfaces, e.g. socketcan, virtual, pcan")
+        raise HalConfigError(
+            f"backend.can.interface: got {interface!r}; expected one of python-can's "
+            f"interfaces, e.g. socketcan, virtual, pcan"
+        )
     if interface == "socketcan" and not os.path.exists(f"/sys/class/net/{channel}"):
-        raise HalConfigError(f"backend.can.channel: {channel!r} is not a network interface on this host; "
-                             f"expected a CAN interface such as can0 (ip link show type can)")
+        raise HalConfigError(
+            f"backend.can.channel: {channel!r} is not a network interface on this host; "
+            f"expected a CAN interface such as can0 (ip link show type can)"
+        )
     try:
         return can.Bus(interface=interface, channel=channel, bitrate=bitrate)
     except (can.CanError, ImportError, OSError, ValueError) as err:
@@ -224,8 +228,9 @@ class MapCodec(CanCodec):
                 f"expected an id not used by the sample signals {by_id[self.command_id]}"
             )
         for frame_id, names in by_id.items():
-            spans = sorted((spec.start_byte, spec.start_byte + spec.length, n) for n, spec in
-                           ((n, self.specs[n]) for n in names))
+            spans = sorted(
+                (spec.start_byte, spec.start_byte + spec.length, n) for n, spec in ((n, self.specs[n]) for n in names)
+            )
             for (_, end_a, a), (start_b, _, b) in zip(spans, spans[1:]):
                 if start_b < end_a:
                     raise HalConfigError(
@@ -452,8 +457,10 @@ class CanBackend(StreamingBackend):
 
     def process_problem(self) -> str | None:
         if self.config.interface == "virtual":
-            return ("backend.can.interface 'virtual': python-can's virtual bus exists only inside one process, "
-                    "so the sampler process would see no frames")
+            return (
+                "backend.can.interface 'virtual': python-can's virtual bus exists only inside one process, "
+                "so the sampler process would see no frames"
+            )
         return None
 
     def __init__(self, section: Mapping[str, Any], *, sample_period_s: float) -> None:
@@ -622,11 +629,7 @@ class CanBackend(StreamingBackend):
 
     def _check_timeouts(self) -> None:
         now = time.monotonic()
-        late = [
-            (frame_id, now - t)
-            for frame_id, t in self._last_rx_s.items()
-            if now - t >= self.config.timeout_s
-        ]
+        late = [(frame_id, now - t) for frame_id, t in self._last_rx_s.items() if now - t >= self.config.timeout_s]
         if late:
             self._timeouts += 1
             what = ", ".join(

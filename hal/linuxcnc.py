@@ -78,9 +78,17 @@ DEFAULT_PYTHON_DIR = "/usr/lib/python3/dist-packages"
 
 #: The component's pins: name -> (HAL type, direction), as in the table above.
 PINS: dict[str, tuple[str, str]] = {
-    "force": ("FLOAT", "IN"), "feed": ("FLOAT", "IN"), "position": ("FLOAT", "IN"), "enable": ("BIT", "IN"),
-    "setpoint": ("FLOAT", "IN"), "watchdog-ok": ("BIT", "IN"), "adaptive-feed": ("FLOAT", "OUT"),
-    "feed-hold": ("BIT", "OUT"), "fault": ("BIT", "OUT"), "heartbeat": ("BIT", "OUT"), "active": ("BIT", "OUT"),
+    "force": ("FLOAT", "IN"),
+    "feed": ("FLOAT", "IN"),
+    "position": ("FLOAT", "IN"),
+    "enable": ("BIT", "IN"),
+    "setpoint": ("FLOAT", "IN"),
+    "watchdog-ok": ("BIT", "IN"),
+    "adaptive-feed": ("FLOAT", "OUT"),
+    "feed-hold": ("BIT", "OUT"),
+    "fault": ("BIT", "OUT"),
+    "heartbeat": ("BIT", "OUT"),
+    "active": ("BIT", "OUT"),
 }
 
 #: At most this many write latencies are kept for the summary (about 1 h of control periods).
@@ -293,8 +301,12 @@ class LinuxcncBackend(Backend):
             self._armed = False
             self._trips += 1
             self._arm_deadline = time.monotonic() + self.config.arm_timeout_s
-            log.warning("linuxcnc_watchdog_tripped", trips=self._trips, sample=self._seq,
-                        note="the heartbeat missed the watchdog timeout; HAL held the feed; re-arming")
+            log.warning(
+                "linuxcnc_watchdog_tripped",
+                trips=self._trips,
+                sample=self._seq,
+                note="the heartbeat missed the watchdog timeout; HAL held the feed; re-arming",
+            )
         if ok and comp["active"]:
             self._armed = True
             return
@@ -390,8 +402,12 @@ class LinuxcncBackend(Backend):
 
     def stats(self) -> dict[str, float | int]:
         lat = sorted(self._latencies_ns)
-        out: dict[str, float | int] = {"reads": self._reads, "late_samples": self._late_samples,
-                                       "watchdog_trips": self._trips, "writes_timed": len(lat)}
+        out: dict[str, float | int] = {
+            "reads": self._reads,
+            "late_samples": self._late_samples,
+            "watchdog_trips": self._trips,
+            "writes_timed": len(lat),
+        }
         if lat:
             out["write_latency_p50_us"] = lat[len(lat) // 2] / 1e3
             out["write_latency_p99_us"] = lat[min(len(lat) - 1, int(0.99 * len(lat)))] / 1e3

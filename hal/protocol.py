@@ -202,9 +202,7 @@ class FrameDecoder:
 
     __slots__ = ("value_range", "n_values", "stats", "_buf", "_out_of_sync", "_last_seq")
 
-    def __init__(
-        self, value_range: tuple[float, float] | None = None, n_values: int | None = None
-    ) -> None:
+    def __init__(self, value_range: tuple[float, float] | None = None, n_values: int | None = None) -> None:
         if value_range is not None:
             low, high = (float(v) for v in value_range)
             if not low < high:

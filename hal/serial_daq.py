@@ -59,7 +59,6 @@ log = structlog.get_logger(__name__)
 _MAX_DRAIN_BYTES = 1 << 16
 
 
-
 def _is_terminal(path: str) -> bool:
     """Whether ``path`` opens as a terminal (a serial port or a pseudo-terminal)."""
     try:
@@ -70,6 +69,7 @@ def _is_terminal(path: str) -> bool:
         return os.isatty(fd)
     finally:
         os.close(fd)
+
 
 class SerialSection(Strict):
     port: str = "/dev/ttyUSB0"
@@ -112,9 +112,7 @@ class SerialBackend(StreamingBackend):
             )
         low, high = self.config.value_range
         if not low < high:
-            raise HalConfigError(
-                f"backend.serial.value_range: got {[low, high]}; expected [low, high] with low < high"
-            )
+            raise HalConfigError(f"backend.serial.value_range: got {[low, high]}; expected [low, high] with low < high")
         self._decoder = FrameDecoder(value_range=(low, high), n_values=len(self.channels))
         self._port: Any = None
         self._lost_reason: str | None = None
@@ -132,8 +130,10 @@ class SerialBackend(StreamingBackend):
         if "://" not in port and not os.path.exists(port):
             # At start-up a missing device is a wrong port in the job (bad input); later, in
             # a reconnect, the same absence is a link failure (HalError).
-            raise HalConfigError(f"backend.serial.port: {port!r} does not exist; expected a serial device "
-                                 f"such as /dev/ttyUSB0 or a pyserial URL")
+            raise HalConfigError(
+                f"backend.serial.port: {port!r} does not exist; expected a serial device "
+                f"such as /dev/ttyUSB0 or a pyserial URL"
+            )
         try:
             self._port = self._open()
         except HalConfigError:
@@ -142,8 +142,10 @@ class SerialBackend(StreamingBackend):
             if "://" not in port and os.path.exists(port) and not _is_terminal(port):
                 # A path that exists but is no serial device (/dev/null, a plain file) is a wrong
                 # port in the job, not a link that failed: bad input at start-up.
-                raise HalConfigError(f"backend.serial.port: {port!r} cannot open; expected a serial device "
-                                     f"such as /dev/ttyUSB0 ({err.__cause__})") from err.__cause__
+                raise HalConfigError(
+                    f"backend.serial.port: {port!r} cannot open; expected a serial device "
+                    f"such as /dev/ttyUSB0 ({err.__cause__})"
+                ) from err.__cause__
             raise
 
     def _activate(self) -> None:
@@ -317,9 +319,7 @@ class SerialBackend(StreamingBackend):
         """Run the reconnect policy; return the reopened port or raise HalError."""
         cfg = self.config
         self._close_port()
-        log.warning(
-            "serial_link_lost", port=cfg.port, error=str(err), attempts=cfg.reconnect_attempts
-        )
+        log.warning("serial_link_lost", port=cfg.port, error=str(err), attempts=cfg.reconnect_attempts)
         for attempt in range(1, cfg.reconnect_attempts + 1):
             time.sleep(cfg.reconnect_delay_s)
             try:

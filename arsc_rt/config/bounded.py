@@ -36,7 +36,6 @@ MAX_NODES = 100_000
 MAX_INT = 2**63 - 1
 
 
-
 class _Resolver(yaml.resolver.Resolver):
     """YAML 1.1 tags, but ``1e8`` and ``1.0e8`` are numbers, as in YAML 1.2 (YAML 1.1 wants ``1.0e+8``)."""
 
@@ -56,10 +55,18 @@ if yaml.__with_libyaml__:
             yaml.constructor.SafeConstructor.__init__(self)
             _Resolver.__init__(self)
 else:  # pragma: no cover - PyYAML without libyaml
-    class _Loader(yaml.reader.Reader, yaml.scanner.Scanner, yaml.parser.Parser, yaml.composer.Composer,  # type: ignore[no-redef]
-                  yaml.constructor.SafeConstructor, _Resolver):
+
+    class _Loader(
+        yaml.reader.Reader,
+        yaml.scanner.Scanner,
+        yaml.parser.Parser,
+        yaml.composer.Composer,  # type: ignore[no-redef]
+        yaml.constructor.SafeConstructor,
+        _Resolver,
+    ):
         def __init__(self, stream: Any) -> None:
             yaml.SafeLoader.__init__(self, stream)  # type: ignore[arg-type]
+
 
 _LOADER: type = _Loader
 _RESOLVER = _Resolver()
@@ -176,7 +183,9 @@ def _scan(text: str, where: str, base: tuple[Any, ...]) -> None:
             if event.anchor in open_anchors:
                 raise ConfigError(f"{where}{dotted(loc)}: got a recursive alias *{event.anchor}; expected a tree")
             if event.anchor not in sizes:
-                raise ConfigError(f"{where}{dotted(loc)}: got the undefined alias *{event.anchor}; expected an anchor first")
+                raise ConfigError(
+                    f"{where}{dotted(loc)}: got the undefined alias *{event.anchor}; expected an anchor first"
+                )
             count(sizes[event.anchor])
             finished(sizes[event.anchor])
         elif isinstance(event, yaml.ScalarEvent):

@@ -120,7 +120,6 @@ _FIELD_EXPECT = {
 }
 
 
-
 def _backend_hint(loc: tuple[str, ...]) -> str | None:
     """What a backend's own field validator expects (its ``config_hints``), for ``backend.KEY.field``."""
     if len(loc) != 3 or loc[0] != "backend":
@@ -151,6 +150,7 @@ def _section_message(loc: tuple[Any, ...], section: Any, error: str, data: Any) 
         return "backend: missing; expected a backend section with backend.name and its own section (e.g. backend.sim)"
     if not isinstance(section, Mapping):
         return None
+
     def get(key: str) -> Any:
         return _value_at(section, loc, key)
 
@@ -172,7 +172,9 @@ def _section_message(loc: tuple[Any, ...], section: Any, error: str, data: Any) 
         return f"{where}.pole_case: got none (and no {where}.poles); expected {where}.poles or {where}.pole_case"
     if name == "control" and "is not in pole_cases" in error:
         known = sorted(get("pole_cases") or {}, key=str)
-        return f"{where}.pole_case: got {_short(get('pole_case'))}; expected one of the keys of {where}.pole_cases {known}"
+        return (
+            f"{where}.pole_case: got {_short(get('pole_case'))}; expected one of the keys of {where}.pole_cases {known}"
+        )
     if name == "setpoint" and "frequency_hz" in error:
         return f"{where}.frequency_hz: got {_short(get('frequency_hz'))}; expected a number greater than 0 for kind 'sinusoid'"
     if name == "setpoint" and "polynomial" in error:
@@ -190,9 +192,8 @@ def _unknown_key(loc: tuple[Any, ...], value: Any) -> str:
     allowed = list(model.model_fields) if model is not None else []
     scope = f"the keys of {_dotted(parent)}" if parent else "the top-level sections"
     hint = difflib.get_close_matches(str(loc[-1]), allowed, n=1)
-    return (
-        f"{_dotted(loc)}: unknown key (value {_short(value)}); expected one of {scope}: {', '.join(allowed)}"
-        + (f" (did you mean {hint[0]}?)" if hint else "")
+    return f"{_dotted(loc)}: unknown key (value {_short(value)}); expected one of {scope}: {', '.join(allowed)}" + (
+        f" (did you mean {hint[0]}?)" if hint else ""
     )
 
 
@@ -254,7 +255,9 @@ def parse_override(item: str) -> tuple[list[str], Any]:
         raise ConfigError(f"--set {item}: got the key {key!r} with an empty part; expected dotted.key=value")
     path = key.split(".")
     if len(raw.encode("utf-8", "surrogateescape")) > MAX_FILE_BYTES:
-        raise ConfigError(f"--set {key}: got a value of {len(raw):,} characters; expected at most {MAX_FILE_BYTES:,} bytes")
+        raise ConfigError(
+            f"--set {key}: got a value of {len(raw):,} characters; expected at most {MAX_FILE_BYTES:,} bytes"
+        )
     try:
         value = load_text(raw, "--set ", tuple(path)) if raw.strip() else ""
     except yaml.YAMLError as err:
@@ -283,7 +286,7 @@ def _aliases() -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
 def _expand_alias(path: list[str]) -> list[str]:
     for short, full in _aliases():
         if tuple(path[: len(short)]) == short:
-            return [*full, *path[len(short):]]
+            return [*full, *path[len(short) :]]
     return path
 
 
@@ -319,7 +322,11 @@ def _apply(data: dict[str, Any], settings: Iterable[tuple[list[str], Any, str]])
                 except (ValueError, IndexError):
                     raise ConfigError(
                         f"{label}{dotted}: got index {part!r} into the list {parent}; "
-                        + (f"expected an index from 0 to {len(node) - 1}" if node else "expected no index (it is empty)")
+                        + (
+                            f"expected an index from 0 to {len(node) - 1}"
+                            if node
+                            else "expected no index (it is empty)"
+                        )
                     ) from None
             elif isinstance(node, dict):
                 if part.lstrip("-").isdigit() and int(part) in node:
@@ -432,8 +439,7 @@ def validate(data: Mapping[str, Any]) -> JobConfig:
         # A union reports one error per member at the same place: merge them into one.
         where = _clean_loc(errors[0].get("loc", ()))
         same = [
-            e for e in errors[1:]
-            if _clean_loc(e.get("loc", ())) == where and e.get("input") is errors[0].get("input")
+            e for e in errors[1:] if _clean_loc(e.get("loc", ())) == where and e.get("input") is errors[0].get("input")
         ]
         first = _format_error(errors[0], data, [_expected(e) for e in same])
         rest = len(errors) - 1 - len(same)

@@ -81,14 +81,18 @@ def backend_checks(cfg: JobConfig) -> None:
     from hal import HalError
 
     try:
-        backend = create_backend(cfg.backend.name, build.backend_section(cfg), sample_period_s=1.0 / cfg.timing.sample_rate_hz)
+        backend = create_backend(
+            cfg.backend.name, build.backend_section(cfg), sample_period_s=1.0 / cfg.timing.sample_rate_hz
+        )
         if backend.offline_configure:
             try:
                 backend.configure()
             finally:
                 backend.close()
     except HalError as err:
-        raise ConfigError(str(err).splitlines()[0] if str(err) else f"backend.{cfg.backend.name}: {type(err).__name__}") from None
+        raise ConfigError(
+            str(err).splitlines()[0] if str(err) else f"backend.{cfg.backend.name}: {type(err).__name__}"
+        ) from None
     except (ValueError, TypeError, ArithmeticError) as err:
         raise ConfigError(
             f"backend.{cfg.backend.name}: got a section the backend cannot be built from ({type(err).__name__}: {err}); "

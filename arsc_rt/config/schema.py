@@ -15,13 +15,15 @@ from __future__ import annotations
 import cmath
 import math
 import re
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, create_model, field_validator, model_validator
 
+from hal.can_bus import CanSection, SignalSpec  # noqa: F401  (importable from here, as before the backends owned them)
 from hal.config import FEED_STOP_V, NonNegFloat, Pair, PositiveFloat, Strict
+from hal.serial_daq import SerialSection  # noqa: F401
 
-GainEntry = Union[float, str]
+GainEntry = float | str
 
 #: What a job name may be: it names the run directory inside record.dir.
 JOB_NAME = re.compile(r"\w(?:[\w .+-]*[\w.+-])?")
@@ -336,9 +338,7 @@ class RobotSimSection(Strict):
 
 class SimSection(Strict):
     plant: Literal["cutting", "robot"] = "cutting"
-    depth_profile: list[Pair] = Field(
-        default_factory=lambda: [(0.0, 0.2), (500.0, 1.0), (1000.0, 0.2)]
-    )
+    depth_profile: list[Pair] = Field(default_factory=lambda: [(0.0, 0.2), (500.0, 1.0), (1000.0, 0.2)])
     noise_pct: NonNegFloat = 1.0
     seed: Annotated[int, Field(ge=0)] = 1
     runout_pct: NonNegFloat = 0.0
@@ -555,8 +555,7 @@ def backend_section_model() -> type[_BackendSectionBase]:
     from arsc_rt.backends import section_models
 
     fields: dict[str, Any] = {
-        key: ((model if model is not None else dict[str, Any]) | None, None)
-        for key, model in section_models().items()
+        key: ((model if model is not None else dict[str, Any]) | None, None) for key, model in section_models().items()
     }
     return create_model("BackendSection", __base__=_BackendSectionBase, **fields)
 
@@ -566,7 +565,3 @@ BackendSection = backend_section_model()
 from arsc_rt.config.tools import ShopSection  # noqa: E402 - the shop section builds on the types above
 
 JobConfig.model_rebuild()
-
-# Backend section models, importable from here as before the backends owned them.
-from hal.can_bus import CanSection, SignalSpec  # noqa: F401
-from hal.serial_daq import SerialSection  # noqa: F401

@@ -78,17 +78,13 @@ def _check_model(cfg: JobConfig) -> None:
 
     for i, r in enumerate(model.regulated):
         if r >= alpha:
-            raise ConfigError(
-                f"model.regulated[{i}]: got {r}; expected an index below the {alpha} measured outputs"
-            )
+            raise ConfigError(f"model.regulated[{i}]: got {r}; expected an index below the {alpha} measured outputs")
     if len(set(model.regulated)) != len(model.regulated):
         raise ConfigError(f"model.regulated: got {model.regulated}; expected distinct output indices")
 
     n_params = alpha * model.n + beta * (model.m + 1)
     if len(model.theta0) != alpha:
-        raise ConfigError(
-            f"model.theta0: got {len(model.theta0)} rows; expected one per measured output (α={alpha})"
-        )
+        raise ConfigError(f"model.theta0: got {len(model.theta0)} rows; expected one per measured output (α={alpha})")
     for i, row in enumerate(model.theta0):
         if len(row) != n_params:
             raise ConfigError(
@@ -178,9 +174,7 @@ def _check_structure(cfg: JobConfig) -> None:
             names.extend(e for e in row if isinstance(e, str))
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
-        raise ConfigError(
-            f"control.structure: got the free gain name(s) {dup} more than once; expected each name once"
-        )
+        raise ConfigError(f"control.structure: got the free gain name(s) {dup} more than once; expected each name once")
     if not names:
         raise ConfigError("control.structure: got no free gains; expected at least one named free gain")
     unknown = sorted(set(cfg.control.initial_gains) - set(names))
@@ -199,7 +193,9 @@ def _check_poles(cfg: JobConfig) -> None:
         raise ConfigError(f"{where}: got {len(poles)} poles; expected {big_m} for this structure ({formula})")
     for z in poles:
         if abs(z) >= 1.0:
-            raise ConfigError(f"{where}: got pole {z:.4g} with |z| = {abs(z):.4g}; expected |z| < 1 (inside the unit circle)")
+            raise ConfigError(
+                f"{where}: got pole {z:.4g} with |z| = {abs(z):.4g}; expected |z| < 1 (inside the unit circle)"
+            )
     cases = cfg.control.pole_cases
     selected = cases.get(cfg.control.pole_case) if cfg.control.poles is None else None
     own_settings = isinstance(selected, PoleCase) and bool(selected.set)

@@ -163,8 +163,10 @@ def load_table(path: str | Path) -> ToolTable:
 
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"shop.tools_file: got {str(p)!r}, which is not a file; expected a tool table "
-                          f"(tools: keyed by tool number), relative to the job file")
+        raise ConfigError(
+            f"shop.tools_file: got {str(p)!r}, which is not a file; expected a tool table "
+            f"(tools: keyed by tool number), relative to the job file"
+        )
     data = read_yaml(p)
     check_numbers(data, where=f"{p}: ")
     try:
@@ -185,8 +187,10 @@ def apply_tool_model(data: dict[str, Any], job_path: str | Path) -> dict[str, An
     Errors in the section itself are left to the job's validation.
     """
     shop = data.get("shop")
-    if not isinstance(shop, dict) or not isinstance(shop.get("tools_file"), str) or not isinstance(
-        shop.get("tool"), int
+    if (
+        not isinstance(shop, dict)
+        or not isinstance(shop.get("tools_file"), str)
+        or not isinstance(shop.get("tool"), int)
     ):
         return data
     path = _table_path(shop, job_path)
@@ -201,8 +205,10 @@ def apply_tool_model(data: dict[str, Any], job_path: str | Path) -> dict[str, An
     fragment = read_yaml(mpath)
     unknown = sorted(set(fragment) - {"model", "commission"})
     if unknown:
-        raise ConfigError(f"{mpath}: {unknown[0]}: got an unknown section; expected the model and commission "
-                          f"sections written by `arsc-rt learn --out`")
+        raise ConfigError(
+            f"{mpath}: {unknown[0]}: got an unknown section; expected the model and commission "
+            f"sections written by `arsc-rt learn --out`"
+        )
     out = dict(data)
     for section in ("model", "commission"):
         if isinstance(fragment.get(section), dict):
@@ -225,7 +231,9 @@ def attach_table(cfg: Any, job_path: str | Path) -> None:
     hard = cfg.safety.hard_force_limit_n
     for number, entry in table.tools.items():
         if entry.setpoint_n is not None and entry.setpoint_n * 1.2 > hard:
-            raise ConfigError(f"{path}: tools[{number}].setpoint_n: got {entry.setpoint_n:g}; expected at most "
-                              f"{hard / 1.2:g} (20 % under the job's safety.hard_force_limit_n {hard:g})")
+            raise ConfigError(
+                f"{path}: tools[{number}].setpoint_n: got {entry.setpoint_n:g}; expected at most "
+                f"{hard / 1.2:g} (20 % under the job's safety.hard_force_limit_n {hard:g})"
+            )
     shop._table = table
     shop._table_path = str(path)

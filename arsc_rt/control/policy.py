@@ -82,13 +82,17 @@ class AcceptancePolicy:
         if math.isfinite(self.max_compensator_radius):
             rc = compensator_radius(closed_loop, gains)
             if not rc <= self.max_compensator_radius:
-                return Verdict(False, f"compensator unstable: spectral radius of G0 {rc:.4g} > "
-                                      f"{self.max_compensator_radius:.4g}")
+                return Verdict(
+                    False, f"compensator unstable: spectral radius of G0 {rc:.4g} > {self.max_compensator_radius:.4g}"
+                )
         if self.robust_gain_margin > 0.0:
             rr = robust_radius(closed_loop, theta, gains, gain_range=self.robust_gain_margin)
             if not rr < 1.0:
-                return Verdict(False, f"no robust margin: a ±{self.robust_gain_margin:.0%} process-gain error "
-                                      f"gives closed-loop radius {rr:.4g} >= 1")
+                return Verdict(
+                    False,
+                    f"no robust margin: a ±{self.robust_gain_margin:.0%} process-gain error "
+                    f"gives closed-loop radius {rr:.4g} >= 1",
+                )
         return _OK
 
     def __post_init__(self) -> None:

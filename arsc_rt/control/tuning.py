@@ -28,22 +28,29 @@ Everything is deterministic (seeded).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
-from collections.abc import Sequence
 
 import numpy as np
 
 from .checks import compensator_radius, robust_radius
-from .controller import ServoController
 from .internal_model import InternalModel
 from .model import ModelStructure, Regressor
 from .policy import AcceptancePolicy
 from .solver import desired_coefficients, place_poles_theta
 from .structure import ClosedLoop, GainStructure
 
-__all__ = ["DesignSpec", "Candidate", "DesignResult", "SEEDS_FIXED", "FIXED_NAMES", "gain_structure_for",
-           "robust_design", "pad_poles"]
+__all__ = [
+    "DesignSpec",
+    "Candidate",
+    "DesignResult",
+    "SEEDS_FIXED",
+    "FIXED_NAMES",
+    "gain_structure_for",
+    "robust_design",
+    "pad_poles",
+]
 
 #: The fixed entries of the 000 eq. 10–11 structure, in order.
 FIXED_NAMES = ("G0[0][1]", "G0[1][1]", "G1[0][1]", "G2[0][0]", "Ke[0][0]", "Ke[0][1]")
@@ -224,8 +231,10 @@ def _linear_checks(spec: DesignSpec, cand: Candidate) -> None:
     cand.gains, cand.lams = gains, lams
     cand.compensator_radius, cand.robust_radius, cand.other_radius, cand.max_gain = comp, rob, other, big
     if comp > spec.max_compensator_radius:
-        cand.reason = (f"compensator unstable or without margin: spectral radius of G0 {comp:.3g} > "
-                       f"{spec.max_compensator_radius:.3g}")
+        cand.reason = (
+            f"compensator unstable or without margin: spectral radius of G0 {comp:.3g} > "
+            f"{spec.max_compensator_radius:.3g}"
+        )
     elif rob >= 1.0:
         cand.reason = f"no robust margin: a ±{u:.0%} process-gain error gives closed-loop radius {rob:.3g} ≥ 1"
     else:
@@ -233,8 +242,9 @@ def _linear_checks(spec: DesignSpec, cand: Candidate) -> None:
         cand.step_radius = _step_radius(spec, cl, desired, lams, gains)
 
 
-def _step_radius(spec: DesignSpec, cl: ClosedLoop, desired: np.ndarray, lams: np.ndarray,
-                 gains: list[np.ndarray]) -> float:
+def _step_radius(
+    spec: DesignSpec, cl: ClosedLoop, desired: np.ndarray, lams: np.ndarray, gains: list[np.ndarray]
+) -> float:
     """The largest closed-loop radius when the depth doubles (or halves) under gains held fixed.
 
     λ is linear in the depth: the depth at λ doubles at ``2λ + lam_double``. For every grid
@@ -278,8 +288,15 @@ def _steady_output(spec: DesignSpec, th: np.ndarray, u: float) -> np.ndarray:
     return np.linalg.solve(np.eye(a) - A, B * u)
 
 
-def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, entry_ramp_s: float,
-                    noise_seed: int, clamp: float | None = None) -> dict[str, float]:
+def simulate_design(
+    spec: DesignSpec,
+    cand: Candidate,
+    lam_path: np.ndarray,
+    *,
+    entry_ramp_s: float,
+    noise_seed: int,
+    clamp: float | None = None,
+) -> dict[str, float]:
     """The learned model in closed loop with the on-line ARSC of this design.
 
     The plant is the learned model at ``lam_path[t]`` (the process gain moving over its
@@ -303,13 +320,31 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
     y = _steady_output(spec, th, u0)
     dirs: list[Any] = [None if d is None else [d] for d in spec.row_directions()]
     try:
-        servo = AdaptiveServo(st, spec.internal_model, _gain_structure(cand.fixed), spec.theta0, list(cand.poles),
-                              u_min=spec.u_min, u_max=spec.u_max, y_ref=spec.y_ref, policy=spec.policy,
-                              forgetting=list(spec.forgetting), adapt_directions=dirs, k0=spec.k0,
-                              reset_period=spec.reset_period)
+        servo = AdaptiveServo(
+            st,
+            spec.internal_model,
+            _gain_structure(cand.fixed),
+            spec.theta0,
+            list(cand.poles),
+            u_min=spec.u_min,
+            u_max=spec.u_max,
+            y_ref=spec.y_ref,
+            policy=spec.policy,
+            forgetting=list(spec.forgetting),
+            adapt_directions=dirs,
+            k0=spec.k0,
+            reset_period=spec.reset_period,
+        )
     except GainRejectedError:
-        return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf, "floor": 1.0,
-                "rms_all": math.inf}
+        return {
+            "rms": math.inf,
+            "max": math.inf,
+            "peak": math.inf,
+            "sat": 1.0,
+            "u_noise": math.inf,
+            "floor": 1.0,
+            "rms_all": math.inf,
+        }
     regr = Regressor(st)
     for _ in range(st.history_ticks + 1):
         regr.push(y, [u0])
@@ -321,8 +356,10 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
         servo.controller.u_max = max(spec.u_min, min(spec.u_max, clamp))
     rng = np.random.default_rng(noise_seed)
     # Where the drive cannot reach the set point, the scenario regulates at 85 % of its reach.
-    reach = min(float(_steady_output(spec, spec.plant_at(float(lam)), spec.u_max)[reg]) for lam in
-                (lam_path.min(), lam_path.max()))
+    reach = min(
+        float(_steady_output(spec, spec.plant_at(float(lam)), spec.u_max)[reg])
+        for lam in (lam_path.min(), lam_path.max())
+    )
     ref = min(spec.y_ref, 0.85 * reach) if reach > 0 else spec.y_ref
     ramp_steps = entry_ramp_s / spec.period_s
     y0 = float(y[reg])
@@ -350,8 +387,15 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
         y = th @ regr.phi()
         y[reg] += spec.noise_sd * float(rng.standard_normal())
         if not np.all(np.isfinite(y)) or abs(y[reg]) > 1e3:
-            return {"rms": math.inf, "max": math.inf, "peak": math.inf, "sat": 1.0, "u_noise": math.inf, "floor": 1.0,
-                "rms_all": math.inf}
+            return {
+                "rms": math.inf,
+                "max": math.inf,
+                "peak": math.inf,
+                "sat": 1.0,
+                "u_noise": math.inf,
+                "floor": 1.0,
+                "rms_all": math.inf,
+            }
         err[t] = (float(y[reg]) - ref) / ref
         peak = max(peak, float(y[reg]) / ref)
     settle = min(int(round(10.0 / spec.period_s)), T // 2)
@@ -360,8 +404,8 @@ def simulate_design(spec: DesignSpec, cand: Candidate, lam_path: np.ndarray, *, 
     ramp_end = min(int(math.ceil(ramp_steps)), T - 1)
     loop = err[ramp_end:]
     return {
-        "rms": float(np.sqrt(np.mean(tail ** 2))),
-        "rms_all": float(np.sqrt(np.mean(loop ** 2))),
+        "rms": float(np.sqrt(np.mean(tail**2))),
+        "rms_all": float(np.sqrt(np.mean(loop**2))),
         "max": float(np.max(np.abs(tail))),
         "peak": peak,
         "sat": float(np.mean(sat[settle:])),
@@ -380,8 +424,13 @@ def _scenarios(spec: DesignSpec, T: int = 150) -> list[np.ndarray]:
     return [tri * min(hi, 1.0), step, np.full(T, hi), np.full(T, lo)]
 
 
-def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenarios: Sequence[int] = (0, 1, 2, 3, 4),
-                previous: dict[str, dict[str, float]] | None = None) -> None:
+def _sim_checks(
+    spec: DesignSpec,
+    cand: Candidate,
+    entry_ramp_s: float,
+    scenarios: Sequence[int] = (0, 1, 2, 3, 4),
+    previous: dict[str, dict[str, float]] | None = None,
+) -> None:
     """Scenario 0 is the job (entry at the learned start, the process gain ramping up and back),
     1 a doubling of the process gain, 2 and 3 the ends of the declared range held, 4 the job
     behind a supervisor feed limit that keeps the set point out of reach."""
@@ -392,19 +441,35 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
     if "4" not in per and 4 in scenarios:
         # A supervisor feed limit at 60 % of what the set point needs at the job's start: the
         # set point is out of reach there, and the loop must sit at the limit, not cycle.
-        need = spec.u_entry * spec.y_ref / max(float(_steady_output(spec, spec.plant_at(0.0), spec.u_entry)[
-            spec.structure.regulated[0]]), 1e-9)
-        per["4"] = simulate_design(spec, cand, paths[0], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 71,
-                                   clamp=min(0.6 * need, spec.u_max))
+        need = (
+            spec.u_entry
+            * spec.y_ref
+            / max(float(_steady_output(spec, spec.plant_at(0.0), spec.u_entry)[spec.structure.regulated[0]]), 1e-9)
+        )
+        per["4"] = simulate_design(
+            spec,
+            cand,
+            paths[0],
+            entry_ramp_s=entry_ramp_s,
+            noise_seed=spec.seed + 71,
+            clamp=min(0.6 * need, spec.u_max),
+        )
     job, step = per["0"], per["1"]
     ends = [per["2"], per["3"]]
-    cand.sim = {"rms": job["rms"], "max": job["max"], "entry_peak": job["peak"], "u_noise": job["u_noise"],
-                "rms_after_entry": job.get("rms_all", math.inf),
-                "step_rms": step["rms"], "step_peak": step["peak"],
-                "range_rms": max(e["rms"] for e in ends),
-                "sat": max([job["sat"]] + [e["sat"] for e in ends]), "step_sat": step["sat"],
-                "clamped_floor": per["4"]["floor"] if "4" in per else 0.0,
-                "rejected": sum(m.get("rejected", 0.0) for m in per.values())}
+    cand.sim = {
+        "rms": job["rms"],
+        "max": job["max"],
+        "entry_peak": job["peak"],
+        "u_noise": job["u_noise"],
+        "rms_after_entry": job.get("rms_all", math.inf),
+        "step_rms": step["rms"],
+        "step_peak": step["peak"],
+        "range_rms": max(e["rms"] for e in ends),
+        "sat": max([job["sat"]] + [e["sat"] for e in ends]),
+        "step_sat": step["sat"],
+        "clamped_floor": per["4"]["floor"] if "4" in per else 0.0,
+        "rejected": sum(m.get("rejected", 0.0) for m in per.values()),
+    }
     cand.entry_ramp_s = entry_ramp_s
     cand.per_scenario = per
     w = cand.sim
@@ -413,23 +478,31 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
         return
     if w["entry_peak"] * spec.y_ref > 0.95 * spec.y_limit:
         cand.feasible = False
-        cand.reason = (f"the simulated job reaches {w['entry_peak']:.2f}× the set point, beyond 95 % of the hard limit "
-                       f"({spec.y_limit / spec.y_ref:.2f}×)")
+        cand.reason = (
+            f"the simulated job reaches {w['entry_peak']:.2f}× the set point, beyond 95 % of the hard limit "
+            f"({spec.y_limit / spec.y_ref:.2f}×)"
+        )
         return
     if w["clamped_floor"] > 0.02:
         cand.feasible = False
-        cand.reason = (f"limit cycle behind a feed limit: the drive hits its lower limit {w['clamped_floor']:.0%} of the "
-                       f"regulated time when a supervisor caps the feed below the set point's need")
+        cand.reason = (
+            f"limit cycle behind a feed limit: the drive hits its lower limit {w['clamped_floor']:.0%} of the "
+            f"regulated time when a supervisor caps the feed below the set point's need"
+        )
         return
     if w["sat"] > 0.02 or w["step_sat"] > 0.15:
         cand.feasible = False
-        cand.reason = (f"limit cycle under saturation: the drive is saturated {max(w['sat'], w['step_sat']):.0%} of "
-                       f"the regulated time in a simulation of the learned model")
+        cand.reason = (
+            f"limit cycle under saturation: the drive is saturated {max(w['sat'], w['step_sat']):.0%} of "
+            f"the regulated time in a simulation of the learned model"
+        )
         return
     if spec.check_step_peak and w["step_peak"] * spec.y_ref > 0.9 * spec.y_limit:
         cand.feasible = False
-        cand.reason = (f"a 2× depth step overshoots to {w['step_peak']:.2f}× the set point in a simulation of the "
-                       f"learned model, beyond 90 % of the hard limit ({spec.y_limit / spec.y_ref:.2f}×)")
+        cand.reason = (
+            f"a 2× depth step overshoots to {w['step_peak']:.2f}× the set point in a simulation of the "
+            f"learned model, beyond 90 % of the hard limit ({spec.y_limit / spec.y_ref:.2f}×)"
+        )
         return
     if w["u_noise"] > 0.05:
         cand.feasible = False
@@ -437,15 +510,29 @@ def _sim_checks(spec: DesignSpec, cand: Candidate, entry_ramp_s: float, scenario
         return
     cand.feasible = True
     cand.reason = "ok"
-    cand.cost = (w["rms"] + 0.25 * w["max"] + 2.0 * max(0.0, w["entry_peak"] - 1.05) + 0.5 * w["step_rms"]
-                 + 0.5 * w["rms_after_entry"]
-                 + 0.5 * w["range_rms"] + 0.5 * w["u_noise"] + 0.05 * max(0.0, cand.robust_radius - 0.8)
-                 + 0.05 * max(0.0, cand.other_radius - 1.0) + 0.05 * max(0.0, cand.step_radius - 0.9)
-                 + 0.01 * w["rejected"])
+    cand.cost = (
+        w["rms"]
+        + 0.25 * w["max"]
+        + 2.0 * max(0.0, w["entry_peak"] - 1.05)
+        + 0.5 * w["step_rms"]
+        + 0.5 * w["rms_after_entry"]
+        + 0.5 * w["range_rms"]
+        + 0.5 * w["u_noise"]
+        + 0.05 * max(0.0, cand.robust_radius - 0.8)
+        + 0.05 * max(0.0, cand.other_radius - 1.0)
+        + 0.05 * max(0.0, cand.step_radius - 0.9)
+        + 0.01 * w["rejected"]
+    )
 
 
-def _evaluate(spec: DesignSpec, fixed: Sequence[float] | np.ndarray, poles: Sequence[complex], *, simulate: bool = True,
-              entry_ramp_s: float = 4.0) -> Candidate:
+def _evaluate(
+    spec: DesignSpec,
+    fixed: Sequence[float] | np.ndarray,
+    poles: Sequence[complex],
+    *,
+    simulate: bool = True,
+    entry_ramp_s: float = 4.0,
+) -> Candidate:
     cand = Candidate(tuple(float(v) for v in fixed), tuple(poles))
     _linear_checks(spec, cand)
     if cand.reason != "ok" or not simulate:
@@ -461,9 +548,17 @@ def _choose_ramp(spec: DesignSpec, cand: Candidate, ramps: Sequence[float] = (0.
         if ramp == cand.entry_ramp_s:
             trial = cand
         else:
-            trial = Candidate(cand.fixed, cand.poles, compensator_radius=cand.compensator_radius,
-                              robust_radius=cand.robust_radius, other_radius=cand.other_radius,
-                              max_gain=cand.max_gain, step_radius=cand.step_radius, gains=cand.gains, lams=cand.lams)
+            trial = Candidate(
+                cand.fixed,
+                cand.poles,
+                compensator_radius=cand.compensator_radius,
+                robust_radius=cand.robust_radius,
+                other_radius=cand.other_radius,
+                max_gain=cand.max_gain,
+                step_radius=cand.step_radius,
+                gains=cand.gains,
+                lams=cand.lams,
+            )
             _sim_checks(spec, trial, ramp, scenarios=(0,), previous=cand.per_scenario)
         if trial.feasible and trial.sim["entry_peak"] <= 1.05:
             return trial
@@ -475,16 +570,25 @@ def _choose_ramp(spec: DesignSpec, cand: Candidate, ramps: Sequence[float] = (0.
 def _search(spec: DesignSpec, poles: Sequence[complex], n_random: int, n_sim: int) -> tuple[Candidate, int]:
     rng = np.random.default_rng(spec.seed + 1)
     starts = [np.array(SEEDS_FIXED)]
-    starts += [lo + (hi - lo) * rng.random(len(FIXED_NAMES)) for _ in range(n_random)
-               for lo, hi in [(_RANGES[:, 0], _RANGES[:, 1])]]
+    starts += [
+        lo + (hi - lo) * rng.random(len(FIXED_NAMES))
+        for _ in range(n_random)
+        for lo, hi in [(_RANGES[:, 0], _RANGES[:, 1])]
+    ]
     linear = [_evaluate(spec, f, poles, simulate=False) for f in starts]
     ok = [c for c in linear if c.reason == "ok"]
     evaluated = len(linear)
     if not ok:
         # Report the most nearly feasible: the smallest compensator radius.
         return min(linear, key=lambda c: (c.compensator_radius, c.robust_radius)), evaluated
-    ok.sort(key=lambda c: (max(c.robust_radius, 0.5) + 0.5 * max(c.compensator_radius, 0.5)
-                           + 0.2 * max(c.other_radius - 1.0, 0.0) + 0.5 * max(c.step_radius - 0.9, 0.0)))
+    ok.sort(
+        key=lambda c: (
+            max(c.robust_radius, 0.5)
+            + 0.5 * max(c.compensator_radius, 0.5)
+            + 0.2 * max(c.other_radius - 1.0, 0.0)
+            + 0.5 * max(c.step_radius - 0.9, 0.0)
+        )
+    )
     sims = [_evaluate(spec, c.fixed, poles) for c in ok[:n_sim]]
     evaluated += len(sims)
     feasible = [c for c in sims if c.feasible]
@@ -522,12 +626,31 @@ def _moved(poles: Sequence[complex], r_scale: float, a_scale: float) -> tuple[co
 #: The moves tried, in order, when the requested poles have no robust design: the pole radius
 #: scaled up (a slower loop) and the angle of complex poles scaled down (more damping).
 POLE_MOVES: tuple[tuple[float, float], ...] = (
-    (1.0, 1.0), (1.2, 1.0), (1.0, 0.7), (1.2, 0.7), (1.5, 0.7), (1.5, 1.0), (1.2, 0.4), (1.5, 0.4), (2.0, 0.4),
-    (2.0, 1.0), (2.5, 0.4), (2.5, 1.0), (3.0, 0.4), (3.0, 1.0))
+    (1.0, 1.0),
+    (1.2, 1.0),
+    (1.0, 0.7),
+    (1.2, 0.7),
+    (1.5, 0.7),
+    (1.5, 1.0),
+    (1.2, 0.4),
+    (1.5, 0.4),
+    (2.0, 0.4),
+    (2.0, 1.0),
+    (2.5, 0.4),
+    (2.5, 1.0),
+    (3.0, 0.4),
+    (3.0, 1.0),
+)
 
 
-def _over_moves(spec: DesignSpec, requested: tuple[complex, ...], moves: Sequence[tuple[float, float]],
-                n_random: int, n_sim: int, notes: list[str]) -> tuple[Candidate, tuple[float, float], int]:
+def _over_moves(
+    spec: DesignSpec,
+    requested: tuple[complex, ...],
+    moves: Sequence[tuple[float, float]],
+    n_random: int,
+    n_sim: int,
+    notes: list[str],
+) -> tuple[Candidate, tuple[float, float], int]:
     """The requested poles, then each move in turn, until a feasible design is found."""
     evaluated = 1
     best: Candidate | None = None
@@ -553,8 +676,9 @@ def _over_moves(spec: DesignSpec, requested: tuple[complex, ...], moves: Sequenc
     return best, used, evaluated
 
 
-def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
-                  moves: Sequence[tuple[float, float]] = POLE_MOVES) -> DesignResult:
+def robust_design(
+    spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5, moves: Sequence[tuple[float, float]] = POLE_MOVES
+) -> DesignResult:
     """Search the fixed entries (and, if needed, the pole radius and angle) for a robust design."""
     head: list[str] = []
     notes: list[str] = []
@@ -572,10 +696,20 @@ def robust_design(spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5,
         evaluated += n
         if alt.feasible:
             peak = alt.sim.get("step_peak", math.nan)
-            notes = [f"no design keeps a simulated 2× depth step under 90 % of the hard limit ({best.reason}); this "
-                     f"one meets every other check, its 2× step reaches {peak:.2f}× the set point "
-                     f"(hard limit {spec.y_limit / spec.y_ref:.2f}×)", *alt_notes]
+            notes = [
+                f"no design keeps a simulated 2× depth step under 90 % of the hard limit ({best.reason}); this "
+                f"one meets every other check, its 2× step reaches {peak:.2f}× the set point "
+                f"(hard limit {spec.y_limit / spec.y_ref:.2f}×)",
+                *alt_notes,
+            ]
             best, used = alt, alt_used
     notes = [n for n in head + notes if n]
-    return DesignResult(best=best, seeds=seeds, requested_poles=requested, pole_scale=float(used[0]),
-                        evaluated=evaluated, notes=notes, angle_scale=float(used[1]))
+    return DesignResult(
+        best=best,
+        seeds=seeds,
+        requested_poles=requested,
+        pole_scale=float(used[0]),
+        evaluated=evaluated,
+        notes=notes,
+        angle_scale=float(used[1]),
+    )

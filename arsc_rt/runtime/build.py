@@ -107,8 +107,13 @@ def fallback_pi(cfg: JobConfig) -> PILaw:
     return PILaw(cfg.safety.fallback_kp, cfg.safety.fallback_ki, output=cfg.model.regulated[0], u_min=lo, u_max=hi)
 
 
-def build_law(cfg: JobConfig, kind: str, *, true_theta: Callable[[], np.ndarray] | None = None,
-              baseline: dict[str, float] | None = None) -> Law:
+def build_law(
+    cfg: JobConfig,
+    kind: str,
+    *,
+    true_theta: Callable[[], np.ndarray] | None = None,
+    baseline: dict[str, float] | None = None,
+) -> Law:
     """Create the law ``kind`` (see :data:`LAWS`) for this job."""
     lo, hi = u_limits_nd(cfg)
     baseline = baseline or {}
@@ -143,8 +148,9 @@ def build_law(cfg: JobConfig, kind: str, *, true_theta: Callable[[], np.ndarray]
             degraded_after=cfg.safety.degraded_after,
         )
     if kind == "pi":
-        law = PILaw(baseline.get("pi_kp", 0.3), baseline.get("pi_ki", 0.3), output=cfg.model.regulated[0],
-                    u_min=lo, u_max=hi)
+        law = PILaw(
+            baseline.get("pi_kp", 0.3), baseline.get("pi_ki", 0.3), output=cfg.model.regulated[0], u_min=lo, u_max=hi
+        )
         law.name = "pi"
         return law
     if kind == "constant_feed":
@@ -152,8 +158,9 @@ def build_law(cfg: JobConfig, kind: str, *, true_theta: Callable[[], np.ndarray]
         if feed is None:
             raise ValueError("constant_feed needs a feed output")
         target = baseline["feed_mm_min"] / cfg.measurement.outputs[feed].scale
-        law = PILaw(baseline.get("feed_kp", 0.5), baseline.get("feed_ki", 0.5), output=feed, u_min=lo, u_max=hi,
-                    target=target)
+        law = PILaw(
+            baseline.get("feed_kp", 0.5), baseline.get("feed_ki", 0.5), output=feed, u_min=lo, u_max=hi, target=target
+        )
         law.name = "constant_feed"
         return law
     if kind == "oracle":
@@ -161,9 +168,22 @@ def build_law(cfg: JobConfig, kind: str, *, true_theta: Callable[[], np.ndarray]
             raise ValueError("the oracle needs the simulated plant's true model")
         m = cfg.model
         structure = ModelStructure(
-            n_outputs=len(cfg.measurement.outputs), n_inputs=m.inputs, n=1, m=1 if m.m == 1 else 0, d=m.d,
-            comp_delay=m.computational_delay, regulated=tuple(m.regulated),
+            n_outputs=len(cfg.measurement.outputs),
+            n_inputs=m.inputs,
+            n=1,
+            m=1 if m.m == 1 else 0,
+            d=m.d,
+            comp_delay=m.computational_delay,
+            regulated=tuple(m.regulated),
         )
-        return OracleLaw(structure, internal_model(cfg), gain_structure(cfg), cfg.control.pole_list(),
-                         true_theta, u_min=lo, u_max=hi, policy=policy(cfg))
+        return OracleLaw(
+            structure,
+            internal_model(cfg),
+            gain_structure(cfg),
+            cfg.control.pole_list(),
+            true_theta,
+            u_min=lo,
+            u_max=hi,
+            policy=policy(cfg),
+        )
     raise ValueError(f"unknown law {kind!r}; expected one of {LAWS}")

@@ -139,17 +139,27 @@ class Job:
         self.lifecycle = Lifecycle()
         self.fault_fields: dict[str, object] = {}
         self._fault_lock = threading.Lock()
-        backend = backend_factory() if backend_factory is not None else create_backend(
-            cfg.backend.name, build.backend_section(cfg), sample_period_s=self.period_s)
+        backend = (
+            backend_factory()
+            if backend_factory is not None
+            else create_backend(cfg.backend.name, build.backend_section(cfg), sample_period_s=self.period_s)
+        )
         #: The job's backend and sampler: in this process, or (after attach_sampler_process)
         #: the views of a sampler process's own.
         self.backend: BackendPort = backend
         self.sampler: SamplerPort = self._make_sampler(backend)
         self.law = self._make_law(law, baseline or {})
         solve = self.law.gain_solver()
-        self.gain_task: GainTask | None = None if solve is None else GainTask(
-            solve, budget_s=cfg.timing.gain_budget_s, control_period_s=self.control_period_s,
-            virtual_cost_s=gain_cost_s)
+        self.gain_task: GainTask | None = (
+            None
+            if solve is None
+            else GainTask(
+                solve,
+                budget_s=cfg.timing.gain_budget_s,
+                control_period_s=self.control_period_s,
+                virtual_cost_s=gain_cost_s,
+            )
+        )
         self.period_guard = self._make_period_guard()
         self.rows: list[StepRow] = []
         self._raw_count = 0
@@ -176,8 +186,9 @@ class Job:
         self.guard, self.chain = sampler_checks(self.cfg, self.channels)
         self.ring = RingBuffer(self.cfg.timing.ring_samples, len(self.channels))
         self.slot = CommandSlot()
-        self.local_sampler = Sampler(backend, self.chain, self.guard, self.ring, self.slot,
-                                      samples_per_control=self.spc, on_fault=self._fault)
+        self.local_sampler = Sampler(
+            backend, self.chain, self.guard, self.ring, self.slot, samples_per_control=self.spc, on_fault=self._fault
+        )
         return self.local_sampler
 
     def _make_period_guard(self) -> PeriodGuard:
@@ -199,13 +210,24 @@ class Job:
     def _make_input_task(self, safe_v: float) -> InputTask:
         cfg = self.cfg
         return InputTask(
-            law=self.law, guard=self.period_guard, slot=self.slot, gain_task=self.gain_task,
-            reference=build.reference_fn(cfg), y_scales=np.array([o.scale for o in cfg.measurement.outputs]),
-            u_scale_v=cfg.actuator.scale_v, regulated_output=cfg.model.regulated[0],
-            feed_output=build.output_index(cfg, "feed"), period_s=self.control_period_s,
-            budget_s=cfg.timing.estimator_budget_s, gain_every=cfg.control.gain_update_every,
-            idle_feed_mm_min=cfg.safety.idle_feed_mm_min, manual_steps=cfg.control.manual_steps,
-            manual_v=cfg.actuator.manual_v, on_fault=self._fault, on_row=self._on_row, safe_v=safe_v,
+            law=self.law,
+            guard=self.period_guard,
+            slot=self.slot,
+            gain_task=self.gain_task,
+            reference=build.reference_fn(cfg),
+            y_scales=np.array([o.scale for o in cfg.measurement.outputs]),
+            u_scale_v=cfg.actuator.scale_v,
+            regulated_output=cfg.model.regulated[0],
+            feed_output=build.output_index(cfg, "feed"),
+            period_s=self.control_period_s,
+            budget_s=cfg.timing.estimator_budget_s,
+            gain_every=cfg.control.gain_update_every,
+            idle_feed_mm_min=cfg.safety.idle_feed_mm_min,
+            manual_steps=cfg.control.manual_steps,
+            manual_v=cfg.actuator.manual_v,
+            on_fault=self._fault,
+            on_row=self._on_row,
+            safe_v=safe_v,
             entry_ramp_s=cfg.setpoint.entry_ramp_s,
         )
 
@@ -213,7 +235,9 @@ class Job:
         cfg = self.cfg
         assert self.out_dir is not None
         return RunRecord(
-            self.out_dir, self.columns(), flush_rows=cfg.record.flush_rows,
+            self.out_dir,
+            self.columns(),
+            flush_rows=cfg.record.flush_rows,
             config=raw if raw is not None else cfg.model_dump(mode="json"),
             raw_columns=["t_s", "seq", *self.channels] if cfg.record.raw_samples else None,
         )
@@ -241,8 +265,13 @@ class Job:
         scales = dict(force_scale_n=outs[0].scale, feed_scale_mm_min=outs[1].scale, u_scale_v=self.cfg.actuator.scale_v)
         if self.cfg.model.m == 1:
             return lifted_theta(
-                sim.model_dump(), self.cfg.job.model_dump(), sample_period_s=self.period_s,
-                samples_per_control=self.spc, depth_mm=depth, window=self.cfg.measurement.window, **scales,
+                sim.model_dump(),
+                self.cfg.job.model_dump(),
+                sample_period_s=self.period_s,
+                samples_per_control=self.spc,
+                depth_mm=depth,
+                window=self.cfg.measurement.window,
+                **scales,
             )
         return cutting_theta(sim.model_dump(), period_s=self.cfg.control.period_s, depth_mm=depth, **scales)
 
@@ -297,8 +326,11 @@ class Job:
         fixed = [k for k in changed if not any(k == r or k.startswith((r + "[", r + ".")) for r in RELOADABLE)]
         if fixed:
             safety = safety_changes(self.cfg, new_cfg)
-            return False, {"reason": "these keys take effect only at start; restart the job to change them",
-                           "keys": fixed, "safety_keys": safety}
+            return False, {
+                "reason": "these keys take effect only at start; restart the job to change them",
+                "keys": fixed,
+                "safety_keys": safety,
+            }
         if not changed:
             return False, {"reason": "nothing reloadable changed", "keys": []}
         poles = new_cfg.control.pole_list()
@@ -310,7 +342,6 @@ class Job:
         self.cfg = new_cfg
         return True, {"keys": changed, "poles": len(poles), "setpoint": new_cfg.setpoint.value}
 
-
     def _on_row(self, row: StepRow) -> None:
         truth = self.backend.truth()
         row.extra = truth
@@ -321,8 +352,19 @@ class Job:
             assert self.writer is not None
             depth = truth.get("depth_mm", math.nan)
             self.writer.row(
-                [row.t_s, row.step, row.mode, row.reference, row.output, row.feed_mm_min, row.u, depth,
-                 *row.outputs, *self.law.gains(), *self.law.theta()]
+                [
+                    row.t_s,
+                    row.step,
+                    row.mode,
+                    row.reference,
+                    row.output,
+                    row.feed_mm_min,
+                    row.u,
+                    depth,
+                    *row.outputs,
+                    *self.law.gains(),
+                    *self.law.theta(),
+                ]
             )
             if self.cfg.record.raw_samples:
                 # Every sample received since the last row: a streaming backend may deliver
@@ -364,8 +406,14 @@ class Job:
         else:
             if self.lifecycle.faulted and self.sampler.fault is None:
                 # The sampler ended before it wrote the hold the fault asked for: this is it.
-                log.info("feed_hold", reason=self.lifecycle.fault_reason, ring_count=self.ring.count,
-                         by="shutdown", command_v=list(self.backend.safe_command()), written=True)
+                log.info(
+                    "feed_hold",
+                    reason=self.lifecycle.fault_reason,
+                    ring_count=self.ring.count,
+                    by="shutdown",
+                    command_v=list(self.backend.safe_command()),
+                    written=True,
+                )
         self.close_record()
         try:
             self.backend.close()

@@ -137,8 +137,9 @@ class InputTask:
             return float(op.setpoint)
         return self.reference(t)
 
-    def request_change(self, *, poles: list[complex] | None = None,
-                       setpoint: Callable[[float], float] | None = None) -> None:
+    def request_change(
+        self, *, poles: list[complex] | None = None, setpoint: Callable[[float], float] | None = None
+    ) -> None:
         """Apply new poles and/or a new set point at the start of the next step (a reload)."""
         self._change.post((list(poles) if poles is not None else None, setpoint))
 
@@ -255,8 +256,9 @@ class InputTask:
         self.slot.post(j + 1, (self.safe_v,))
         self._row(b, t, r_phys, self.safe_v)
 
-    def _law_or_mode_command(self, b: Boundary, t: float, y: np.ndarray, r_phys: float,
-                             u_applied: np.ndarray, u_prev_v: float) -> tuple[float, float]:
+    def _law_or_mode_command(
+        self, b: Boundary, t: float, y: np.ndarray, r_phys: float, u_applied: np.ndarray, u_prev_v: float
+    ) -> tuple[float, float]:
         """The command of this period's mode, in volts, and the reference it was computed for."""
         op = b.operation
         if op is not None and not op.enabled:

@@ -133,7 +133,9 @@ class PILaw(Law):
 
     name = "pi"
 
-    def __init__(self, kp: float, ki: float, *, output: int, u_min: float, u_max: float, target: float | None = None) -> None:
+    def __init__(
+        self, kp: float, ki: float, *, output: int, u_min: float, u_max: float, target: float | None = None
+    ) -> None:
         self.kp, self.ki = float(kp), float(ki)
         self.output = int(output)
         self.u_min, self.u_max = float(u_min), float(u_max)

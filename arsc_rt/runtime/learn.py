@@ -126,25 +126,31 @@ class LearnResult:
         """Fit quality and the reasons behind each choice, JSON/YAML-ready."""
         cuts = []
         for cut, fit in zip(self.cuts, self.fits, strict=True):
-            cuts.append({
-                "depth_mm": cut.depth_mm,
-                "periods": int(len(cut.y)),
-                "excitation_center_v": _r(cut.center_v),
-                "excitation_amplitude_v": _r(cut.amplitude_v),
-                "peak_force_n": _r(cut.peak_force_n),
-                "amplitude_reductions": cut.shrinks,
-                "r2": [_r(v) for v in fit.r2],
-                "rms_error": [_r(v) for v in fit.rms_error],
-                "residual_whiteness": [_r(v) for v in fit.whiteness],
-                "whiteness_bound_5pct": _r(1.96 / np.sqrt(max(fit.n_samples, 1))),
-                "theta": [[_r(v) for v in row] for row in fit.theta],
-                "std_errors": [[_r(v) for v in row] for row in fit.std_errors],
-                "condition": _r(fit.condition),
-            })
+            cuts.append(
+                {
+                    "depth_mm": cut.depth_mm,
+                    "periods": int(len(cut.y)),
+                    "excitation_center_v": _r(cut.center_v),
+                    "excitation_amplitude_v": _r(cut.amplitude_v),
+                    "peak_force_n": _r(cut.peak_force_n),
+                    "amplitude_reductions": cut.shrinks,
+                    "r2": [_r(v) for v in fit.r2],
+                    "rms_error": [_r(v) for v in fit.rms_error],
+                    "residual_whiteness": [_r(v) for v in fit.whiteness],
+                    "whiteness_bound_5pct": _r(1.96 / np.sqrt(max(fit.n_samples, 1))),
+                    "theta": [[_r(v) for v in row] for row in fit.theta],
+                    "std_errors": [[_r(v) for v in row] for row in fit.std_errors],
+                    "condition": _r(fit.condition),
+                }
+            )
         return {
-            "structure": {"n": self.structure.n, "m": self.structure.m, "d": self.structure.d,
-                          "why": self.choice_reason,
-                          "holdout_error": {f"n={k[0]},m={k[1]},d={k[2]}": _r(v) for k, v in self.validation.items()}},
+            "structure": {
+                "n": self.structure.n,
+                "m": self.structure.m,
+                "d": self.structure.d,
+                "why": self.choice_reason,
+                "holdout_error": {f"n={k[0]},m={k[1]},d={k[2]}": _r(v) for k, v in self.validation.items()},
+            },
             "direction": self.direction_source,
             "cuts": cuts,
             "notes": list(self.notes),
@@ -171,8 +177,9 @@ def _cut_config(cfg: JobConfig, depth_mm: float | None) -> JobConfig:
         return cfg
     # A test piece long enough for the whole cut at the fastest excitation feed.
     length = max(cfg.job.path_length_mm, 1.0e5)
-    sim = b.sim.model_copy(update={"depth_profile": [(0.0, float(depth_mm)), (float(length), float(depth_mm))],
-                                   "faults": []})
+    sim = b.sim.model_copy(
+        update={"depth_profile": [(0.0, float(depth_mm)), (float(length), float(depth_mm))], "faults": []}
+    )
     job = cfg.job.model_copy(update={"path_length_mm": length})
     return cfg.model_copy(update={"backend": b.model_copy(update={"sim": sim}), "job": job})
 
@@ -196,8 +203,11 @@ def run_cut(cfg: JobConfig, depth_mm: float | None, *, steps: int, seed: int) ->
     v_lo, v_hi = max(act.min_v, 0.0), act.max_v
     if act.feed_per_volt_mm_min > 0:
         v_hi = min(v_hi, ccfg.limits.feed_max_mm_min / act.feed_per_volt_mm_min)
-    v_entry = min(max(safety.idle_feed_mm_min / act.feed_per_volt_mm_min, v_lo), v_hi) \
-        if act.feed_per_volt_mm_min > 0 else 0.5 * (v_lo + v_hi)
+    v_entry = (
+        min(max(safety.idle_feed_mm_min / act.feed_per_volt_mm_min, v_lo), v_hi)
+        if act.feed_per_volt_mm_min > 0
+        else 0.5 * (v_lo + v_hi)
+    )
     rng = np.random.default_rng(seed)
     y_rec: list[np.ndarray] = []
     u_rec: list[float] = []
@@ -277,8 +287,12 @@ _ROUNDOFF_GROWTH = 1.0e6
 LINE_FORGETTING = 0.8
 
 
-def estimator_settings(structure: ModelStructure, records: list[tuple[np.ndarray, np.ndarray]],
-                       directions: list[Any], forgetting: float | list[float]) -> dict[str, Any]:
+def estimator_settings(
+    structure: ModelStructure,
+    records: list[tuple[np.ndarray, np.ndarray]],
+    directions: list[Any],
+    forgetting: float | list[float],
+) -> dict[str, Any]:
     """``estimator:`` settings for adaptation along learned directions.
 
     Rows with a learned direction forget with :data:`LINE_FORGETTING`; the others keep
@@ -292,7 +306,9 @@ def estimator_settings(structure: ModelStructure, records: list[tuple[np.ndarray
     regulated row's direction is the settled one measured on the learning cuts (a reset then
     changes nothing else).
     """
-    given = [float(v) for v in forgetting] if isinstance(forgetting, list) else [float(forgetting)] * structure.n_outputs
+    given = (
+        [float(v) for v in forgetting] if isinstance(forgetting, list) else [float(forgetting)] * structure.n_outputs
+    )
     reg = structure.regulated[0]
     if directions[reg] is None:
         return {}
@@ -315,8 +331,13 @@ def estimator_settings(structure: ModelStructure, records: list[tuple[np.ndarray
     return out
 
 
-def run_learning(cfg: JobConfig, *, steps: int | None = None, seed: int | None = None,
-                 candidates: tuple[tuple[int, int, int], ...] = CANDIDATES) -> LearnResult:
+def run_learning(
+    cfg: JobConfig,
+    *,
+    steps: int | None = None,
+    seed: int | None = None,
+    candidates: tuple[tuple[int, int, int], ...] = CANDIDATES,
+) -> LearnResult:
     """Run the learning cut(s) of ``cfg`` and fit the model the design will use."""
     steps = int(steps or cfg.commission.steps)
     seed = int(cfg.commission.seed if seed is None else seed)
@@ -324,8 +345,15 @@ def run_learning(cfg: JobConfig, *, steps: int | None = None, seed: int | None =
     base = build.model_structure(cfg)
     records = [(c.y, c.u) for c in cuts]
     choice = select_structure(base, records, candidates)
-    st = ModelStructure(n_outputs=base.n_outputs, n_inputs=base.n_inputs, n=choice.n, m=choice.m, d=choice.d,
-                        comp_delay=base.comp_delay, regulated=base.regulated)
+    st = ModelStructure(
+        n_outputs=base.n_outputs,
+        n_inputs=base.n_inputs,
+        n=choice.n,
+        m=choice.m,
+        d=choice.d,
+        comp_delay=base.comp_delay,
+        regulated=base.regulated,
+    )
     fits = [fit_records(st, [r]) for r in records]
     reg = base.regulated[0]
     theta0 = fits[0].theta.copy()
@@ -343,29 +371,46 @@ def run_learning(cfg: JobConfig, *, steps: int | None = None, seed: int | None =
             d_i = sign * (fits[deep].theta[i] - fits[shallow].theta[i])
             if np.any(d_i != 0.0):
                 directions[i] = [d_i.tolist()]
-        source = (f"every row: θ({cuts[deep].depth_mm:g} mm) − θ({cuts[shallow].depth_mm:g} mm), fitted from the "
-                  f"two learning cuts")
+        source = (
+            f"every row: θ({cuts[deep].depth_mm:g} mm) − θ({cuts[shallow].depth_mm:g} mm), fitted from the "
+            f"two learning cuts"
+        )
     else:
         direction = process_gain_direction(st, theta0[reg], reg)
         directions[reg] = [direction.tolist()]
-        source = ("force row: the process-gain direction (every force-row parameter multiplying the feed or the "
-                  "drive input, scaled together), from a single learning cut")
+        source = (
+            "force row: the process-gain direction (every force-row parameter multiplying the feed or the "
+            "drive input, scaled together), from a single learning cut"
+        )
     for cut, fit in zip(cuts, fits, strict=True):
         white_bound = 1.96 / np.sqrt(max(fit.n_samples, 1))
         if fit.whiteness[reg] > 2 * white_bound:
-            notes.append(f"cut at {cut.depth_mm} mm: force residual not white ({fit.whiteness[reg]:.3g} > "
-                         f"{2 * white_bound:.3g}); unmodelled dynamics or a time-varying cut")
+            notes.append(
+                f"cut at {cut.depth_mm} mm: force residual not white ({fit.whiteness[reg]:.3g} > "
+                f"{2 * white_bound:.3g}); unmodelled dynamics or a time-varying cut"
+            )
         if fit.r2[reg] < 0.9:
             notes.append(f"cut at {cut.depth_mm} mm: force R² {fit.r2[reg]:.3f} < 0.9; the fit explains little")
-    return LearnResult(st, choice.reason, choice.validation, theta0, directions, fits, cuts, source, notes,
-                       force_scale=float(cfg.measurement.outputs[reg].scale),
-                       estimator=estimator_settings(st, records, directions, cfg.estimator.forgetting))
+    return LearnResult(
+        st,
+        choice.reason,
+        choice.validation,
+        theta0,
+        directions,
+        fits,
+        cuts,
+        source,
+        notes,
+        force_scale=float(cfg.measurement.outputs[reg].scale),
+        estimator=estimator_settings(st, records, directions, cfg.estimator.forgetting),
+    )
 
 
 def write_snippet(result: LearnResult, cfg: JobConfig, path: str | Path | None) -> str:
     """The fragment as YAML, the fit report above it as comments; written atomically to ``path``."""
-    report = yaml.safe_dump({"fit_quality": result.report()}, sort_keys=False, default_flow_style=None,
-                            allow_unicode=True, width=110)
+    report = yaml.safe_dump(
+        {"fit_quality": result.report()}, sort_keys=False, default_flow_style=None, allow_unicode=True, width=110
+    )
     head = "".join(f"# {line}\n" for line in report.splitlines())
     text = head + yaml.safe_dump(result.snippet(cfg), sort_keys=False, default_flow_style=None, allow_unicode=True)
     if path is not None:

@@ -63,8 +63,9 @@ class LoopRecorder:
         Put the ring in this shared-memory block (``create`` it, or attach to it).
     """
 
-    def __init__(self, task: str, capacity: int = CAPACITY, *, shm_name: str | None = None,
-                 create: bool = True) -> None:
+    def __init__(
+        self, task: str, capacity: int = CAPACITY, *, shm_name: str | None = None, create: bool = True
+    ) -> None:
         if capacity < 2 * MARGIN or capacity & (capacity - 1):
             raise ValueError(f"capacity {capacity} is not a power of two of at least {2 * MARGIN}")
         self.task = task
@@ -75,8 +76,7 @@ class LoopRecorder:
         if shm_name is None:
             self._buf: memoryview = memoryview(bytearray(_size(capacity)))
         else:
-            self._shm = shared_memory.SharedMemory(name=shm_name, create=create,
-                                                   size=_size(capacity) if create else 0)
+            self._shm = shared_memory.SharedMemory(name=shm_name, create=create, size=_size(capacity) if create else 0)
             self._buf = self._shm.buf
         self.shm_name = shm_name
         self._count = self._buf[:_HEADER].cast("q")
@@ -84,12 +84,12 @@ class LoopRecorder:
         cols = self._buf[_HEADER:end].cast("d")
         c = self.capacity
         self._start = cols[:c]
-        self._exec = cols[c:2 * c]
-        self._late = cols[2 * c:]
+        self._exec = cols[c : 2 * c]
+        self._late = cols[2 * c :]
         self._n = int(self._count[0])
-        self._names_len = self._buf[end:end + 8].cast("q")
-        self._values = self._buf[end + 8:end + 8 + 8 * COUNTER_SLOTS].cast("d")
-        self._names = self._buf[end + 8 + 8 * COUNTER_SLOTS:_size(capacity)]
+        self._names_len = self._buf[end : end + 8].cast("q")
+        self._values = self._buf[end + 8 : end + 8 + 8 * COUNTER_SLOTS].cast("d")
+        self._names = self._buf[end + 8 + 8 * COUNTER_SLOTS : _size(capacity)]
         self._published: tuple[str, ...] = ()
 
     @classmethod
@@ -132,7 +132,7 @@ class LoopRecorder:
             self._names_len[0] = 0  # a reader sees no names while they change
             for i, k in enumerate(keys):
                 self._values[i] = float(counters[k])
-            self._names[:len(data)] = data
+            self._names[: len(data)] = data
             self._names_len[0] = len(data)
             self._published = keys
             return

@@ -101,16 +101,22 @@ def check_supported(job: Job) -> None:
     """Refuse, with a :class:`ConfigError`, a job the sampler process cannot run."""
     problem = job.backend.process_problem()
     if problem is not None:
-        raise ConfigError(f"timing.sampler: got 'process' with {problem}; expected timing.sampler: thread, "
-                          f"or a backend setting other processes can reach")
+        raise ConfigError(
+            f"timing.sampler: got 'process' with {problem}; expected timing.sampler: thread, "
+            f"or a backend setting other processes can reach"
+        )
     if job.law_kind == "oracle":
-        raise ConfigError("timing.sampler: got 'process' with the oracle law, which reads the simulated plant "
-                          "in the parent; expected timing.sampler: thread")
+        raise ConfigError(
+            "timing.sampler: got 'process' with the oracle law, which reads the simulated plant "
+            "in the parent; expected timing.sampler: thread"
+        )
     cls = type(job.backend)
     if "<locals>" in cls.__qualname__:
-        raise ConfigError(f"timing.sampler: got 'process' for a job whose backend class {cls.__qualname__} is "
-                          f"defined inside a function; the sampler process rebuilds the backend from its "
-                          f"module-level class; expected timing.sampler: thread")
+        raise ConfigError(
+            f"timing.sampler: got 'process' for a job whose backend class {cls.__qualname__} is "
+            f"defined inside a function; the sampler process rebuilds the backend from its "
+            f"module-level class; expected timing.sampler: thread"
+        )
 
 
 def backend_class_path(backend: Backend) -> tuple[str, str]:
@@ -367,10 +373,16 @@ class SamplerProcess:
         Bounds on the child's start-up/requests and on its final report after a stop.
     """
 
-    def __init__(self, job: Job, on_boundary: Callable[[Boundary], None], *,
-                 on_start: Callable[[], None] | None = None,
-                 on_host_stop: Callable[[], None] | None = None,
-                 start_timeout_s: float = 30.0, stop_timeout_s: float = 5.0) -> None:
+    def __init__(
+        self,
+        job: Job,
+        on_boundary: Callable[[Boundary], None],
+        *,
+        on_start: Callable[[], None] | None = None,
+        on_host_stop: Callable[[], None] | None = None,
+        start_timeout_s: float = 30.0,
+        stop_timeout_s: float = 5.0,
+    ) -> None:
         check_supported(job)
         self.job = job
         self.on_boundary = on_boundary
@@ -406,9 +418,17 @@ class SamplerProcess:
         self._status = self._ctx.RawArray("d", 3)
         self._conn, child_conn = self._ctx.Pipe(duplex=True)
         self._process = self._ctx.Process(
-            target=child_main, args=(child_conn, job.cfg.model_dump(mode="json"), name, self._status,
-                                     backend_class_path(job.backend), self.loop_recorder),
-            name="arsc-sampler", daemon=True,  # daemon: multiprocessing's atexit ends it if the parent dies
+            target=child_main,
+            args=(
+                child_conn,
+                job.cfg.model_dump(mode="json"),
+                name,
+                self._status,
+                backend_class_path(job.backend),
+                self.loop_recorder,
+            ),
+            name="arsc-sampler",
+            daemon=True,  # daemon: multiprocessing's atexit ends it if the parent dies
         )
         try:
             self._process.start()
@@ -573,8 +593,10 @@ class SamplerProcess:
         sampler.take_final(report)
         if report.fault is not None and not self.job.lifecycle.faulted:
             # A fault the child ended on without a boundary to carry it (e.g. a signal).
-            self.job._fault(report.fault, {"task": "sampler", "process": "sampler",
-                                           "detail": "reported in the sampler's final report"})
+            self.job._fault(
+                report.fault,
+                {"task": "sampler", "process": "sampler", "detail": "reported in the sampler's final report"},
+            )
         backend.take_final(report)
         self.job.absorb_sampler_counters(report.counters)
         self.final = report
@@ -619,8 +641,9 @@ def _reemit(method: str, logger: str, event: dict[str, Any]) -> None:
     """Log a child's event in the parent's log stream, marked as coming from the sampler process."""
     name = event.pop("event", "event")
     level = method if method in ("debug", "info", "warning", "error", "critical") else "info"
-    structlog.get_logger(logger or "arsc_rt.procsampler").log(logging.getLevelName(level.upper()), name,
-                                                              **event, process="sampler")
+    structlog.get_logger(logger or "arsc_rt.procsampler").log(
+        logging.getLevelName(level.upper()), name, **event, process="sampler"
+    )
 
 
 # ============================================================================ child side
@@ -652,8 +675,15 @@ class _ChildSampler(Sampler):
 class _Child:
     """Everything of the sampler process: built from the config, driven by the parent's messages."""
 
-    def __init__(self, conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double],
-                 backend_path: tuple[str, str], loop_recorder: str | None = None) -> None:
+    def __init__(
+        self,
+        conn: Connection,
+        cfg_data: Mapping[str, Any],
+        ring_name: str,
+        status: Array[c_double],
+        backend_path: tuple[str, str],
+        loop_recorder: str | None = None,
+    ) -> None:
         self.conn = conn
         # One poll object for the life of the process: Connection.poll builds a selector per call.
         self._poller = select.poll()
@@ -673,12 +703,23 @@ class _Child:
         guard, chain = sampler_checks(cfg, channels)
         self.ring = RingBuffer(cfg.timing.ring_samples, len(channels), shm_name=ring_name, create=False)
         self.sampler = _ChildSampler(
-            self.backend, chain, guard, self.ring, CommandSlot(), samples_per_control=cfg.samples_per_control(),
-            on_fault=self._on_fault, inbox=self._drain, status=status,
+            self.backend,
+            chain,
+            guard,
+            self.ring,
+            CommandSlot(),
+            samples_per_control=cfg.samples_per_control(),
+            on_fault=self._on_fault,
+            inbox=self._drain,
+            status=status,
         )
         self.loop = SamplerLoop(
-            self.sampler, MonotonicClock(spin_s=cfg.timing.realtime.spin_us * 1e-6), period_s, self._send_boundary,
-            busy=lambda: status[ESTIMATOR_BUSY] != 0.0 or status[GAIN_BUSY] != 0.0, on_start=self._realtime,
+            self.sampler,
+            MonotonicClock(spin_s=cfg.timing.realtime.spin_us * 1e-6),
+            period_s,
+            self._send_boundary,
+            busy=lambda: status[ESTIMATOR_BUSY] != 0.0 or status[GAIN_BUSY] != 0.0,
+            on_start=self._realtime,
         )
         if loop_recorder is not None:
             self.loop.recorder = LoopRecorder.attach("sampler", loop_recorder)
@@ -728,8 +769,11 @@ class _Child:
             self._finish()
 
     def _request(self, what: str) -> None:
-        action = {"configure": self.backend.configure, "activate": self.backend.activate,
-                  "safe": self.backend.write_safe}[what]
+        action = {
+            "configure": self.backend.configure,
+            "activate": self.backend.activate,
+            "safe": self.backend.write_safe,
+        }[what]
         try:
             action()
         except HalError as err:
@@ -803,15 +847,30 @@ class _Child:
         except HalError as err:
             self.send(Error("close", type(err).__name__, str(err)))
         guard = sampler.guard
-        self.send(FinalReport(
-            late_us=stats.late_us.tobytes(), overruns=stats.overruns, wakes_while_busy=stats.wakes_while_busy,
-            n=sampler.n, late_commands=sampler.late_commands, boundary_index=sampler.boundary_index,
-            last_tick_s=sampler.last_tick_s, fault=sampler.fault,
-            counters={"nonfinite_total": guard.nonfinite_total, "stale_total": guard.stale_total,
-                      "chain_nonfinite_samples": sampler.chain.nonfinite_samples},
-            backend_stats=backend_stats, truth=truth, safe_written=safe_written, command_at_stop=command_at_stop,
-            fault_command=self.fault_command, last_command=last_command, parent_lost=self.parent_lost,
-        ))
+        self.send(
+            FinalReport(
+                late_us=stats.late_us.tobytes(),
+                overruns=stats.overruns,
+                wakes_while_busy=stats.wakes_while_busy,
+                n=sampler.n,
+                late_commands=sampler.late_commands,
+                boundary_index=sampler.boundary_index,
+                last_tick_s=sampler.last_tick_s,
+                fault=sampler.fault,
+                counters={
+                    "nonfinite_total": guard.nonfinite_total,
+                    "stale_total": guard.stale_total,
+                    "chain_nonfinite_samples": sampler.chain.nonfinite_samples,
+                },
+                backend_stats=backend_stats,
+                truth=truth,
+                safe_written=safe_written,
+                command_at_stop=command_at_stop,
+                fault_command=self.fault_command,
+                last_command=last_command,
+                parent_lost=self.parent_lost,
+            )
+        )
         self.ring.close()
         if self.loop.recorder is not None:
             self.loop.recorder.close()
@@ -843,14 +902,23 @@ def _forward_logs(child: _Child) -> None:
         child.send(LogEvent(method, logger.name if isinstance(logger, _NamedLogger) else "", plain))
         raise structlog.DropEvent
 
-    structlog.configure(processors=[forward], wrapper_class=structlog.make_filtering_bound_logger(logging.DEBUG),
-                        logger_factory=lambda *args: _NamedLogger(str(args[0]) if args else ""),
-                        cache_logger_on_first_use=False)
+    structlog.configure(
+        processors=[forward],
+        wrapper_class=structlog.make_filtering_bound_logger(logging.DEBUG),
+        logger_factory=lambda *args: _NamedLogger(str(args[0]) if args else ""),
+        cache_logger_on_first_use=False,
+    )
     logging.getLogger().addHandler(_ForwardLogs(child))
 
 
-def child_main(conn: Connection, cfg_data: Mapping[str, Any], ring_name: str, status: Array[c_double],
-               backend_path: tuple[str, str], loop_recorder: str | None = None) -> None:
+def child_main(
+    conn: Connection,
+    cfg_data: Mapping[str, Any],
+    ring_name: str,
+    status: Array[c_double],
+    backend_path: tuple[str, str],
+    loop_recorder: str | None = None,
+) -> None:
     """Entry point of the sampler process (spawned; see the module docstring)."""
     # Ctrl-C reaches the whole process group: the parent drives the stop, the child follows.
     signal.signal(signal.SIGINT, signal.SIG_IGN)

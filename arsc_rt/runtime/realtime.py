@@ -121,8 +121,11 @@ class RealtimeRunner:
         if self.mode == "process":
             # The relay thread is on the input path (boundary in, command out): estimator priority.
             self.process = self.loop = SamplerProcess(
-                job, self._queue.put, on_start=lambda: self._thread_rt("sampler relay", cfg.estimator_priority),
-                on_host_stop=self.stop.set)
+                job,
+                self._queue.put,
+                on_start=lambda: self._thread_rt("sampler relay", cfg.estimator_priority),
+                on_host_stop=self.stop.set,
+            )
         else:
             self.loop = SamplerLoop(
                 job.local_sampler,
@@ -218,24 +221,34 @@ class RealtimeRunner:
 
             self.pinger = WatchdogPinger(self.notifier, self._healthy, self.watchdog_period_s)
         # The GIL hand-over period matters only while the sampler is a thread of this interpreter.
-        old_switch = scheduling.set_switch_interval(cfg.timing.realtime.switch_interval_s) if self.process is None else None
+        old_switch = (
+            scheduling.set_switch_interval(cfg.timing.realtime.switch_interval_s) if self.process is None else None
+        )
         if cfg.timing.realtime.mlockall:
             ok, why = scheduling.mlockall()
             (self.rt_applied if ok else self.rt_problems).append(f"process: {why}")
-        threads = [threading.Thread(target=self._guarded("estimator", self._estimator_thread),
-                                    name="arsc-estimator", daemon=True)]
+        threads = [
+            threading.Thread(
+                target=self._guarded("estimator", self._estimator_thread), name="arsc-estimator", daemon=True
+            )
+        ]
         self._threads["estimator"] = threads[0]
         if job.gain_task is not None:
             gain_prio = cfg.timing.realtime.gain_priority
             gain_task = job.gain_task
-            threads.append(threading.Thread(
-                target=self._guarded("gain", lambda: gain_task.run_thread(
-                    on_start=lambda: self._thread_rt("gain", gain_prio))),
-                name="arsc-gain", daemon=True,
-            ))
+            threads.append(
+                threading.Thread(
+                    target=self._guarded(
+                        "gain", lambda: gain_task.run_thread(on_start=lambda: self._thread_rt("gain", gain_prio))
+                    ),
+                    name="arsc-gain",
+                    daemon=True,
+                )
+            )
             self._threads["gain"] = threads[-1]
-        sampler_thread = threading.Thread(target=self._guarded("sampler", self.loop.run), name="arsc-sampler",
-                                          daemon=True)
+        sampler_thread = threading.Thread(
+            target=self._guarded("sampler", self.loop.run), name="arsc-sampler", daemon=True
+        )
         self._threads["sampler"] = sampler_thread
         for t in threads:
             t.start()
@@ -248,8 +261,12 @@ class RealtimeRunner:
             # Let the sampler write the feed hold itself on its next sample (it may be inside a
             # read that waits for a frame) before its loop is told to stop.
             deadline = time.monotonic() + max(0.1, 4 * job.period_s)
-            while (self.process is None and job.sampler.fault is None and sampler_thread.is_alive()
-                   and time.monotonic() < deadline):
+            while (
+                self.process is None
+                and job.sampler.fault is None
+                and sampler_thread.is_alive()
+                and time.monotonic() < deadline
+            ):
                 time.sleep(job.period_s / 4)
         self.notifier.stopping()
         self.loop.stop.set()
@@ -271,8 +288,15 @@ class RealtimeRunner:
         if self.process is not None:
             self.rt_applied += self.process.rt_applied
             self.rt_problems += self.process.rt_problems
-        return job.finish({**self.loop.stats.summary(), "realtime": True, "sampler_mode": self.mode,
-                           "realtime_applied": self.rt_applied, "realtime_unavailable": self.rt_problems})
+        return job.finish(
+            {
+                **self.loop.stats.summary(),
+                "realtime": True,
+                "sampler_mode": self.mode,
+                "realtime_applied": self.rt_applied,
+                "realtime_unavailable": self.rt_problems,
+            }
+        )
 
     def _healthy(self) -> bool:
         """Every task alive and on time, and no fault: what the systemd watchdog is fed on."""
@@ -290,12 +314,18 @@ class RealtimeRunner:
         last = job.sampler.last_tick_s
         since = last if last > 0.0 else self._t_sampling_s
         if since > 0.0 and now - since > budget["sampler"]:
-            return "task_stalled", {"task": "sampler", "stalled_s": round(now - since, 3),
-                                    "budget_s": budget["sampler"]}
+            return "task_stalled", {
+                "task": "sampler",
+                "stalled_s": round(now - since, 3),
+                "budget_s": budget["sampler"],
+            }
         started = self._estimator_since
         if started > 0.0 and now - started > budget["estimator"]:
-            return "task_stalled", {"task": "estimator", "stalled_s": round(now - started, 3),
-                                    "budget_s": budget["estimator"]}
+            return "task_stalled", {
+                "task": "estimator",
+                "stalled_s": round(now - started, 3),
+                "budget_s": budget["estimator"],
+            }
         gain = job.gain_task
         started = gain.started_s if gain is not None else 0.0
         if started > 0.0 and now - started > budget["gain"]:
@@ -306,8 +336,12 @@ class RealtimeRunner:
                 return "record_failed", {"task": "recorder", "error": "the record writer thread ended"}
             started = writer.busy_since
             if started > 0.0 and now - started > budget["recorder"]:
-                return "record_failed", {"task": "recorder", "error": "a write did not complete",
-                                         "stalled_s": round(now - started, 3), "budget_s": budget["recorder"]}
+                return "record_failed", {
+                    "task": "recorder",
+                    "error": "a write did not complete",
+                    "stalled_s": round(now - started, 3),
+                    "budget_s": budget["recorder"],
+                }
         return None
 
     def _fault_status(self) -> str:
@@ -330,8 +364,14 @@ class RealtimeRunner:
             except Exception as err:  # noqa: BLE001 - the fault stands whatever the backend says
                 log.error("safe_write_failed", error=f"{type(err).__name__}: {err}")
             else:
-                log.info("feed_hold", reason=reason, ring_count=job.ring.count, by="supervisor",
-                         command_v=list(job.backend.safe_command()), written=True)
+                log.info(
+                    "feed_hold",
+                    reason=reason,
+                    ring_count=job.ring.count,
+                    by="supervisor",
+                    command_v=list(job.backend.safe_command()),
+                    written=True,
+                )
 
     def _supervise(self, sampler_thread: threading.Thread) -> str:
         job = self.job
@@ -366,8 +406,11 @@ class RealtimeRunner:
                     try:
                         self.on_reload()
                     except Exception as err:  # noqa: BLE001 - a failed reload keeps the running job
-                        log.error("reload_failed", error=f"{type(err).__name__}: {err}",
-                                  note="the running job keeps its config")
+                        log.error(
+                            "reload_failed",
+                            error=f"{type(err).__name__}: {err}",
+                            note="the running job keeps its config",
+                        )
             if self.duration_s is not None and now - self._t_sampling_s >= self.duration_s:
                 return "duration"  # wall time since sampling started
             reason = job.done()

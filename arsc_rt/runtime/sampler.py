@@ -171,8 +171,15 @@ class Sampler:
         self.command = self.backend.safe_command()
         self.hold_sample = self.n
         self.on_fault(reason, dict(fields))
-        log.info("feed_hold", reason=reason, sample=self.n, ring_count=self.ring.count,
-                 boundary=self.boundary_index, command_v=list(self.command), written=written)
+        log.info(
+            "feed_hold",
+            reason=reason,
+            sample=self.n,
+            ring_count=self.ring.count,
+            boundary=self.boundary_index,
+            command_v=list(self.command),
+            written=written,
+        )
 
     def _check(self, sample: Sample) -> Boundary | None:
         """The per-sample guard; on a fault, feed hold now and the fault boundary."""
@@ -240,9 +247,14 @@ class Sampler:
                 # posted): the estimator, or with a sampler process the whole parent, has
                 # stopped. Never hold the feed on.
                 control_s = self.spc * self.backend.sample_period_s
-                self._fault("task_stalled", task="estimator", detail="no command from the estimator",
-                            stalled_s=round(self.quiet_run * control_s, 3),
-                            budget_s=round(QUIET_K * control_s, 3), quiet_periods=self.quiet_run)
+                self._fault(
+                    "task_stalled",
+                    task="estimator",
+                    detail="no command from the estimator",
+                    stalled_s=round(self.quiet_run * control_s, 3),
+                    budget_s=round(QUIET_K * control_s, 3),
+                    quiet_periods=self.quiet_run,
+                )
                 return Boundary(self.boundary_index, sample.t_s, [], 0, self.fault, self.command)
         if command is None:
             if self.boundary_index > 1:
@@ -258,8 +270,14 @@ class Sampler:
         op = self.operation
         manual = self.backend.manual_command() if op is not None and not op.enabled else ()
         return Boundary(
-            self.boundary_index, sample.t_s, self.chain.take(), self.guard.end_period(), None, self.command,
-            op, manual,
+            self.boundary_index,
+            sample.t_s,
+            self.chain.take(),
+            self.guard.end_period(),
+            None,
+            self.command,
+            op,
+            manual,
         )
 
     def _write_hold(self) -> Boundary:
@@ -273,8 +291,15 @@ class Sampler:
             log.error("safe_write_failed", reason=self.fault, error=str(err))
         self.command = self.backend.safe_command()
         self.hold_sample = self.n
-        log.info("feed_hold", reason=self.fault, sample=self.n, ring_count=self.ring.count,
-                 boundary=self.boundary_index, command_v=list(self.command), written=written)
+        log.info(
+            "feed_hold",
+            reason=self.fault,
+            sample=self.n,
+            ring_count=self.ring.count,
+            boundary=self.boundary_index,
+            command_v=list(self.command),
+            written=written,
+        )
         return Boundary(self.boundary_index + 1, math.nan, [], 0, self.fault, self.command)
 
 
@@ -290,8 +315,14 @@ class JitterStats:
         import numpy as np
 
         if not len(self.late_us):
-            return {"sample_jitter_p50_us": 0.0, "sample_jitter_p99_us": 0.0, "sample_jitter_max_us": 0.0,
-                    "sample_overruns": self.overruns, "sample_ticks": 0, "wakes_while_worker_busy": 0}
+            return {
+                "sample_jitter_p50_us": 0.0,
+                "sample_jitter_p99_us": 0.0,
+                "sample_jitter_max_us": 0.0,
+                "sample_overruns": self.overruns,
+                "sample_ticks": 0,
+                "wakes_while_worker_busy": 0,
+            }
         a = np.frombuffer(self.late_us, dtype=np.float64)
         return {
             "sample_jitter_p50_us": float(np.percentile(a, 50)),
@@ -380,6 +411,12 @@ class SamplerLoop:
         if sampler.fault is not None:
             return None
         expected = max(1, int(round(window_s / self.period_s)))
-        sampler.fail("sampler_overrun", task="sampler", skipped=skipped, expected=expected,
-                       window_s=round(window_s, 3), budget=OVERRUN_BUDGET)
+        sampler.fail(
+            "sampler_overrun",
+            task="sampler",
+            skipped=skipped,
+            expected=expected,
+            window_s=round(window_s, 3),
+            budget=OVERRUN_BUDGET,
+        )
         return Boundary(sampler.boundary_index + 1, math.nan, [], 0, sampler.fault, sampler.command)

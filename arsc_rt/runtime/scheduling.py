@@ -25,8 +25,10 @@ def set_fifo(priority: int) -> tuple[bool, str]:
         prio = min(max(int(priority), lo), hi)
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
     except PermissionError as err:
-        return False, (f"SCHED_FIFO not permitted ({err.strerror}); needs RLIMIT_RTPRIO (LimitRTPRIO=) or "
-                       f"CAP_SYS_NICE, and an RT budget")
+        return False, (
+            f"SCHED_FIFO not permitted ({err.strerror}); needs RLIMIT_RTPRIO (LimitRTPRIO=) or "
+            f"CAP_SYS_NICE, and an RT budget"
+        )
     except OSError as err:
         return False, f"SCHED_FIFO failed ({err.strerror})"
     return True, f"SCHED_FIFO priority {prio}"

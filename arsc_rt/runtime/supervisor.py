@@ -128,12 +128,12 @@ class SampleGuard:
 
 
 class Mode(enum.Enum):
-    MANUAL = "MANUAL"    # open loop before automatic control
-    AIRCUT = "AIRCUT"    # no load: idle feed, controller frozen
-    AUTO = "AUTO"        # the adaptive law
+    MANUAL = "MANUAL"  # open loop before automatic control
+    AIRCUT = "AIRCUT"  # no load: idle feed, controller frozen
+    AUTO = "AUTO"  # the adaptive law
     FALLBACK = "FALLBACK"  # degraded: conservative fixed law
-    HOLD = "HOLD"        # fault: feed hold
-    PAUSED = "PAUSED"    # the program disabled control: the backend's manual command, law frozen
+    HOLD = "HOLD"  # fault: feed hold
+    PAUSED = "PAUSED"  # the program disabled control: the backend's manual command, law frozen
 
 
 @dataclass

@@ -217,8 +217,9 @@ class GainTask:
             if cost > self.stats.budget_s and outcome.exec_s <= self.stats.budget_s:
                 # (A solve whose real time was over budget is counted already.)
                 self.stats.overruns += 1
-                self.stats.overrun_log.hit(virtual_cost_us=round(cost * 1e6, 1),
-                                           budget_us=round(self.stats.budget_s * 1e6, 1))
+                self.stats.overrun_log.hit(
+                    virtual_cost_us=round(cost * 1e6, 1), budget_us=round(self.stats.budget_s * 1e6, 1)
+                )
             late_steps = int(math.floor(cost / self.control_period_s))
             if late_steps > 0:
                 self._delayed.append((job.step_index + 1 + late_steps, outcome))

@@ -61,6 +61,7 @@ log = structlog.get_logger("arsc_rt.metrics")
 #: Seconds between two renderings of the exposition (the exporter thread's tick).
 RENDER_S = 1.0
 
+
 class MetricsExporter:
     """The metrics of one real-time run: recorders in the tasks, a collector, the endpoint.
 
@@ -109,23 +110,37 @@ class MetricsExporter:
         try:
             from prometheus_client import CollectorRegistry
         except ImportError:
-            raise ConfigError("metrics.enabled: got true, but the prometheus_client package is not installed; "
-                              "expected it installed (pip install 'arsc-rt[metrics]') or metrics.enabled: false"
-                              ) from None
+            raise ConfigError(
+                "metrics.enabled: got true, but the prometheus_client package is not installed; "
+                "expected it installed (pip install 'arsc-rt[metrics]') or metrics.enabled: false"
+            ) from None
         self.registry = CollectorRegistry(auto_describe=False)
         self.registry.register(self)
         cfg = self.cfg
         self.render()
         try:
-            self._server, self._server_thread = _serve(cfg.address, cfg.port, self._app, on_start=self._realtime,
-                                                       before_request=self._after_sampler_cycle,
-                                                       on_request=self._count_http)
+            self._server, self._server_thread = _serve(
+                cfg.address,
+                cfg.port,
+                self._app,
+                on_start=self._realtime,
+                before_request=self._after_sampler_cycle,
+                on_request=self._count_http,
+            )
         except OSError as err:
-            raise ConfigError(f"metrics.port: cannot listen on {cfg.address}:{cfg.port} ({err.strerror or err}); "
-                              f"expected a free port (0 = any)") from None
+            raise ConfigError(
+                f"metrics.port: cannot listen on {cfg.address}:{cfg.port} ({err.strerror or err}); "
+                f"expected a free port (0 = any)"
+            ) from None
         self.port = int(self._server.server_address[1])
-        log.info("metrics_serving", address=cfg.address, port=self.port, textfile=cfg.textfile,
-                 machine=self.machine, job=self.job_label)
+        log.info(
+            "metrics_serving",
+            address=cfg.address,
+            port=self.port,
+            textfile=cfg.textfile,
+            machine=self.machine,
+            job=self.job_label,
+        )
         self._thread = threading.Thread(target=self._run, name="arsc-metrics", daemon=True)
         self._thread.start()
 
@@ -251,17 +266,30 @@ class MetricsExporter:
             return kind(name, doc, labels=lab + list(extra), unit=unit)
 
         hists = {
-            "execution": family(HistogramMetricFamily, "arsc_task_execution_seconds",
-                                "Execution time of each task cycle", ("task",)),
-            "period": family(HistogramMetricFamily, "arsc_task_period_seconds",
-                             "Measured interval between two starts of a task's cycle", ("task",)),
+            "execution": family(
+                HistogramMetricFamily, "arsc_task_execution_seconds", "Execution time of each task cycle", ("task",)
+            ),
+            "period": family(
+                HistogramMetricFamily,
+                "arsc_task_period_seconds",
+                "Measured interval between two starts of a task's cycle",
+                ("task",),
+            ),
         }
-        late = family(HistogramMetricFamily, "arsc_sampler_wake_lateness_seconds",
-                      "How late the sampler woke after its absolute deadline")
-        overruns = family(CounterMetricFamily, "arsc_overruns", "Task overruns (the sampler: skipped periods)",
-                          ("task",))
-        dropped = family(CounterMetricFamily, "arsc_task_records_dropped",
-                         "Task cycles the exporter read too late to aggregate", ("task",))
+        late = family(
+            HistogramMetricFamily,
+            "arsc_sampler_wake_lateness_seconds",
+            "How late the sampler woke after its absolute deadline",
+        )
+        overruns = family(
+            CounterMetricFamily, "arsc_overruns", "Task overruns (the sampler: skipped periods)", ("task",)
+        )
+        dropped = family(
+            CounterMetricFamily,
+            "arsc_task_records_dropped",
+            "Task cycles the exporter read too late to aggregate",
+            ("task",),
+        )
         with self._lock:
             for t in self.tasks:
                 for key, h in (("execution", t.exec), ("period", t.period)):
@@ -283,13 +311,14 @@ class MetricsExporter:
             c.add_metric(base, float(value))
             return c
 
-        yield counter("arsc_late_commands", "Control boundaries that held the previous command",
-                      job.sampler.late_commands)
-        yield counter("arsc_gain_rejections", "Gain updates refused by the acceptance policy",
-                      job.estimator.gain_rejected)
+        yield counter(
+            "arsc_late_commands", "Control boundaries that held the previous command", job.sampler.late_commands
+        )
+        yield counter(
+            "arsc_gain_rejections", "Gain updates refused by the acceptance policy", job.estimator.gain_rejected
+        )
         yield counter("arsc_control_steps", "Control steps of the input task", len(job.rows))
-        cpu = family(CounterMetricFamily, "arsc_metrics_cpu_seconds", "CPU time of the metrics themselves",
-                     ("part",))
+        cpu = family(CounterMetricFamily, "arsc_metrics_cpu_seconds", "CPU time of the metrics themselves", ("part",))
         for part, seconds in self.cpu_s.items():
             cpu.add_metric(base + [part], seconds)
         yield cpu
@@ -326,14 +355,24 @@ class MetricsExporter:
         scale = None
         if row is not None and row.u == row.u:
             scale = row.u * cfg.actuator.feed_per_volt_mm_min / cfg.limits.feed_max_mm_min
-        yield one("arsc_force_newtons", "The regulated output (peak force) of the last control step",
-                  row.output if row is not None else None)
-        yield one("arsc_setpoint_newtons", "The set point of the last control step",
-                  row.reference if row is not None else None)
-        yield one("arsc_feed_mm_per_minute", "The measured feed of the last control step",
-                  row.feed_mm_min if row is not None else None)
-        yield one("arsc_command_volts", "The drive command of the last control step",
-                  row.u if row is not None else None)
+        yield one(
+            "arsc_force_newtons",
+            "The regulated output (peak force) of the last control step",
+            row.output if row is not None else None,
+        )
+        yield one(
+            "arsc_setpoint_newtons",
+            "The set point of the last control step",
+            row.reference if row is not None else None,
+        )
+        yield one(
+            "arsc_feed_mm_per_minute",
+            "The measured feed of the last control step",
+            row.feed_mm_min if row is not None else None,
+        )
+        yield one(
+            "arsc_command_volts", "The drive command of the last control step", row.u if row is not None else None
+        )
         yield one("arsc_feed_scale_ratio", "The commanded feed over limits.feed_max_mm_min", scale)
         state = family(gauge, "arsc_state", "Lifecycle state (1 for the present one)", ("state",))
         for s in State:
@@ -345,11 +384,15 @@ class MetricsExporter:
         yield mode
         p = self.provider
         yield one("arsc_tool_number", "The tool in the spindle", p.tool())
-        yield one("arsc_process_gain_newtons_per_mm_per_minute",
-                  "On-line estimate of the process gain (force per feed)", p.process_gain())
+        yield one(
+            "arsc_process_gain_newtons_per_mm_per_minute",
+            "On-line estimate of the process gain (force per feed)",
+            p.process_gain(),
+        )
         yield one("arsc_wear_ratio", "Wear fraction of the tool (1 = its wear limit)", p.wear_fraction())
-        info = family(gauge, "arsc_run_info", "The run's backend, law and sampler mode",
-                      ("backend", "law", "sampler_mode"))
+        info = family(
+            gauge, "arsc_run_info", "The run's backend, law and sampler mode", ("backend", "law", "sampler_mode")
+        )
         info.add_metric(base + [cfg.backend.name, job.law_kind, self.runner.mode], 1.0)
         yield info
 
@@ -378,8 +421,9 @@ def _groups(families: list[Any], max_samples: int = 40) -> Iterator[list[Any]]:
         yield group
 
 
-def _serve(address: str, port: int, app: Any, *, on_start: Any = None, before_request: Any = None,
-           on_request: Any = None) -> tuple[Any, threading.Thread]:
+def _serve(
+    address: str, port: int, app: Any, *, on_start: Any = None, before_request: Any = None, on_request: Any = None
+) -> tuple[Any, threading.Thread]:
     """A WSGI server for ``app`` on ``address:port``: one request at a time, in a daemon thread.
 
     ``before_request`` is called before a request is read and answered (to start right after

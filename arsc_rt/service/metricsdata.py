@@ -45,8 +45,8 @@ def static_process_gain(theta: Any, cfg: Any) -> float | None:
     if th.size != alpha * (alpha * n + beta * (cfg.model.m + 1)):
         return None
     th = th.reshape(alpha, -1)
-    p = sum(th[:, k * alpha:(k + 1) * alpha] for k in range(n))
-    b = sum(th[:, alpha * n + j * beta:alpha * n + (j + 1) * beta] for j in range(cfg.model.m + 1))
+    p = sum(th[:, k * alpha : (k + 1) * alpha] for k in range(n))
+    b = sum(th[:, alpha * n + j * beta : alpha * n + (j + 1) * beta] for j in range(cfg.model.m + 1))
     try:
         g = np.linalg.solve(np.eye(alpha) - p, b)[:, 0]
     except np.linalg.LinAlgError:

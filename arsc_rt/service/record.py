@@ -240,8 +240,14 @@ class RecordWriter:
         Items the queue holds; a full queue is a failure (the disk cannot keep up).
     """
 
-    def __init__(self, record: RunRecord, on_failure: Callable[[BaseException], None], *,
-                 threaded: bool = True, capacity: int = QUEUE_ITEMS) -> None:
+    def __init__(
+        self,
+        record: RunRecord,
+        on_failure: Callable[[BaseException], None],
+        *,
+        threaded: bool = True,
+        capacity: int = QUEUE_ITEMS,
+    ) -> None:
         self.record = record
         self.on_failure = on_failure
         self.threaded = threaded

@@ -11,12 +11,20 @@ EXIT_OK = 0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("folder", nargs="?", default="runs",
-                   help="the record folder (record.dir) holding history.sqlite, or the database itself (default: runs)")
+    p.add_argument(
+        "folder",
+        nargs="?",
+        default="runs",
+        help="the record folder (record.dir) holding history.sqlite, or the database itself (default: runs)",
+    )
     p.add_argument("--tool", type=int, default=None, help="only this tool")
     p.add_argument("--plot", default=None, metavar="PNG", help="also draw the wear trend per tool into this PNG file")
-    p.add_argument("--tools", default=None, metavar="TOOLS_YAML",
-                   help="a tool table: the plot draws each tool's wear warning and limit")
+    p.add_argument(
+        "--tools",
+        default=None,
+        metavar="TOOLS_YAML",
+        help="a tool table: the plot draws each tool's wear warning and limit",
+    )
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
 
 
@@ -26,13 +34,16 @@ def run(args: argparse.Namespace) -> int:
     path = Path(args.folder)
     db = path if path.is_file() else path / DB_NAME
     if not db.is_file():
-        raise ConfigError(f"{path}: got no {DB_NAME}; expected a record folder in which a job with a shop: "
-                          f"section has finished")
+        raise ConfigError(
+            f"{path}: got no {DB_NAME}; expected a record folder in which a job with a shop: section has finished"
+        )
     rows = History(db).rows(args.tool)
     print(dumps(rows) if args.json else format_table(rows))
     if args.plot:
         limits = limits_from_table(args.tools) if args.tools else None
         if not rows:
-            raise ConfigError(f"--plot: got no rows in {db}" + (f" for tool {args.tool}" if args.tool is not None else ""))
+            raise ConfigError(
+                f"--plot: got no rows in {db}" + (f" for tool {args.tool}" if args.tool is not None else "")
+            )
         print(plot(rows, args.plot, limits))
     return EXIT_OK

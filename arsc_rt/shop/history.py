@@ -60,9 +60,24 @@ CREATE INDEX IF NOT EXISTS tool_runs_tool ON tool_runs(tool, job_id);
 """
 
 TOOL_COLUMNS = (
-    "tool", "machining_time_s", "control_time_s", "cut_length_mm", "conservative_feed_mm_min", "time_saved_s",
-    "force_peak_n", "force_mean_n", "feed_min_mm_min", "alarms", "feed_holds", "feed_hold_stops", "coefficient",
-    "coefficient_std", "coefficient_samples", "reference_coefficient", "wear_fraction", "wear_events",
+    "tool",
+    "machining_time_s",
+    "control_time_s",
+    "cut_length_mm",
+    "conservative_feed_mm_min",
+    "time_saved_s",
+    "force_peak_n",
+    "force_mean_n",
+    "feed_min_mm_min",
+    "alarms",
+    "feed_holds",
+    "feed_hold_stops",
+    "coefficient",
+    "coefficient_std",
+    "coefficient_samples",
+    "reference_coefficient",
+    "wear_fraction",
+    "wear_events",
 )
 
 
@@ -107,18 +122,38 @@ class History:
             cur = conn.execute(
                 "INSERT INTO jobs (finished_utc, run_dir, job, final_state, finished_reason, machining_time_s) "
                 "VALUES (?, ?, ?, ?, ?, ?)",
-                (time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), str(run_dir), str(job_summary.get("job")),
-                 job_summary.get("final_state"), job_summary.get("finished_reason"),
-                 _num(job_summary.get("machining_time_s"))),
+                (
+                    time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                    str(run_dir),
+                    str(job_summary.get("job")),
+                    job_summary.get("final_state"),
+                    job_summary.get("finished_reason"),
+                    _num(job_summary.get("machining_time_s")),
+                ),
             )
             job_id = int(cur.lastrowid or 0)
             for t in shop["tools"]:
                 r = t["reactions"]
-                values = (t["tool"], t["machining_time_s"], t["control_time_s"], t["cut_length_mm"],
-                          t["conservative_feed_mm_min"], t["time_saved_s"], t["force_peak_n"], t["force_mean_n"],
-                          t["feed_min_mm_min"], r.get("alarm", 0), r.get("feed_hold", 0), r.get("feed_hold_stop", 0),
-                          t["coefficient"], t["coefficient_std"], t["coefficient_samples"],
-                          t["reference_coefficient"], t["wear_fraction"], ",".join(t["wear_events"]))
+                values = (
+                    t["tool"],
+                    t["machining_time_s"],
+                    t["control_time_s"],
+                    t["cut_length_mm"],
+                    t["conservative_feed_mm_min"],
+                    t["time_saved_s"],
+                    t["force_peak_n"],
+                    t["force_mean_n"],
+                    t["feed_min_mm_min"],
+                    r.get("alarm", 0),
+                    r.get("feed_hold", 0),
+                    r.get("feed_hold_stop", 0),
+                    t["coefficient"],
+                    t["coefficient_std"],
+                    t["coefficient_samples"],
+                    t["reference_coefficient"],
+                    t["wear_fraction"],
+                    ",".join(t["wear_events"]),
+                )
                 conn.execute(
                     f"INSERT INTO tool_runs (job_id, {', '.join(TOOL_COLUMNS)}) "
                     f"VALUES (?, {', '.join('?' * len(TOOL_COLUMNS))})",
@@ -174,11 +209,22 @@ def _cell(value: Any, fmt: str) -> str:
 
 
 TABLE = (
-    ("job_id", "job", "d"), ("job", "name", "s"), ("tool", "tool", "d"), ("machining_time_s", "time s", ".1f"),
-    ("control_time_s", "ctrl s", ".1f"), ("time_saved_s", "saved s", ".1f"), ("force_peak_n", "Fmax N", ".1f"),
-    ("force_mean_n", "Fmean N", ".1f"), ("feed_min_mm_min", "fmin mm/min", ".0f"), ("alarms", "alarm", "d"),
-    ("feed_holds", "hold", "d"), ("feed_hold_stops", "stop", "d"), ("coefficient", "Kc", ".4f"),
-    ("coefficient_std", "Kc sd", ".4f"), ("wear_fraction", "wear", ".3f"), ("wear_events", "events", "s"),
+    ("job_id", "job", "d"),
+    ("job", "name", "s"),
+    ("tool", "tool", "d"),
+    ("machining_time_s", "time s", ".1f"),
+    ("control_time_s", "ctrl s", ".1f"),
+    ("time_saved_s", "saved s", ".1f"),
+    ("force_peak_n", "Fmax N", ".1f"),
+    ("force_mean_n", "Fmean N", ".1f"),
+    ("feed_min_mm_min", "fmin mm/min", ".0f"),
+    ("alarms", "alarm", "d"),
+    ("feed_holds", "hold", "d"),
+    ("feed_hold_stops", "stop", "d"),
+    ("coefficient", "Kc", ".4f"),
+    ("coefficient_std", "Kc sd", ".4f"),
+    ("wear_fraction", "wear", ".3f"),
+    ("wear_events", "events", "s"),
     ("final_state", "state", "s"),
 )
 
@@ -193,7 +239,9 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def plot(rows: Sequence[Mapping[str, Any]], path: str | Path, limits: Mapping[int, tuple[float, float]] | None = None) -> Path:
+def plot(
+    rows: Sequence[Mapping[str, Any]], path: str | Path, limits: Mapping[int, tuple[float, float]] | None = None
+) -> Path:
     """The wear trend per tool: the estimated cutting coefficient per job (±1 sd), and the wear limits."""
     import matplotlib
 

@@ -127,7 +127,7 @@ class ProcessGain:
     def __call__(self, theta: list[float]) -> float:
         if self.feed is None or len(theta) < (self.force + 1) * self.n_params:
             return math.nan
-        row = theta[self.force * self.n_params:(self.force + 1) * self.n_params]
+        row = theta[self.force * self.n_params : (self.force + 1) * self.n_params]
         own = sum(row[k * self.alpha + self.force] for k in range(self.n))
         cross = sum(row[k * self.alpha + self.feed] for k in range(self.n))
         if not own < 1.0:
@@ -204,8 +204,15 @@ class ShopSupervisor:
         db = History.path_for(job.out_dir)
         if db is not None and db.exists():
             refs = History(db).reference_coefficients()
-        shop = cls(cfg, estimator=job.estimator, guard=job.period_guard, theta=job.law.theta,
-                   job_reference=build.reference_fn(cfg), out_dir=job.out_dir, reference_coefficients=refs)
+        shop = cls(
+            cfg,
+            estimator=job.estimator,
+            guard=job.period_guard,
+            theta=job.law.theta,
+            job_reference=build.reference_fn(cfg),
+            out_dir=job.out_dir,
+            reference_coefficients=refs,
+        )
         shop.history_path = db if cfg.shop is not None and cfg.shop.history else None
         job.estimator.shop = shop
         job.estimator.tool_change_hooks.append(shop.backend_tool)
@@ -217,8 +224,14 @@ class ShopSupervisor:
         if tool == self.tool:
             return
         if tool not in self.section.table.tools:
-            self._event("unknown_tool", t_s, -1, level="error", reported=tool,
-                        note="the tool is not in the tool table; the previous tool's values stay in force")
+            self._event(
+                "unknown_tool",
+                t_s,
+                -1,
+                level="error",
+                reported=tool,
+                note="the tool is not in the tool table; the previous tool's values stay in force",
+            )
             return
         old, self.tool = self.tool, tool
         self.entry = self.section.entry(tool)
@@ -338,9 +351,18 @@ class ShopSupervisor:
         kind = spec.reaction
         self.reaction_counts[kind] += 1
         st.reactions[kind] = st.reactions.get(kind, 0) + 1
-        self._event("overload_reaction", t_s, step, level="warning", reaction=kind, force_n=round(force, 3),
-                    setpoint_n=round(sp, 3), margin_pct=spec.margin_pct, time_s=spec.time_s,
-                    feed_min_mm_min=self.guard.feed_min_mm_min)
+        self._event(
+            "overload_reaction",
+            t_s,
+            step,
+            level="warning",
+            reaction=kind,
+            force_n=round(force, 3),
+            setpoint_n=round(sp, 3),
+            margin_pct=spec.margin_pct,
+            time_s=spec.time_s,
+            feed_min_mm_min=self.guard.feed_min_mm_min,
+        )
         if kind == "alarm":
             return u_cmd
         self.holding = True
@@ -375,9 +397,16 @@ class ShopSupervisor:
         for name, bound in (("wear_warning", spec.warning), ("wear_limit", spec.limit)):
             if self.wear_fraction >= bound and name not in self._wear_fired:
                 self._wear_fired.add(name)
-                self._event(name, t_s, step, level="warning" if name == "wear_warning" else "error",
-                            wear_fraction=round(self.wear_fraction, 4), bound=bound,
-                            coefficient=round(self._wear_median, 6), reference_coefficient=ref)
+                self._event(
+                    name,
+                    t_s,
+                    step,
+                    level="warning" if name == "wear_warning" else "error",
+                    wear_fraction=round(self.wear_fraction, 4),
+                    bound=bound,
+                    coefficient=round(self._wear_median, 6),
+                    reference_coefficient=ref,
+                )
 
     # -- events and figures --------------------------------------------------------------
     def _event(self, name: str, t_s: float, step: int, level: str = "info", **fields: Any) -> None:
@@ -421,7 +450,11 @@ class ShopSupervisor:
             feeds = [s.feed_min_mm_min for s in spells if s.feed_min_mm_min == s.feed_min_mm_min]
             feed_min = min(feeds) if feeds else math.nan
             conservative = entry.programmed_feed_mm_min if entry.programmed_feed_mm_min is not None else feed_min
-            saved = (cut_mm / conservative * 60.0 - control_s) if conservative and conservative == conservative else math.nan
+            saved = (
+                (cut_mm / conservative * 60.0 - control_s)
+                if conservative and conservative == conservative
+                else math.nan
+            )
             reactions: dict[str, int] = {}
             for s in spells:
                 for k, v in s.reactions.items():
@@ -431,25 +464,28 @@ class ShopSupervisor:
             # A robust spread (the interquartile range of a normal distribution is 1.349 sd).
             kc_std = float(np.subtract(*np.percentile(wear, [75, 25])) / 1.349) if len(wear) > 3 else math.nan
             ref = self.reference_coefficient(tool)
-            out.append({
-                "tool": tool,
-                "machining_time_s": sum(s.t_last_s - s.t_first_s for s in spells),
-                "control_time_s": control_s,
-                "cut_length_mm": cut_mm,
-                "conservative_feed_mm_min": conservative,
-                "time_saved_s": saved,
-                "force_peak_n": max(peaks) if peaks else math.nan,
-                "force_mean_n": (sum(s.force_sum for s in spells) / n_force) if n_force else math.nan,
-                "feed_min_mm_min": feed_min,
-                "reactions": reactions,
-                "coefficient": kc,
-                "coefficient_std": kc_std,
-                "coefficient_samples": len(wear),
-                "reference_coefficient": ref,
-                "wear_fraction": (kc / ref) if ref and kc == kc else math.nan,
-                "wear_events": sorted({e["event"] for e in self.events
-                                       if e["tool"] == tool and e["event"].startswith("wear_")}),
-            })
+            out.append(
+                {
+                    "tool": tool,
+                    "machining_time_s": sum(s.t_last_s - s.t_first_s for s in spells),
+                    "control_time_s": control_s,
+                    "cut_length_mm": cut_mm,
+                    "conservative_feed_mm_min": conservative,
+                    "time_saved_s": saved,
+                    "force_peak_n": max(peaks) if peaks else math.nan,
+                    "force_mean_n": (sum(s.force_sum for s in spells) / n_force) if n_force else math.nan,
+                    "feed_min_mm_min": feed_min,
+                    "reactions": reactions,
+                    "coefficient": kc,
+                    "coefficient_std": kc_std,
+                    "coefficient_samples": len(wear),
+                    "reference_coefficient": ref,
+                    "wear_fraction": (kc / ref) if ref and kc == kc else math.nan,
+                    "wear_events": sorted(
+                        {e["event"] for e in self.events if e["tool"] == tool and e["event"].startswith("wear_")}
+                    ),
+                }
+            )
         return out
 
     def summary(self) -> dict[str, Any]:

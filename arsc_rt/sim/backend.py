@@ -35,8 +35,9 @@ class _SimBackend(Backend):
     def check_job(cls, own: Mapping[str, Any], job: Mapping[str, Any]) -> None:
         if own.get("plant") != cls.plant_kind:
             name = job["backend"]["name"]
-            raise HalConfigError(f"backend.sim.plant: got {own.get('plant')!r}; expected {cls.plant_kind!r} "
-                                 f"for backend {name!r}")
+            raise HalConfigError(
+                f"backend.sim.plant: got {own.get('plant')!r}; expected {cls.plant_kind!r} for backend {name!r}"
+            )
 
     @classmethod
     def section_for_job(cls, own: Mapping[str, Any], job: Mapping[str, Any]) -> dict[str, Any]:
@@ -75,7 +76,6 @@ class _SimBackend(Backend):
         return bool(self.plant.finished())
 
 
-
 class SimBench(_SimBackend):
     """Servo feed drive + cutting process + dynamometer + linear encoder."""
 
@@ -103,8 +103,13 @@ class SimBench(_SimBackend):
 
     def truth(self) -> dict[str, float]:
         p = self.plant
-        return {"depth_mm": p.depth_mm, "feed_true_mm_min": p.feed_mm_min, "force_true_n": p.force_n,
-                "coefficient_true": p.cut_coefficient, "cut_length_mm": p.cut_length_mm}
+        return {
+            "depth_mm": p.depth_mm,
+            "feed_true_mm_min": p.feed_mm_min,
+            "force_true_n": p.force_n,
+            "coefficient_true": p.cut_coefficient,
+            "cut_length_mm": p.cut_length_mm,
+        }
 
 
 class RobotSim(_SimBackend):

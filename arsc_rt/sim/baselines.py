@@ -39,8 +39,13 @@ def pi_closed_loop(theta: np.ndarray, kp: float, ki: float) -> np.ndarray:
     return A
 
 
-def tune_pi(theta: np.ndarray, *, kp_range: tuple[float, float] = (-1.0, 3.0),
-            ki_range: tuple[float, float] = (0.01, 2.0), n: int = 81) -> tuple[float, float, float]:
+def tune_pi(
+    theta: np.ndarray,
+    *,
+    kp_range: tuple[float, float] = (-1.0, 3.0),
+    ki_range: tuple[float, float] = (0.01, 2.0),
+    n: int = 81,
+) -> tuple[float, float, float]:
     """Grid search for (kp, ki) with the smallest spectral radius; returns (kp, ki, radius)."""
     best = (0.0, 0.0, np.inf)
     for kp in np.linspace(*kp_range, n):
@@ -51,13 +56,26 @@ def tune_pi(theta: np.ndarray, *, kp_range: tuple[float, float] = (-1.0, 3.0),
     return best
 
 
-def cutting_baselines(sim: Mapping[str, Any], *, period_s: float, setpoint_n: float,
-                      force_scale_n: float, feed_scale_mm_min: float, u_scale_v: float) -> dict[str, float]:
+def cutting_baselines(
+    sim: Mapping[str, Any],
+    *,
+    period_s: float,
+    setpoint_n: float,
+    force_scale_n: float,
+    feed_scale_mm_min: float,
+    u_scale_v: float,
+) -> dict[str, float]:
     """Parameters of the baselines for this job (documented in the compare table)."""
     depths = [float(p[1]) for p in sim["depth_profile"]]
     tuning_depth = 0.5 * (min(depths) + max(depths))  # the middle of the depth range
-    theta = cutting_theta(sim, period_s=period_s, depth_mm=tuning_depth, force_scale_n=force_scale_n,
-                          feed_scale_mm_min=feed_scale_mm_min, u_scale_v=u_scale_v)
+    theta = cutting_theta(
+        sim,
+        period_s=period_s,
+        depth_mm=tuning_depth,
+        force_scale_n=force_scale_n,
+        feed_scale_mm_min=feed_scale_mm_min,
+        u_scale_v=u_scale_v,
+    )
     kp, ki, rho = tune_pi(theta)
     return {
         "feed_mm_min": conservative_feed_mm_min(sim, setpoint_n),

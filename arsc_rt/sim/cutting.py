@@ -144,9 +144,7 @@ class CuttingBench:
         """Advance one sample period under ``command_v``; return (t_s, force_n, position_mm)."""
         a_v, a_f = self._a_v, self._a_f
         F = self.force_n
-        v = a_v * self.feed_mm_min + (1.0 - a_v) * self.servo_gain * (
-            command_v - self.force_reaction_v_per_n * F
-        )
+        v = a_v * self.feed_mm_min + (1.0 - a_v) * self.servo_gain * (command_v - self.force_reaction_v_per_n * F)
         if v < 0.0:
             v = 0.0
         x = self.position_mm + v * self.dt_s / 60.0

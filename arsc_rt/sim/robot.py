@@ -54,11 +54,11 @@ class RobotArm:
         theta_r = self.amplitude_rad * math.sin(self.omega * t_s)
         c2 = math.cos(2 * theta_r)
         L = p["L0_m"] + p["dL_m"] * c2
-        l = p["l0_m"] + p["dL_m"] * c2
+        l_m = p["l0_m"] + p["dL_m"] * c2  # the paper's lower-case l
         lc = p["lc0_m"] + p["dL_m"] * c2
-        Je = p["M_kg"] * l * l + p["m_kg"] * L * L + p["Mc_kg"] * lc * lc
+        Je = p["M_kg"] * l_m * l_m + p["m_kg"] * L * L + p["Mc_kg"] * lc * lc
         C1 = p["Fv"] / Je
-        C2 = (p["m_kg"] * L + p["M_kg"] * l - p["Mc_kg"] * lc) / Je
+        C2 = (p["m_kg"] * L + p["M_kg"] * l_m - p["Mc_kg"] * lc) / Je
         C3 = p["kt"] / Je
         den = 2 + C1 * T
         a1 = -4 / den + wa * c2

@@ -20,8 +20,13 @@ import numpy as np
 
 
 def cutting_theta(
-    sim: Mapping[str, Any], *, period_s: float, depth_mm: float, force_scale_n: float,
-    feed_scale_mm_min: float, u_scale_v: float,
+    sim: Mapping[str, Any],
+    *,
+    period_s: float,
+    depth_mm: float,
+    force_scale_n: float,
+    feed_scale_mm_min: float,
+    u_scale_v: float,
 ) -> np.ndarray:
     servo, cut = sim["servo"], sim["cutting"]
     a_f = math.exp(-period_s / float(cut["time_constant_s"]))
@@ -39,8 +44,7 @@ def conservative_feed_mm_min(sim: Mapping[str, Any], force_n: float) -> float:
 
 
 @functools.lru_cache(maxsize=16)
-def _peak_samples(tooth_hz: float, engagement: float, spc: int, sample_period_s: float,
-                  window: str) -> tuple[int, ...]:
+def _peak_samples(tooth_hz: float, engagement: float, spc: int, sample_period_s: float, window: str) -> tuple[int, ...]:
     """Samples (1..spc, within a control window) at which the averaged tooth peaks are read.
 
     Mirrors :class:`arsc_rt.runtime.measure.MeasurementChain`: a tooth is counted in the
@@ -69,8 +73,13 @@ def _peak_samples(tooth_hz: float, engagement: float, spc: int, sample_period_s:
 
 
 def lifted_model(
-    sim: Mapping[str, Any], job: Mapping[str, Any], *, sample_period_s: float, samples_per_control: int,
-    depth_mm: float, window: str = "control_period",
+    sim: Mapping[str, Any],
+    job: Mapping[str, Any],
+    *,
+    sample_period_s: float,
+    samples_per_control: int,
+    depth_mm: float,
+    window: str = "control_period",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The bench and the measurement chain seen at the control rate, in physical units.
 
@@ -107,8 +116,15 @@ def lifted_model(
 
 
 def lifted_theta(
-    sim: Mapping[str, Any], job: Mapping[str, Any], *, sample_period_s: float, samples_per_control: int,
-    depth_mm: float, force_scale_n: float, feed_scale_mm_min: float, u_scale_v: float,
+    sim: Mapping[str, Any],
+    job: Mapping[str, Any],
+    *,
+    sample_period_s: float,
+    samples_per_control: int,
+    depth_mm: float,
+    force_scale_n: float,
+    feed_scale_mm_min: float,
+    u_scale_v: float,
     window: str = "control_period",
 ) -> np.ndarray:
     """The exact control-rate model of the bench in the n = 1, m = 1, d = 1 structure.
@@ -121,8 +137,14 @@ def lifted_theta(
     where ``ua(t−1)`` is the input applied over the window of ``y(t)``. Rows are
     ``[-A1[i,0], -A1[i,1], B0[i], B1[i]]``.
     """
-    A, B, C, D = lifted_model(sim, job, sample_period_s=sample_period_s, samples_per_control=samples_per_control,
-                              depth_mm=depth_mm, window=window)
+    A, B, C, D = lifted_model(
+        sim,
+        job,
+        sample_period_s=sample_period_s,
+        samples_per_control=samples_per_control,
+        depth_mm=depth_mm,
+        window=window,
+    )
     y_s = np.diag([force_scale_n, feed_scale_mm_min])
     y_inv = np.diag([1.0 / force_scale_n, 1.0 / feed_scale_mm_min])
     A, B = y_inv @ A @ y_s, y_inv @ B * u_scale_v

@@ -34,8 +34,9 @@ import time
 
 def _ini_section(path: str, name: str) -> dict[str, str]:
     # LinuxCNC INI files may repeat keys (HALFILE) and use '#' comments; take the last value.
-    parser = configparser.ConfigParser(strict=False, interpolation=None, inline_comment_prefixes=None,
-                                       comment_prefixes=("#", ";"))
+    parser = configparser.ConfigParser(
+        strict=False, interpolation=None, inline_comment_prefixes=None, comment_prefixes=("#", ";")
+    )
     parser.optionxform = str  # type: ignore[assignment,method-assign]
     with open(path, encoding="utf-8") as fh:
         parser.read_file(fh)

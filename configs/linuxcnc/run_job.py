@@ -25,8 +25,9 @@ import subprocess
 import sys
 import time
 
-import hal  # LinuxCNC's own hal module: this program runs under Debian's python3, not arsc-rt's venv
 import linuxcnc
+
+import hal  # LinuxCNC's own hal module: this program runs under Debian's python3, not arsc-rt's venv
 
 
 def main() -> int:
@@ -124,8 +125,11 @@ def main() -> int:
             sampler.terminate()
             sampler.wait()
     if result_path:
-        out = {"end": end, "errors": errors,
-               "machining_s": (t_end - t_start) if t_start is not None and t_end is not None else None}
+        out = {
+            "end": end,
+            "errors": errors,
+            "machining_s": (t_end - t_start) if t_start is not None and t_end is not None else None,
+        }
         tmp = result_path + ".tmp"
         with open(tmp, "w") as fh:
             json.dump(out, fh)

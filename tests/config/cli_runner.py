@@ -98,7 +98,11 @@ def run_fresh(argv: list[str], cwd: str) -> dict[str, Any]:
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         t0 = time.monotonic()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "arsc_rt", *argv], cwd=cwd, env=env, stdout=out, stderr=err,
+            [sys.executable, "-m", "arsc_rt", *argv],
+            cwd=cwd,
+            env=env,
+            stdout=out,
+            stderr=err,
             preexec_fn=_guard,
         )
         result = _measure(proc.pid, t0)

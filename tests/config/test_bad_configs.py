@@ -121,20 +121,36 @@ CASES = [
     Case("section-not-a-mapping", "timing", "5", _set("timing", 5)),
     Case("negative-period", "control.period_s", "-0.15", _set("control.period_s", -0.15)),
     Case("period-not-whole-samples", "control.period_s", "0.1513", _set("control.period_s", 0.1513)),
-    Case("pole-outside-unit-circle", "control.pole_cases[1]", "1.2", _set("control.pole_cases.1.1", {"r": 1.2, "times": 6})),
+    Case(
+        "pole-outside-unit-circle",
+        "control.pole_cases[1]",
+        "1.2",
+        _set("control.pole_cases.1.1", {"r": 1.2, "times": 6}),
+    ),
     Case("negative-pole-radius", "control.pole_cases[1][0].r", "-0.1", _set("control.pole_cases.1.0", {"r": -0.1})),
-    Case("wrong-pole-count", "control.pole_cases[1]", "6 poles", _set("control.pole_cases.1.1", {"r": 0.21, "times": 5})),
+    Case(
+        "wrong-pole-count", "control.pole_cases[1]", "6 poles", _set("control.pole_cases.1.1", {"r": 0.21, "times": 5})
+    ),
     Case("pole-case-not-defined", "control.pole_case", "9", _set("control.pole_case", 9)),
     Case("theta0-row-length", "model.theta0[0]", "[0.4724, 0.1583]", _set("model.theta0.0", [0.4724, 0.1583])),
     Case("adapt-shape", "model.adapt", "[[True, False]]", _set("model.adapt", [[True, False]])),
-    Case("direction-row-length", "model.directions[0][0]", "[1.0, 2.0]", _set("model.directions", [[[1.0, 2.0]], None])),
-    Case("direction-zero", "model.directions[1][0]", "[0.0, 0.0, 0.0]", _set("model.directions", [None, [[0.0, 0.0, 0.0]]])),
+    Case(
+        "direction-row-length", "model.directions[0][0]", "[1.0, 2.0]", _set("model.directions", [[[1.0, 2.0]], None])
+    ),
+    Case(
+        "direction-zero",
+        "model.directions[1][0]",
+        "[0.0, 0.0, 0.0]",
+        _set("model.directions", [None, [[0.0, 0.0, 0.0]]]),
+    ),
     Case("directions-count", "model.directions", "1 entries", _set("model.directions", [None])),
     Case("negative-entry-ramp", "setpoint.entry_ramp_s", "-2", _set("setpoint.entry_ramp_s", -2.0)),
     Case("gain-matrix-shape", "control.structure.Ky", "[['g31']]", _set("control.structure.Ky", [["g31"]])),
     Case("gain-name-twice", "control.structure", "['k']", _set("control.structure.Ke", [["k", 1.0]])),
     Case("regulated-out-of-range", "model.regulated[0]", "2", _set("model.regulated", [2])),
-    Case("unknown-channel", "measurement.outputs[0].channel", "'torque'", _set("measurement.outputs.0.channel", "torque")),
+    Case(
+        "unknown-channel", "measurement.outputs[0].channel", "'torque'", _set("measurement.outputs.0.channel", "torque")
+    ),
     Case("backend-without-its-section", "backend.serial", "'serial'", _set("backend.name", "serial")),
     Case("no-backend-section", "backend", "missing", _drop("backend")),
     Case("missing-required-section", "model", "missing", _drop("model")),
@@ -143,15 +159,32 @@ CASES = [
     Case("negative-sample-rate", "timing.sample_rate_hz", "-400", _set("timing.sample_rate_hz", -400)),
     Case("forgetting-above-one", "estimator.forgetting", "[0.9, 1.2]", _set("estimator.forgetting", [0.9, 1.2])),
     Case("forgetting-not-a-number", "estimator.forgetting", "'slow'", _set("estimator.forgetting", "slow")),
-    Case("feed-max-below-feed-min", "limits.feed_max_mm_min", "1000", _set("limits", {"feed_min_mm_min": 3000, "feed_max_mm_min": 1000})),
+    Case(
+        "feed-max-below-feed-min",
+        "limits.feed_max_mm_min",
+        "1000",
+        _set("limits", {"feed_min_mm_min": 3000, "feed_max_mm_min": 1000}),
+    ),
     Case("actuator-max-below-min", "actuator.max_v", "1", _set("actuator", {"min_v": 5.0, "max_v": 1.0})),
     Case("sinusoid-without-frequency", "setpoint.frequency_hz", "0.0", _set("setpoint", {"kind": "sinusoid"})),
-    Case("fault-kind", "backend.sim.faults[0].kind", "'boom'", _set("backend.sim.faults", [{"kind": "boom", "at_s": 1.0}])),
+    Case(
+        "fault-kind",
+        "backend.sim.faults[0].kind",
+        "'boom'",
+        _set("backend.sim.faults", [{"kind": "boom", "at_s": 1.0}]),
+    ),
     Case("yaml-syntax-error", "YAML syntax error at line", "'bad_indent: 1'", text="{job}   bad_indent: 1\n"),
     Case("empty-file", ".yaml", "empty file", text=""),
     Case("top-level-list", ".yaml", "a list", text="- measurement\n- model\n"),
-    Case("set-without-equals", "--set control.period_s:0.3", "'control.period_s:0.3'", args=("--set", "control.period_s:0.3")),
-    Case("set-empty-key-part", "--set control..period_s=1", "'control..period_s'", args=("--set", "control..period_s=1")),
+    Case(
+        "set-without-equals",
+        "--set control.period_s:0.3",
+        "'control.period_s:0.3'",
+        args=("--set", "control.period_s:0.3"),
+    ),
+    Case(
+        "set-empty-key-part", "--set control..period_s=1", "'control..period_s'", args=("--set", "control..period_s=1")
+    ),
     Case("set-bad-yaml-value", "--set control.period_s", "'[0.3'", args=("--set", "control.period_s=[0.3")),
     Case("set-list-index-out-of-range", "--set model.theta0.5.0", "'5'", args=("--set", "model.theta0.5.0=1")),
     Case("set-value-rejected-by-schema", "control.period_s", "-1", args=("--set", "control.period_s=-1")),
@@ -330,17 +363,29 @@ def _symlink_escape(job: Job, tmp: Path) -> None:
 
 
 BOMB_NOTE = "file: a billion-laughs alias bomb under job.material (9^9 strings)"
-BOMB_SET = "[" + ", ".join(
-    ["&a [1, 1, 1, 1, 1, 1, 1, 1, 1]"] + [f"&{c} [{', '.join([f'*{p}'] * 9)}]" for p, c in zip("abcdefgh", "bcdefghi")]
-) + "]"
+BOMB_SET = (
+    "["
+    + ", ".join(
+        ["&a [1, 1, 1, 1, 1, 1, 1, 1, 1]"]
+        + [f"&{c} [{', '.join([f'*{p}'] * 9)}]" for p, c in zip("abcdefgh", "bcdefghi")]
+    )
+    + "]"
+)
 
 SAFETY_CASES = [
     # -- the list, one by one
     Case("hard-limit-inf", "safety.hard_force_limit_n", "inf", _set("safety.hard_force_limit_n", math.inf)),
     Case("set-hard-limit-inf", "safety.hard_force_limit_n", "inf", args=("--set", "safety.hard_force_limit_n=.inf")),
     Case("hard-limit-below-setpoint", "safety.hard_force_limit_n", "140.0", _set("safety.hard_force_limit_n", 140.0)),
-    Case("hard-limit-within-margin", "safety.hard_force_limit_n", "20%", args=("--set", "safety.hard_force_limit_n=170")),
-    Case("hard-limit-at-setpoint", "safety.hard_force_limit_n", "setpoint.value 150", args=("--set", "safety.hard_force_limit_n=150")),
+    Case(
+        "hard-limit-within-margin", "safety.hard_force_limit_n", "20%", args=("--set", "safety.hard_force_limit_n=170")
+    ),
+    Case(
+        "hard-limit-at-setpoint",
+        "safety.hard_force_limit_n",
+        "setpoint.value 150",
+        args=("--set", "safety.hard_force_limit_n=150"),
+    ),
     Case("hard-limit-case-setpoint", "control.pole_cases[9].set", "safety.hard_force_limit_n", _case_raises_setpoint),
     Case("actuator-max-inf", "actuator.max_v", "inf", _set("actuator.max_v", math.inf)),
     Case("set-actuator-max-inf", "actuator.max_v", "inf", args=("--set", "actuator.max_v=.inf")),
@@ -348,8 +393,14 @@ SAFETY_CASES = [
     Case("set-actuator-min-5", "actuator.min_v", "5", args=("--set", "actuator.min_v=5")),
     Case("actuator-range-excludes-stop", "actuator.max_v", "-1.0", _set("actuator", {"min_v": -10.0, "max_v": -1.0})),
     Case("manual-outside-limits", "actuator.manual_v", "12.0", _set("actuator.manual_v", 12.0)),
-    Case("duplicate-safety-section", "safety", "twice", text=_dup_safety(), note='file: two safety: sections'),
-    Case("duplicate-nested-key", "safety.hard_force_limit_n", "twice", text=_dup_nested(), note='file: safety.hard_force_limit_n written twice'),
+    Case("duplicate-safety-section", "safety", "twice", text=_dup_safety(), note="file: two safety: sections"),
+    Case(
+        "duplicate-nested-key",
+        "safety.hard_force_limit_n",
+        "twice",
+        text=_dup_nested(),
+        note="file: safety.hard_force_limit_n written twice",
+    ),
     Case("serial-safe-command", "backend.serial.safe_command_v", "2.0", _serial_backend(2.0)),
     Case("set-can-safe-command", "backend.can.safe_command_v", "-1", args=("--set", "backend.can.safe_command_v=-1")),
     Case("force-channel-typo", "safety.force_channel", "'forse_n'", _set("safety.force_channel", "forse_n")),
@@ -359,10 +410,28 @@ SAFETY_CASES = [
     Case("flow-list-under-1mb", "job.material", "100,000 values", content=_flow_list_under_1mb, fresh=True),
     Case("file-over-1mb", "job.yaml", "larger than 1,048,576 bytes", content=_big_file),
     # libyaml's own limit (1,000 flow levels) answers first: a syntax error naming the line of job.material.
-    Case("nesting-20000-flow", "material: [[[", "exceeded maximum nesting depth", text=_deep_flow(), note='file: job.material = a list nested 20,000 deep', fresh=True),
-    Case("nesting-20000-map", "job.material.k.k", "deeper than 32 levels", text=_deep_map(), note='file: job.material = a mapping nested 20,000 deep', fresh=True),
-    Case("set-deep-nesting", "--set job.material", "exceeded maximum nesting depth",
-         args=("--set", "job.material=" + "[" * 20000 + "]" * 20000)),
+    Case(
+        "nesting-20000-flow",
+        "material: [[[",
+        "exceeded maximum nesting depth",
+        text=_deep_flow(),
+        note="file: job.material = a list nested 20,000 deep",
+        fresh=True,
+    ),
+    Case(
+        "nesting-20000-map",
+        "job.material.k.k",
+        "deeper than 32 levels",
+        text=_deep_map(),
+        note="file: job.material = a mapping nested 20,000 deep",
+        fresh=True,
+    ),
+    Case(
+        "set-deep-nesting",
+        "--set job.material",
+        "exceeded maximum nesting depth",
+        args=("--set", "job.material=" + "[" * 20000 + "]" * 20000),
+    ),
     Case("random-bytes", "job.yaml", "not UTF-8", content=_random_bytes, fresh=True),
     Case("latin-1-file", "job.yaml", "byte 0xe9", content=_latin1),
     Case("sample-rate-inf", "timing.sample_rate_hz", "inf", _set("timing.sample_rate_hz", math.inf)),
@@ -381,7 +450,9 @@ SAFETY_CASES = [
     Case("record-dir-full", "record.dir", "is full", args=("--set", "record.dir={full}/runs")),
     Case("record-dir-is-a-file", "record.dir", "expected a directory", args=("--set", "record.dir=job.yaml/runs")),
     Case("scale-string", "measurement.outputs[0].scale", "'150'", _set("measurement.outputs.0.scale", "150")),
-    Case("set-scale-string", "measurement.outputs[0].scale", "'150'", args=("--set", "measurement.outputs.0.scale='150'")),
+    Case(
+        "set-scale-string", "measurement.outputs[0].scale", "'150'", args=("--set", "measurement.outputs.0.scale='150'")
+    ),
     Case("period-true", "control.period_s", "True", _set("control.period_s", True)),
     Case("set-period-true", "control.period_s", "True", args=("--set", "control.period_s=true")),
     Case("set-ring-true", "timing.ring_samples", "True", args=("--set", "timing.ring_samples=true")),
@@ -393,31 +464,104 @@ SAFETY_CASES = [
     Case("name-nul", "job.name", "'a\\x00b'", _set("job.name", "a\x00b")),
     Case("name-hidden", "job.name", "'.x'", _set("job.name", ".x")),
     Case("name-symlink-escape", "job.name", "'escape'", _symlink_escape),
-    Case("initial-design-fails", "control", "initial design", args=("--set", "model.theta0=[[1e300,1e300,1e300],[1e300,1e300,1e300]]")),
-    Case("sampler-cpu-huge", "timing.realtime.sampler_cpu", "1099511627776",
-         args=("--set", "timing.realtime.sampler_cpu=1099511627776")),
+    Case(
+        "initial-design-fails",
+        "control",
+        "initial design",
+        args=("--set", "model.theta0=[[1e300,1e300,1e300],[1e300,1e300,1e300]]"),
+    ),
+    Case(
+        "sampler-cpu-huge",
+        "timing.realtime.sampler_cpu",
+        "1099511627776",
+        args=("--set", "timing.realtime.sampler_cpu=1099511627776"),
+    ),
     Case("sim-seed-negative", "backend.sim.seed", "-1", args=("--set", "backend.sim.seed=-1")),
-    Case("value-range-reversed", "backend.serial.value_range", "[5, 1]", _serial_backend(0.0),
-         args=("--set", "backend.serial.value_range=[5, 1]")),
-    Case("can-without-command-frame", "backend.can.command", "missing",
-         _set("backend", {"name": "can", "can": {"signals": {"force_n": {"arbitration_id": 256}}}})),
-    Case("set-duplicate-key", "--set safety.hard_force_limit_n", "twice",
-         args=("--set", "safety={hard_force_limit_n: 300, hard_force_limit_n: 5}")),
-    Case("recursive-alias", "job.material[0]", "recursive alias", text="{job}job:\n  material: &r [*r]\n", note="file: job.material: &r [*r]"),
-    Case("complex-key", "job", "plain keys", text="{job}job:\n  ? [a, b]\n  : 1\n", note="file: a list [a, b] as a key of job"),
+    Case(
+        "value-range-reversed",
+        "backend.serial.value_range",
+        "[5, 1]",
+        _serial_backend(0.0),
+        args=("--set", "backend.serial.value_range=[5, 1]"),
+    ),
+    Case(
+        "can-without-command-frame",
+        "backend.can.command",
+        "missing",
+        _set("backend", {"name": "can", "can": {"signals": {"force_n": {"arbitration_id": 256}}}}),
+    ),
+    Case(
+        "set-duplicate-key",
+        "--set safety.hard_force_limit_n",
+        "twice",
+        args=("--set", "safety={hard_force_limit_n: 300, hard_force_limit_n: 5}"),
+    ),
+    Case(
+        "recursive-alias",
+        "job.material[0]",
+        "recursive alias",
+        text="{job}job:\n  material: &r [*r]\n",
+        note="file: job.material: &r [*r]",
+    ),
+    Case(
+        "complex-key",
+        "job",
+        "plain keys",
+        text="{job}job:\n  ? [a, b]\n  : 1\n",
+        note="file: a list [a, b] as a key of job",
+    ),
     # -- simulate refuses the same jobs before it writes anything
-    Case("simulate-name-dot-dot", "job.name", "'../../x'", args=("--set", "job.name=../../x"), command="simulate", fresh=True),
-    Case("simulate-name-absolute", "job.name", "'/tmp/arsc-escape'", args=("--set", "job.name=/tmp/arsc-escape"),
-         command="simulate"),
-    Case("simulate-hard-limit-inf", "safety.hard_force_limit_n", "inf", args=("--set", "safety.hard_force_limit_n=.inf"),
-         command="simulate"),
+    Case(
+        "simulate-name-dot-dot",
+        "job.name",
+        "'../../x'",
+        args=("--set", "job.name=../../x"),
+        command="simulate",
+        fresh=True,
+    ),
+    Case(
+        "simulate-name-absolute",
+        "job.name",
+        "'/tmp/arsc-escape'",
+        args=("--set", "job.name=/tmp/arsc-escape"),
+        command="simulate",
+    ),
+    Case(
+        "simulate-hard-limit-inf",
+        "safety.hard_force_limit_n",
+        "inf",
+        args=("--set", "safety.hard_force_limit_n=.inf"),
+        command="simulate",
+    ),
     Case("simulate-min-5", "actuator.min_v", "5", args=("--set", "actuator.min_v=5"), command="simulate"),
     Case("simulate-setpoint-nan", "setpoint.value", "nan", _set("setpoint.value", math.nan), command="simulate"),
-    Case("simulate-ring-1e11", "timing.ring_samples", "MiB", args=("--set", "timing.ring_samples=100000000000"),
-         command="simulate"),
-    Case("simulate-alias-bomb", "job.material", "100,000 values", text=_bomb(), note=BOMB_NOTE, command="simulate", fresh=True),
-    Case("simulate-duplicate-safety", "safety", "twice", text=_dup_safety(), note='file: two safety: sections', command="simulate"),
-    Case("simulate-read-only", "record.dir", "takes no new files", args=("--set", "record.dir={ro}"), command="simulate"),
+    Case(
+        "simulate-ring-1e11",
+        "timing.ring_samples",
+        "MiB",
+        args=("--set", "timing.ring_samples=100000000000"),
+        command="simulate",
+    ),
+    Case(
+        "simulate-alias-bomb",
+        "job.material",
+        "100,000 values",
+        text=_bomb(),
+        note=BOMB_NOTE,
+        command="simulate",
+        fresh=True,
+    ),
+    Case(
+        "simulate-duplicate-safety",
+        "safety",
+        "twice",
+        text=_dup_safety(),
+        note="file: two safety: sections",
+        command="simulate",
+    ),
+    Case(
+        "simulate-read-only", "record.dir", "takes no new files", args=("--set", "record.dir={ro}"), command="simulate"
+    ),
     Case("simulate-symlink-escape", "job.name", "'escape'", _symlink_escape, command="simulate"),
 ]
 
@@ -506,14 +650,20 @@ def test_acceptance_every_bad_config_exits_2_with_one_line_within_bounds(
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
     proc = subprocess.run(
-        [sys.executable, "-m", "tests.config.cli_runner"], input=json.dumps(runs), cwd=REPO, env=env,
-        capture_output=True, text=True, timeout=600, check=False,
+        [sys.executable, "-m", "tests.config.cli_runner"],
+        input=json.dumps(runs),
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads(proc.stdout)
     table = []
     failures = []
-    for case, run, config, res in zip(cases, runs, configs, results, strict=True):
+    for case, _run, config, res in zip(cases, runs, configs, results, strict=True):
         lines = res["stderr"].splitlines()
         line = lines[0] if lines else ""
         problems = []
@@ -532,19 +682,28 @@ def test_acceptance_every_bad_config_exits_2_with_one_line_within_bounds(
         if res["maxrss_mb"] > BOUND_MB:
             problems.append(f"peak RSS {res['maxrss_mb']:.0f} MB")
         # Nothing written: no run directory, no record (the symlink case keeps what it built).
-        left = [p for p in files_in(config.parent) if p != config and not p.is_relative_to(config.parent / "runs")
-                and not p.is_relative_to(config.parent / "outside")]
+        left = [
+            p
+            for p in files_in(config.parent)
+            if p != config
+            and not p.is_relative_to(config.parent / "runs")
+            and not p.is_relative_to(config.parent / "outside")
+        ]
         if left or any((config.parent / "outside").glob("*")):
             problems.append(f"left files {left}")
         if problems:
             failures.append(f"{case.id}: {'; '.join(problems)}: {res['stderr'][:400]!r}")
-        table.append((case.id, case.command, _how(case), case.key, res["code"], res["wall_s"], res["cpu_s"], res["maxrss_mb"]))
+        table.append(
+            (case.id, case.command, _how(case), case.key, res["code"], res["wall_s"], res["cpu_s"], res["maxrss_mb"])
+        )
     report = tmp_path.parent / "bad_config_table.md"
     rows = ["| case | command | how injected | key named | exit | wall s | CPU s | RSS MB |", "|---" * 8 + "|"]
     rows += [f"| {r[0]} | {r[1]} | {r[2]} | `{r[3]}` | {r[4]} | {r[5]:.2f} | {r[6]:.2f} | {r[7]:.0f} |" for r in table]
     report.write_text("\n".join(rows) + "\n", encoding="utf-8")
-    print(f"\n{len(table)} bad configs: max wall {max(r[5] for r in table):.2f} s, max CPU {max(r[6] for r in table):.2f} s, "
-          f"max RSS {max(r[7] for r in table):.0f} MB; table: {report}")
+    print(
+        f"\n{len(table)} bad configs: max wall {max(r[5] for r in table):.2f} s, max CPU {max(r[6] for r in table):.2f} s, "
+        f"max RSS {max(r[7] for r in table):.0f} MB; table: {report}"
+    )
     assert not failures, "\n".join(failures)
     assert {p for p in _outside_probe() if p.exists()} == before
     ids = {case.id for case in cases}

@@ -179,7 +179,9 @@ def test_set_override_into_an_absent_section() -> None:
 
 
 def test_set_override_is_validated_like_the_file() -> None:
-    with pytest.raises(ConfigError, match=r"control\.pole_case: got 9; expected one of the keys of control\.pole_cases"):
+    with pytest.raises(
+        ConfigError, match=r"control\.pole_case: got 9; expected one of the keys of control\.pole_cases"
+    ):
         load_job(REFERENCE, ["control.pole_case=9"])
     with pytest.raises(ConfigError, match=r"--set model\.theta0\.7\.0: got index '7'"):
         load_job(REFERENCE, ["model.theta0.7.0=1"])
@@ -189,7 +191,17 @@ def test_set_through_the_command_line(tmp_path: Path) -> None:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
     proc = subprocess.run(
-        [sys.executable, "-m", "arsc_rt", "check", str(REFERENCE), "--set", "control.pole_case=4", "--set", "job.name=x"],
+        [
+            sys.executable,
+            "-m",
+            "arsc_rt",
+            "check",
+            str(REFERENCE),
+            "--set",
+            "control.pole_case=4",
+            "--set",
+            "job.name=x",
+        ],
         cwd=tmp_path,
         env=env,
         check=False,

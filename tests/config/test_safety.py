@@ -197,7 +197,10 @@ def test_safety_changes_sees_the_backend_value_range() -> None:
 
 # ------------------------------------------------------------------------ bounded loading
 def test_merge_keys_are_not_duplicates() -> None:
-    assert load_text("base: &b {a: 1, c: 2}\nx:\n  <<: *b\n  a: 3\n") == {"base": {"a": 1, "c": 2}, "x": {"a": 3, "c": 2}}
+    assert load_text("base: &b {a: 1, c: 2}\nx:\n  <<: *b\n  a: 3\n") == {
+        "base": {"a": 1, "c": 2},
+        "x": {"a": 3, "c": 2},
+    }
 
 
 def test_integer_and_string_keys_differ_but_repeats_do_not() -> None:

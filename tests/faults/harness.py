@@ -50,12 +50,24 @@ class Daemon:
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         if self.nsock is not None:
             env.update(NOTIFY_SOCKET=self.nsock.path, WATCHDOG_USEC=str(int(WATCHDOG_S * 1e6)))
-        args = [sys.executable, "-m", "tests.faults.inject", self.spec, "--", "run", str(self.job),
-                "--out", str(self.out), "--log", "json", "--duration-s", str(self.duration_s)]
+        args = [
+            sys.executable,
+            "-m",
+            "tests.faults.inject",
+            self.spec,
+            "--",
+            "run",
+            str(self.job),
+            "--out",
+            str(self.out),
+            "--log",
+            "json",
+            "--duration-s",
+            str(self.duration_s),
+        ]
         for s in self.sets:
             args += ["--set", s]
-        self.proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True)
+        self.proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
         return self

@@ -43,8 +43,9 @@ def tmpfs(path: Path, size: str, *options: str) -> Iterator[Path]:
 
 
 def run_cli(*args: str, timeout: float = 30) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "arsc_rt", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "arsc_rt", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def assert_one_line(proc: subprocess.CompletedProcess[str], code: int, *words: str) -> None:
@@ -82,8 +83,10 @@ def test_a_full_disk_mid_run_faults_with_feed_hold_and_still_leaves_a_summary(tm
         summary = d.summary  # written into the space reserved for it
         assert summary["final_state"] == "FAULT" and summary["fault"]["reason"] == "record_failed"
         assert summary["last_command_v"] == summary["safe_command_v"]
-        print(f"\nFIGURES tmpfs full disk: fault at t={summary['machining_time_s']:.2f} s, "
-              f"summary {(disk / 'run' / 'summary.json').stat().st_size} bytes")
+        print(
+            f"\nFIGURES tmpfs full disk: fault at t={summary['machining_time_s']:.2f} s, "
+            f"summary {(disk / 'run' / 'summary.json').stat().st_size} bytes"
+        )
 
 
 # -- reload -------------------------------------------------------------------------------------
@@ -144,20 +147,42 @@ def test_a_reload_that_changes_a_safety_value_is_refused_whole_with_the_reason(t
 
 # -- start-up errors -------------------------------------------------------------------------------
 def test_a_serial_port_that_does_not_exist_is_one_line_exit_2_and_no_run_folder(tmp_path):
-    proc = run_cli("run", str(HIL_SERIAL), "--set", f"backend.serial.port={tmp_path}/ttyNONE",
-                   "--set", "timing.sampler=thread", "--out", str(tmp_path / "run"), "--duration-s", "2")
+    proc = run_cli(
+        "run",
+        str(HIL_SERIAL),
+        "--set",
+        f"backend.serial.port={tmp_path}/ttyNONE",
+        "--set",
+        "timing.sampler=thread",
+        "--out",
+        str(tmp_path / "run"),
+        "--duration-s",
+        "2",
+    )
     assert_one_line(proc, EXIT_CONFIG, "backend.serial.port")
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.parametrize("sets, key", [
-    (("backend.can.interface=socketcan", "backend.can.channel=nosuchcan0"), "backend.can.channel"),
-    (("backend.can.interface=nosuchbus",), "backend.can.interface"),
-])
+@pytest.mark.parametrize(
+    "sets, key",
+    [
+        (("backend.can.interface=socketcan", "backend.can.channel=nosuchcan0"), "backend.can.channel"),
+        (("backend.can.interface=nosuchbus",), "backend.can.interface"),
+    ],
+)
 def test_a_can_interface_that_does_not_exist_is_one_line_exit_2(tmp_path, sets, key):
     args = [a for s in sets for a in ("--set", s)]
-    proc = run_cli("run", str(HIL_CAN), *args, "--set", "timing.sampler=thread", "--out", str(tmp_path / "run"),
-                   "--duration-s", "2")
+    proc = run_cli(
+        "run",
+        str(HIL_CAN),
+        *args,
+        "--set",
+        "timing.sampler=thread",
+        "--out",
+        str(tmp_path / "run"),
+        "--duration-s",
+        "2",
+    )
     assert_one_line(proc, EXIT_CONFIG, key)
     assert not (tmp_path / "run").exists()
 
@@ -166,8 +191,9 @@ def test_a_can_interface_that_does_not_exist_is_one_line_exit_2(tmp_path, sets, 
 # no files is refused as bad input, exit 2, before anything is created.
 def test_a_read_only_record_folder_is_one_line_exit_2_and_nothing_written(tmp_path):
     with tmpfs(tmp_path / "ro", "64k", "ro") as ro:
-        proc = run_cli("run", str(CUTTING), "--set", "timing.sampler=thread", "--out", str(ro / "run"),
-                       "--duration-s", "2")
+        proc = run_cli(
+            "run", str(CUTTING), "--set", "timing.sampler=thread", "--out", str(ro / "run"), "--duration-s", "2"
+        )
         assert_one_line(proc, EXIT_CONFIG, "record folder", "Read-only")
         assert os.listdir(ro) == []
 
@@ -180,7 +206,8 @@ def test_a_record_folder_full_at_start_is_one_line_exit_2_and_no_half_written_fo
             while True:
                 os.write(fd, b"x" * 1024)
         os.close(fd)
-        proc = run_cli("run", str(CUTTING), "--set", "timing.sampler=thread", "--out", str(disk / "run"),
-                       "--duration-s", "2")
+        proc = run_cli(
+            "run", str(CUTTING), "--set", "timing.sampler=thread", "--out", str(disk / "run"), "--duration-s", "2"
+        )
         assert_one_line(proc, EXIT_CONFIG, "record folder", "No space left")
         assert os.listdir(disk) == ["filler"]

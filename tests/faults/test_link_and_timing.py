@@ -70,15 +70,36 @@ def test_the_overrun_log_is_rate_limited_with_counts():
 def test_a_sample_rate_the_host_cannot_keep_faults_on_its_overrun_budget(tmp_path, mode):
     t0 = time.monotonic()
     proc = subprocess.run(
-        [sys.executable, "-m", "arsc_rt", "run", str(CUTTING), "--set", "timing.sample_rate_hz=1e6",
-         "--set", "timing.ring_samples=600000", "--set", f"timing.sampler={mode}", "--duration-s", "60",
-         "--out", str(tmp_path / "run"), "--log", "json"],
-        cwd=ROOT, capture_output=True, text=True, timeout=60,
+        [
+            sys.executable,
+            "-m",
+            "arsc_rt",
+            "run",
+            str(CUTTING),
+            "--set",
+            "timing.sample_rate_hz=1e6",
+            "--set",
+            "timing.ring_samples=600000",
+            "--set",
+            f"timing.sampler={mode}",
+            "--duration-s",
+            "60",
+            "--out",
+            str(tmp_path / "run"),
+            "--log",
+            "json",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     wall_s = time.monotonic() - t0
     lines = proc.stderr.splitlines()
-    print(f"\nFIGURES 1e6 Hz {mode}: exit {proc.returncode}, {wall_s:.2f} s, {len(lines)} log lines, "
-          f"{sum('overrun' in x for x in lines)} overrun lines")
+    print(
+        f"\nFIGURES 1e6 Hz {mode}: exit {proc.returncode}, {wall_s:.2f} s, {len(lines)} log lines, "
+        f"{sum('overrun' in x for x in lines)} overrun lines"
+    )
     if proc.returncode == 2:  # refused by validation: one line naming the key
         assert len(lines) == 1 and "timing.sample_rate_hz" in lines[0], lines
         return

@@ -108,6 +108,8 @@ def test_a_racy_read_then_clear_mailbox_is_caught_by_the_same_check():
 
 def test_the_gain_task_collects_through_the_locked_mailbox(fast_switching):
     task = GainTask(lambda request: request, budget_s=1.0, control_period_s=0.1)
-    taken, replaced = hammer(lambda i: task._mailbox.post(GainOutcome(i, i, 0.0)),
-                             lambda: (lambda o: None if o is None else o.step_index)(task.collect(0)))
+    taken, replaced = hammer(
+        lambda i: task._mailbox.post(GainOutcome(i, i, 0.0)),
+        lambda: (lambda o: None if o is None else o.step_index)(task.collect(0)),
+    )
     assert sorted(taken + [r.step_index for r in replaced]) == list(range(1, N + 1))

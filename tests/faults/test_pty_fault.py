@@ -23,8 +23,12 @@ pytestmark = pytest.mark.timeout(60)
 def test_an_estimator_fault_puts_the_safe_command_last_on_the_wire(tmp_path, mode):
     cfg, _ = load_job(HIL_SERIAL)
     with SerialDaqSim(cfg) as daq:
-        with Daemon(tmp_path / "run", spec="estimator:raise:10", job=HIL_SERIAL,
-                    sets=(f"backend.serial.port={daq.port}", f"timing.sampler={mode}")) as d:
+        with Daemon(
+            tmp_path / "run",
+            spec="estimator:raise:10",
+            job=HIL_SERIAL,
+            sets=(f"backend.serial.port={daq.port}", f"timing.sampler={mode}"),
+        ) as d:
             d.finish()
         received = list(daq.commands)
     assert d.returncode == 3, d.other[-10:]
@@ -35,9 +39,11 @@ def test_an_estimator_fault_puts_the_safe_command_last_on_the_wire(tmp_path, mod
     assert received and max(received) > safe_v + 0.5  # the drive was commanded above the safe value
     assert received[-1] == pytest.approx(safe_v, abs=1e-3)
     hold = [e for e in d.named("feed_hold") if e.get("written")][0]
-    print(f"\nFIGURES pty {mode}: {len(received)} commands on the wire, last {received[-1]:.3f} V "
-          f"(safe {safe_v} V, max before {max(received):.2f} V), hold {1e3 * (event_s(hold) - event_s(fault)):.1f} ms "
-          f"after the fault, {(hold['ring_count'] - fault['at_sample']) / 60:.2f} periods")
+    print(
+        f"\nFIGURES pty {mode}: {len(received)} commands on the wire, last {received[-1]:.3f} V "
+        f"(safe {safe_v} V, max before {max(received):.2f} V), hold {1e3 * (event_s(hold) - event_s(fault)):.1f} ms "
+        f"after the fault, {(hold['ring_count'] - fault['at_sample']) / 60:.2f} periods"
+    )
 
 
 def test_a_stopped_parent_makes_the_sampler_process_hold_the_feed_on_its_own(tmp_path):
@@ -56,8 +62,12 @@ def test_a_stopped_parent_makes_the_sampler_process_hold_the_feed_on_its_own(tmp
     cfg, _ = load_job(HIL_SERIAL)
     period_s = cfg.control.period_s
     with SerialDaqSim(cfg) as daq:
-        with Daemon(tmp_path / "run", job=HIL_SERIAL, notify=False,
-                    sets=(f"backend.serial.port={daq.port}", "timing.sampler=process")) as d:
+        with Daemon(
+            tmp_path / "run",
+            job=HIL_SERIAL,
+            notify=False,
+            sets=(f"backend.serial.port={daq.port}", "timing.sampler=process"),
+        ) as d:
             d.wait_event("mode_change", new="AUTO")
             time.sleep(0.6)
             before_v = daq.command_v
@@ -75,5 +85,7 @@ def test_a_stopped_parent_makes_the_sampler_process_hold_the_feed_on_its_own(tmp
     safe_v = d.summary["safe_command_v"][0]
     assert before_v > safe_v + 0.5
     assert during_v == pytest.approx(safe_v, abs=1e-3)
-    print(f"\nFIGURES parent SIGSTOP: drive {before_v:.2f} V before, {during_v:.3f} V while the parent was stopped "
-          f"(held after {fault['quiet_periods']} periods without a command, {fault['stalled_s']} s)")
+    print(
+        f"\nFIGURES parent SIGSTOP: drive {before_v:.2f} V before, {during_v:.3f} V while the parent was stopped "
+        f"(held after {fault['quiet_periods']} periods without a command, {fault['stalled_s']} s)"
+    )

@@ -66,10 +66,8 @@ def assert_watchdog_stopped_at_the_fault(d: Daemon, fault_wall_s: float) -> dict
     return {"pings_before": len(before), "pings_after": len(after), "status": texts[first]}
 
 
-@pytest.mark.parametrize("name, mode, spec, sig, reason, task, kind", CASES,
-                         ids=[f"{c[1]}-{c[0]}" for c in CASES])
-def test_a_task_fault_ends_in_fault_with_feed_hold_and_no_watchdog(tmp_path, name, mode, spec, sig, reason,
-                                                                   task, kind):
+@pytest.mark.parametrize("name, mode, spec, sig, reason, task, kind", CASES, ids=[f"{c[1]}-{c[0]}" for c in CASES])
+def test_a_task_fault_ends_in_fault_with_feed_hold_and_no_watchdog(tmp_path, name, mode, spec, sig, reason, task, kind):
     with Daemon(tmp_path / "run", spec=spec, sets=(f"timing.sampler={mode}",)) as d:
         sent_s = None
         if sig is not None:

@@ -105,8 +105,12 @@ def test_config_build_and_runtime_name_no_backend() -> None:
     places = [ROOT / "arsc_rt" / "config" / f for f in ("schema.py", "loader.py", "semantic.py", "preflight.py")]
     places += [ROOT / "arsc_rt" / "runtime" / f for f in ("build.py", "engine.py", "procsampler.py")]
     rx = re.compile(pattern)
-    hits = [f"{p.name}:{i}" for p in places for i, line in enumerate(p.read_text().splitlines(), 1)
-            if rx.search(line) and not line.lstrip().startswith("#")]
+    hits = [
+        f"{p.name}:{i}"
+        for p in places
+        for i, line in enumerate(p.read_text().splitlines(), 1)
+        if rx.search(line) and not line.lstrip().startswith("#")
+    ]
     # (The schema's default backend name is the one allowed mention.)
     assert [h for h in hits if not h.startswith("schema.py")] == []
     assert len([h for h in hits if h.startswith("schema.py")]) <= 1
@@ -127,8 +131,13 @@ def test_an_unknown_backend_is_one_error_naming_it(name: str) -> None:
 
 
 def test_an_unknown_backend_in_a_job_is_one_line_and_exit_2() -> None:
-    p = subprocess.run([*ARSC_RT, "check", str(REFERENCE), "--set", "backend.name=modbus"],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    p = subprocess.run(
+        [*ARSC_RT, "check", str(REFERENCE), "--set", "backend.name=modbus"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "backend.name" in lines[0] and "'modbus'" in lines[0]
@@ -183,8 +192,9 @@ def build_wheel(wheel_directory, config_settings=None, metadata_directory=None):
 
 
 def _pip(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "pip", "--disable-pip-version-check", *args],
-                          capture_output=True, text=True, timeout=180)
+    return subprocess.run(
+        [sys.executable, "-m", "pip", "--disable-pip-version-check", *args], capture_output=True, text=True, timeout=180
+    )
 
 
 @pytest.fixture(scope="module")
@@ -195,8 +205,10 @@ def tiny_package(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     (src / "arsc_tiny" / "drive.py").write_text(textwrap.dedent(TINY_BACKEND))
     (src / "tinybuild.py").write_text(textwrap.dedent(BUILD_BACKEND))
     (src / "entry_points.txt").write_text(
-        "[arsc_rt.backends]\ntiny = arsc_tiny.drive:TinyDrive\nbroken = arsc_tiny_not_installed.drive:Nope\n")
-    (src / "pyproject.toml").write_text(textwrap.dedent('''
+        "[arsc_rt.backends]\ntiny = arsc_tiny.drive:TinyDrive\nbroken = arsc_tiny_not_installed.drive:Nope\n"
+    )
+    (src / "pyproject.toml").write_text(
+        textwrap.dedent("""
         [build-system]
         requires = []
         build-backend = "tinybuild"
@@ -205,7 +217,8 @@ def tiny_package(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         [project]
         name = "arsc_tiny_backend"
         version = "0.1"
-    '''))
+    """)
+    )
     p = _pip("install", "--no-deps", "--no-build-isolation", "--no-index", str(src))
     assert p.returncode == 0, p.stdout + p.stderr
     try:
@@ -215,14 +228,27 @@ def tiny_package(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 
 
 def _job(*extra: str) -> list[str]:
-    return [str(REFERENCE), "--set", "backend.name=tiny", "--set", "backend.tiny={tool: 7}",
-            "--set", "run.duration_s=4", *extra]
+    return [
+        str(REFERENCE),
+        "--set",
+        "backend.name=tiny",
+        "--set",
+        "backend.tiny={tool: 7}",
+        "--set",
+        "run.duration_s=4",
+        *extra,
+    ]
 
 
 def test_a_third_party_backend_runs_a_job_through_its_entry_point(tiny_package: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    p = subprocess.run([*ARSC_RT, "simulate", *_job(), "--out", str(out), "--no-figures"],
-                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    p = subprocess.run(
+        [*ARSC_RT, "simulate", *_job(), "--out", str(out), "--no-figures"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     assert "FINALIZED" in p.stdout
     rows = (out / "steps.csv").read_text().splitlines()
@@ -233,17 +259,26 @@ def test_a_third_party_backend_runs_a_job_through_its_entry_point(tiny_package: 
 
 
 def test_the_third_party_section_is_validated_by_its_own_model(tiny_package: Path, tmp_path: Path) -> None:
-    p = subprocess.run([*ARSC_RT, "check", *_job("--set", "backend.tiny.time_constant_s=-1")],
-                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    p = subprocess.run(
+        [*ARSC_RT, "check", *_job("--set", "backend.tiny.time_constant_s=-1")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "backend.tiny.time_constant_s" in lines[0] and "-1" in lines[0]
 
 
-def test_a_registered_backend_whose_module_is_missing_is_one_line_naming_it(tiny_package: Path,
-                                                                            tmp_path: Path) -> None:
-    p = subprocess.run([*ARSC_RT, "check", str(REFERENCE), "--set", "backend.name=broken"],
-                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+def test_a_registered_backend_whose_module_is_missing_is_one_line_naming_it(tiny_package: Path, tmp_path: Path) -> None:
+    p = subprocess.run(
+        [*ARSC_RT, "check", str(REFERENCE), "--set", "backend.name=broken"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "'broken'" in lines[0] and "Traceback" not in p.stderr
@@ -256,15 +291,28 @@ def _children(pid: int) -> list[int]:
 
 @pytest.mark.parametrize("mode", ["process", "thread"])
 def test_sigterm_from_the_host_of_a_host_stopped_backend_is_an_orderly_stop(
-        tiny_package: Path, tmp_path: Path, mode: str) -> None:
+    tiny_package: Path, tmp_path: Path, mode: str
+) -> None:
     """The tiny backend says its host stops it with SIGTERM: the daemon ends FINALIZED, exit 0.
 
     In process mode the signal goes to the sampler process alone; in thread mode to the daemon.
     """
     out = tmp_path / "rt"
-    proc = subprocess.Popen([*ARSC_RT, "run", *_job("--set", f"timing.sampler={mode}", "--set",
-                                                    "run.duration_s=0"), "--duration-s", "30", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    proc = subprocess.Popen(
+        [
+            *ARSC_RT,
+            "run",
+            *_job("--set", f"timing.sampler={mode}", "--set", "run.duration_s=0"),
+            "--duration-s",
+            "30",
+            "--out",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
     try:
         deadline = time.monotonic() + 60
         steps = out / "steps.csv"

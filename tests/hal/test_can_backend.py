@@ -49,7 +49,9 @@ def backend(channel: str) -> Iterator[CanBackend]:
 
 
 def _sample(force_n: float, position_mm: float) -> can.Message:
-    data = round(force_n * 1000).to_bytes(4, "little", signed=True) + round(position_mm * 1000).to_bytes(4, "little", signed=True)
+    data = round(force_n * 1000).to_bytes(4, "little", signed=True) + round(position_mm * 1000).to_bytes(
+        4, "little", signed=True
+    )
     return can.Message(arbitration_id=0x100, data=data, is_extended_id=False)
 
 
@@ -77,16 +79,27 @@ def test_read_waits_for_the_next_frame_from_the_emulator(channel: str) -> None:
 
 def test_channels_split_over_frames_with_offset_and_unsigned_fields(raw_bus: can.BusABC, channel: str) -> None:
     signals = {
-        "force_n": {"arbitration_id": 0x181, "start_byte": 2, "length": 2, "signed": False, "scale": 0.1, "offset": -100.0},
+        "force_n": {
+            "arbitration_id": 0x181,
+            "start_byte": 2,
+            "length": 2,
+            "signed": False,
+            "scale": 0.1,
+            "offset": -100.0,
+        },
         "position_mm": {"arbitration_id": 0x18FF0001, "start_byte": 0, "length": 4, "signed": True, "scale": 0.01},
     }
     command = {"arbitration_id": 0x201, "start_byte": 1, "length": 2, "signed": True, "scale": 0.01}
     backend = CanBackend(_section(channel, signals=signals, command=command), sample_period_s=PERIOD_S)
     with backend:
-        raw_bus.send(can.Message(arbitration_id=0x181, data=b"\x00\x00" + (1500).to_bytes(2, "little"), is_extended_id=False))
+        raw_bus.send(
+            can.Message(arbitration_id=0x181, data=b"\x00\x00" + (1500).to_bytes(2, "little"), is_extended_id=False)
+        )
         first = backend.read()
         assert first.values[0] == pytest.approx(50.0) and math.isnan(first.values[1])  # nan until first received
-        raw_bus.send(can.Message(arbitration_id=0x18FF0001, data=(-1234).to_bytes(4, "little", signed=True), is_extended_id=True))
+        raw_bus.send(
+            can.Message(arbitration_id=0x18FF0001, data=(-1234).to_bytes(4, "little", signed=True), is_extended_id=True)
+        )
         assert backend.read().values == pytest.approx((50.0, -12.34))
         backend.write([3.3])
         msgs = [m for m in iter(lambda: raw_bus.recv(timeout=0.5), None) if m.arbitration_id == 0x201]
@@ -155,7 +168,9 @@ def test_own_bus_shut_down_raises_from_the_can_error(backend: CanBackend) -> Non
         backend.write([1.0])
 
 
-def test_short_out_of_range_and_foreign_frames_are_rejected_or_ignored(raw_bus: can.BusABC, backend: CanBackend) -> None:
+def test_short_out_of_range_and_foreign_frames_are_rejected_or_ignored(
+    raw_bus: can.BusABC, backend: CanBackend
+) -> None:
     raw_bus.send(can.Message(arbitration_id=0x100, data=b"\x01\x02", is_extended_id=False))  # too short
     raw_bus.send(_sample(2_000_000.0, 0.0))  # beyond value_range
     raw_bus.send(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))  # someone else's
@@ -208,13 +223,31 @@ def test_unrepresentable_command_raises(backend: CanBackend) -> None:
     ("extra", "message"),
     [
         ({"dbc_file": DBC, "signals": {"force_n": {"arbitration_id": 1}}}, "both dbc_file and signals"),
-        ({"signals": {"force_n": {"arbitration_id": 1}, "position_mm": {"arbitration_id": 2}}}, "backend.can.command: missing"),
-        ({"signals": {"force_n": {"arbitration_id": 1}}, "command": {"arbitration_id": 3}}, r"no signal for channel\(s\) \['position_mm'\]"),
         (
-            {"signals": {"force_n": {"arbitration_id": 1, "length": 4}, "position_mm": {"arbitration_id": 1, "start_byte": 2}}, "command": {"arbitration_id": 3}},
+            {"signals": {"force_n": {"arbitration_id": 1}, "position_mm": {"arbitration_id": 2}}},
+            "backend.can.command: missing",
+        ),
+        (
+            {"signals": {"force_n": {"arbitration_id": 1}}, "command": {"arbitration_id": 3}},
+            r"no signal for channel\(s\) \['position_mm'\]",
+        ),
+        (
+            {
+                "signals": {
+                    "force_n": {"arbitration_id": 1, "length": 4},
+                    "position_mm": {"arbitration_id": 1, "start_byte": 2},
+                },
+                "command": {"arbitration_id": 3},
+            },
             "overlap in frame 0x1",
         ),
-        ({"signals": {"force_n": {"arbitration_id": 1}, "position_mm": {"arbitration_id": 2}}, "command": {"arbitration_id": 2}}, "command.arbitration_id"),
+        (
+            {
+                "signals": {"force_n": {"arbitration_id": 1}, "position_mm": {"arbitration_id": 2}},
+                "command": {"arbitration_id": 2},
+            },
+            "command.arbitration_id",
+        ),
         ({"channels": ["force_n", "spindle_w"], "dbc_file": DBC}, r"no signal\(s\) \['spindle_w'\]"),
         ({"dbc_file": DBC, "command_signal": "throttle"}, "backend.can.command_signal"),
         ({"dbc_file": "/no/such.dbc"}, "backend.can.dbc_file"),

@@ -42,7 +42,12 @@ def _rig(name: str) -> Rig:
         section = {"sim": SimSection().model_dump(), "job": JobSection().model_dump(), "noise_ref_n": 150.0}
         return Rig(lambda: backends.create_backend(name, section, sample_period_s=PERIOD_S), None, 0.0)
     if name == "robot_sim":
-        section = {"sim": SimSection(plant="robot").model_dump(), "plant_period_s": 0.05, "amplitude_rad": 0.785, "frequency_hz": 1 / 12}
+        section = {
+            "sim": SimSection(plant="robot").model_dump(),
+            "plant_period_s": 0.05,
+            "amplitude_rad": 0.785,
+            "frequency_hz": 1 / 12,
+        }
         return Rig(lambda: backends.create_backend(name, section, sample_period_s=PERIOD_S), None, 0.0)
     if name == "serial":
         serial_sim = SerialDaqSim(PlantSpec.default()).start()
@@ -58,8 +63,9 @@ def _rig(name: str) -> Rig:
         from tests.linuxcnc.machine import hal_session
 
         hal_session()  # HAL without a machine: the component alone (its watchdog wiring is tested with LinuxCNC)
-        section = LinuxcncSection(component=f"contract{uuid.uuid4().hex[:8]}", watchdog=False,
-                                  safe_command_v=SAFE_V).model_dump()
+        section = LinuxcncSection(
+            component=f"contract{uuid.uuid4().hex[:8]}", watchdog=False, safe_command_v=SAFE_V
+        ).model_dump()
         return Rig(lambda: backends.create_backend(name, section, sample_period_s=PERIOD_S), None, SAFE_V)
     raise AssertionError(f"no rig for backend {name!r}: add one when adding a backend to backends.BACKENDS")
 

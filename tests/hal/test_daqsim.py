@@ -113,7 +113,9 @@ def test_an_overrun_skips_whole_periods_and_never_bursts() -> None:
 
 
 def test_fault_injection_is_deterministic_for_a_seed() -> None:
-    faults = LinkFaults(garbage_rate=0.1, crc_error_rate=0.1, truncate_rate=0.1, out_of_range_rate=0.1, drop_rate=0.1, seed=9)
+    faults = LinkFaults(
+        garbage_rate=0.1, crc_error_rate=0.1, truncate_rate=0.1, out_of_range_rate=0.1, drop_rate=0.1, seed=9
+    )
     runs = []
     for _ in range(2):
         sim = SerialDaqSim(PlantSpec.default(), faults=faults, duration_s=1.0, clock=VirtualClock())
@@ -219,7 +221,9 @@ def test_bad_job_or_link_exits_with_the_config_code(job_file: Path) -> None:
     assert daqsim.main([str(job_file.with_name("missing.yaml")), "--serial"]) == daqsim.EXIT_CONFIG
 
 
-def test_cli_serial_prints_the_port_first_and_stops_cleanly_on_sigterm(cli: list[subprocess.Popen[str]], job_file: Path) -> None:
+def test_cli_serial_prints_the_port_first_and_stops_cleanly_on_sigterm(
+    cli: list[subprocess.Popen[str]], job_file: Path
+) -> None:
     proc, first_line = _start(cli, str(job_file), "--serial")
     assert first_line.startswith("port: /dev/pts/")
     with _serial(first_line.removeprefix("port: ")) as backend:
@@ -233,7 +237,9 @@ def test_cli_serial_prints_the_port_first_and_stops_cleanly_on_sigterm(cli: list
     assert "daq-sim: stopped;" in summary and "commands_received=0" not in summary
 
 
-def test_cli_peer_process_exit_mid_run_raises_on_the_next_read(cli: list[subprocess.Popen[str]], job_file: Path) -> None:
+def test_cli_peer_process_exit_mid_run_raises_on_the_next_read(
+    cli: list[subprocess.Popen[str]], job_file: Path
+) -> None:
     proc, first_line = _start(cli, str(job_file), "--serial", "--duration-s", "30")
     with _serial(first_line.removeprefix("port: ")) as backend:
         for _ in range(20):

@@ -85,7 +85,14 @@ def test_frame_encode_round_trips() -> None:
 
 @pytest.mark.parametrize(
     ("values", "seq", "ref"),
-    [([], 0, 0), ([0.0] * (MAX_VALUES + 1), 0, 0), ([1.0], -1, 0), ([1.0], SEQ_MODULO, 0), ([1.0], 0, SEQ_MODULO), ([1e39], 0, 0)],
+    [
+        ([], 0, 0),
+        ([0.0] * (MAX_VALUES + 1), 0, 0),
+        ([1.0], -1, 0),
+        ([1.0], SEQ_MODULO, 0),
+        ([1.0], 0, SEQ_MODULO),
+        ([1e39], 0, 0),
+    ],
 )
 def test_encode_rejects_what_the_format_cannot_carry(values: list[float], seq: int, ref: int) -> None:
     with pytest.raises(ProtocolError):
@@ -180,7 +187,9 @@ def test_sequence_wraps_at_2_to_the_32_without_loss() -> None:
 
 def test_each_frame_type_has_its_own_sequence() -> None:
     dec = FrameDecoder()
-    out = dec.feed(encode_sample(1, [1.0]) + encode_command(1, [2.0]) + encode_sample(2, [1.0]) + encode_command(2, [2.0]))
+    out = dec.feed(
+        encode_sample(1, [1.0]) + encode_command(1, [2.0]) + encode_sample(2, [1.0]) + encode_command(2, [2.0])
+    )
     assert [(f.kind, f.seq) for f in out] == [
         (FrameType.SAMPLE, 1),
         (FrameType.COMMAND, 1),
@@ -257,7 +266,11 @@ def test_fuzz_random_bytes_never_raise_and_interleaved_valid_frames_all_decode()
         elif piece == "sync":
             junk = b"\xa5\x5a" + rng.randbytes(rng.randint(0, 30))
         elif piece == "header":
-            junk = b"\xa5\x5a" + bytes([rng.choice([1, 2]), rng.randint(1, MAX_VALUES)]) + rng.randbytes(rng.randint(0, 80))
+            junk = (
+                b"\xa5\x5a"
+                + bytes([rng.choice([1, 2]), rng.randint(1, MAX_VALUES)])
+                + rng.randbytes(rng.randint(0, 80))
+            )
         elif piece == "corrupt":
             seq += 1
             junk = _corrupt(encode_sample(seq, [rng.uniform(-1, 1)] * 2), rng.randrange(4, 20))
@@ -267,7 +280,12 @@ def test_fuzz_random_bytes_never_raise_and_interleaved_valid_frames_all_decode()
         stream += junk
         garbage_bytes += len(junk)
         seq += 1
-        frame = Frame(FrameType.SAMPLE, seq, 0, tuple(struct.unpack("<2f", struct.pack("<2f", rng.uniform(-500, 500), rng.uniform(0, 1000)))))
+        frame = Frame(
+            FrameType.SAMPLE,
+            seq,
+            0,
+            tuple(struct.unpack("<2f", struct.pack("<2f", rng.uniform(-500, 500), rng.uniform(0, 1000)))),
+        )
         stream += frame.encode()
         sent.append(frame)
     dec = FrameDecoder(value_range=(-1e6, 1e6), n_values=2)

@@ -156,7 +156,9 @@ def test_bad_input_is_counted_and_every_valid_frame_is_decoded(peer: PtyPeer, ba
     assert stats["resyncs"] == 3
 
 
-def test_fuzzed_bytes_over_a_pty_never_crash_and_valid_frames_get_through(peer: PtyPeer, backend: SerialBackend) -> None:
+def test_fuzzed_bytes_over_a_pty_never_crash_and_valid_frames_get_through(
+    peer: PtyPeer, backend: SerialBackend
+) -> None:
     rng = random.Random(11)
     garbage_bytes = 0
     seq = 0
@@ -297,7 +299,9 @@ def test_hil_sanity_two_seconds_at_400_hz_without_crc_errors_or_lost_frames(sim:
 
 
 def test_injected_link_faults_are_counted_and_never_crash() -> None:
-    faults = LinkFaults(garbage_rate=0.05, crc_error_rate=0.05, truncate_rate=0.05, out_of_range_rate=0.05, drop_rate=0.02, seed=5)
+    faults = LinkFaults(
+        garbage_rate=0.05, crc_error_rate=0.05, truncate_rate=0.05, out_of_range_rate=0.05, drop_rate=0.02, seed=5
+    )
     with SerialDaqSim(PlantSpec.default(), faults=faults) as sim:
         backend = SerialBackend(_section(sim.port, value_range=(-1e6, 1e6)), sample_period_s=PERIOD_S)
         with backend:

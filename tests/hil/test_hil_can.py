@@ -74,10 +74,15 @@ class CanRun:
         return [e for e in self.events if e.get("event") == event]
 
 
-def run_can_job(out_dir: Path, duration_s: float, overrides: Sequence[str] = (), *,
-                faults: LinkFaults | None = None,
-                during: Callable[[Any, str, threading.Event], None] | None = None,
-                daq_class: type[BenchCanDaqSim] = BenchCanDaqSim) -> CanRun:
+def run_can_job(
+    out_dir: Path,
+    duration_s: float,
+    overrides: Sequence[str] = (),
+    *,
+    faults: LinkFaults | None = None,
+    during: Callable[[Any, str, threading.Event], None] | None = None,
+    daq_class: type[BenchCanDaqSim] = BenchCanDaqSim,
+) -> CanRun:
     """Run the job of ``configs/hil_can.yaml`` against the emulator on a fresh virtual channel.
 
     ``during(job, channel, done)``, if given, runs in a thread next to the daemon (to break
@@ -150,10 +155,17 @@ def test_can_hil_virtual_bus_regulates_within_the_bound(tmp_path: Path) -> None:
     summary, _ = assert_complete_record(run.out_dir)
     measured = figures(summary)
     daq = run.daq.stats()
-    report("CAN HIL 20 s", measured, reference, daq=run.daq.scheduling, daq_overruns=daq["overruns"],
-           daq_frames_sent=daq["frames_sent"], daq_commands_received=daq["commands_received"],
-           daemon_main=run.scheduling,
-           daemon_threads=";".join(summary["realtime_applied"] + summary["realtime_unavailable"]) or "-")
+    report(
+        "CAN HIL 20 s",
+        measured,
+        reference,
+        daq=run.daq.scheduling,
+        daq_overruns=daq["overruns"],
+        daq_frames_sent=daq["frames_sent"],
+        daq_commands_received=daq["commands_received"],
+        daemon_main=run.scheduling,
+        daemon_threads=";".join(summary["realtime_applied"] + summary["realtime_unavailable"]) or "-",
+    )
     assert run.daq.error is None, run.daq.error
     assert summary["final_state"] == "FINALIZED" and summary["finished_reason"] == "duration"
     assert summary["backend"] == "can"

@@ -104,9 +104,15 @@ def test_serial_pty_closed_mid_run_holds_feed_on_that_sample(tmp_path: Path) -> 
     event = _one_fault_event(run.events, "backend_error")
     assert "link lost" in event["error"] and daq.port in event["error"]
     hold_s = event_time_s(event) - (daq.started_s + close_after_s)
-    report("serial pty closed", {"fault_sample": summary["fault"]["sample"], "hold_after_close_s": hold_s,
-                                 "last_command_v": summary["last_command_v"][0]},
-           daq_frames_sent=daq_stats.get("frames_sent"))
+    report(
+        "serial pty closed",
+        {
+            "fault_sample": summary["fault"]["sample"],
+            "hold_after_close_s": hold_s,
+            "last_command_v": summary["last_command_v"][0],
+        },
+        daq_frames_sent=daq_stats.get("frames_sent"),
+    )
     # The reconnect policy (2 × 5 ms) runs inside that one read, then the feed is held.
     assert -0.05 < hold_s < 0.5, hold_s
     # The pty is gone, so the safe command could not be delivered: the fault says so rather
@@ -133,8 +139,15 @@ def test_serial_daq_frozen_mid_run_holds_feed_within_the_stale_budget(tmp_path: 
     assert_feed_hold_on_the_failing_sample(summary, rows, "stale_sensor")
     event = _one_fault_event(run.events, "stale_sensor")
     hold_s = event_time_s(event) - frozen_s
-    report("serial DAQ frozen", {"fault_sample": summary["fault"]["sample"], "hold_after_freeze_s": hold_s,
-                                 "stale_budget_s": budget_s, "stale_samples": summary["stale_samples"]})
+    report(
+        "serial DAQ frozen",
+        {
+            "fault_sample": summary["fault"]["sample"],
+            "hold_after_freeze_s": hold_s,
+            "stale_budget_s": budget_s,
+            "stale_samples": summary["stale_samples"],
+        },
+    )
     assert 0.0 < hold_s < budget_s + 0.15, (hold_s, budget_s)
     # The link is up, so the feed hold went out on it.
     assert summary["last_command_v"] == summary["safe_command_v"]
@@ -170,8 +183,9 @@ def test_can_daq_gone_mid_run_holds_feed_on_that_sample(tmp_path: Path) -> None:
     def during(job: Any, channel: str, done: threading.Event) -> None:
         watch.watch(job, done)
 
-    run = run_can_job(tmp_path / "run", HIL_DURATION_S, faults=LinkFaults(close_after_s=3.0), during=during,
-                      daq_class=LeavingDaq)
+    run = run_can_job(
+        tmp_path / "run", HIL_DURATION_S, faults=LinkFaults(close_after_s=3.0), during=during, daq_class=LeavingDaq
+    )
     assert run.daq.stop_reason == "closed"
     summary, rows = assert_complete_record(run.out_dir)
     assert_feed_hold_on_the_failing_sample(summary, rows, "backend_error")
@@ -179,8 +193,14 @@ def test_can_daq_gone_mid_run_holds_feed_on_that_sample(tmp_path: Path) -> None:
     assert "no sample frame" in event["error"]
     assert watch.fault_s is not None and "s" in closed
     hold_s = watch.fault_s - closed["s"]
-    report("CAN DAQ gone", {"fault_sample": summary["fault"]["sample"], "hold_after_close_s": hold_s,
-                            "timeout_s": cfg.backend.can.timeout_s})
+    report(
+        "CAN DAQ gone",
+        {
+            "fault_sample": summary["fault"]["sample"],
+            "hold_after_close_s": hold_s,
+            "timeout_s": cfg.backend.can.timeout_s,
+        },
+    )
     # A quiet bus is told from a late frame only by waiting timeout_s (counted from the last
     # frame, up to a period before the close); then the feed is held on that tick.
     period_s = 1.0 / cfg.timing.sample_rate_hz
@@ -216,8 +236,10 @@ def test_can_bus_off_mid_run_holds_feed_on_that_sample(tmp_path: Path) -> None:
     assert watch.fault_s is not None and watch.injected_s is not None
     hold_s = watch.fault_s - watch.injected_s
     period_s = 1.0 / run.job.cfg.timing.sample_rate_hz
-    report("CAN bus-off", {"fault_sample": summary["fault"]["sample"], "hold_after_error_frame_s": hold_s,
-                           "sample_period_s": period_s})
+    report(
+        "CAN bus-off",
+        {"fault_sample": summary["fault"]["sample"], "hold_after_error_frame_s": hold_s, "sample_period_s": period_s},
+    )
     assert hold_s < 0.05, hold_s  # the next read meets the error frame
     assert summary["backend_stats"]["error_frames"] == 1
     # The feed hold went out on the bus and reached the drive.
@@ -283,8 +305,9 @@ def test_serial_bad_input_is_counted_and_rejected_while_regulating(tmp_path: Pat
     args = [a for flag in hooks for a in (flag, str(FUZZ_RATE))] + ["--fault-seed", "5"]
     with DaqSimProcess(args=args) as daq:
         # The issue's spelling of the port: --set backend.port=/dev/pts/N.
-        run = run_daemon(daq.port, tmp_path / "run", FUZZ_DURATION_S, [f"run.settle_s={FUZZ_SETTLE_S}"],
-                         port_key="backend.port")
+        run = run_daemon(
+            daq.port, tmp_path / "run", FUZZ_DURATION_S, [f"run.settle_s={FUZZ_SETTLE_S}"], port_key="backend.port"
+        )
         daq_stats = daq.stop()
     assert run.returncode == EXIT_OK, (run.named("fault"), run.stderr_other[-20:])
     assert not run.stderr_other, run.stderr_other[-20:]  # no traceback, nothing but log events

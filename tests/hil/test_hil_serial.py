@@ -93,7 +93,11 @@ class DaqSimProcess:
     def start(self) -> "DaqSimProcess":
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "arsc_rt", "daq-sim", str(self.job), "--serial", *self.args],
-            cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            cwd=ROOT,
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         try:
             assert self.proc.stdout is not None
@@ -181,21 +185,39 @@ def parse_json_log(text: str) -> tuple[list[dict[str, Any]], list[str]]:
     return events, other
 
 
-def daemon_command(port: str, out_dir: Path, duration_s: float, overrides: Sequence[str] = (),
-                   port_key: str = "backend.serial.port") -> list[str]:
+def daemon_command(
+    port: str, out_dir: Path, duration_s: float, overrides: Sequence[str] = (), port_key: str = "backend.serial.port"
+) -> list[str]:
     """``arsc-rt run configs/hil_serial.yaml --set PORT_KEY=PORT … --log json``.
 
     ``port_key`` ``backend.port`` is the issue's short spelling of ``backend.serial.port``.
     """
     sets = [f"{port_key}={port}", *overrides]
     return [
-        sys.executable, "-m", "arsc_rt", "run", str(HIL_SERIAL), *(a for s in sets for a in ("--set", s)),
-        "--duration-s", str(duration_s), "--out", str(out_dir), "--log", "json",
+        sys.executable,
+        "-m",
+        "arsc_rt",
+        "run",
+        str(HIL_SERIAL),
+        *(a for s in sets for a in ("--set", s)),
+        "--duration-s",
+        str(duration_s),
+        "--out",
+        str(out_dir),
+        "--log",
+        "json",
     ]
 
 
-def run_daemon(port: str, out_dir: Path, duration_s: float, overrides: Sequence[str] = (), *,
-               timeout_s: float | None = None, port_key: str = "backend.serial.port") -> DaemonRun:
+def run_daemon(
+    port: str,
+    out_dir: Path,
+    duration_s: float,
+    overrides: Sequence[str] = (),
+    *,
+    timeout_s: float | None = None,
+    port_key: str = "backend.serial.port",
+) -> DaemonRun:
     """Run the daemon on ``port`` to its end (bounded by ``timeout_s``)."""
     daemon = DaemonProcess(port, out_dir, duration_s, overrides, port_key=port_key)
     try:
@@ -207,12 +229,22 @@ def run_daemon(port: str, out_dir: Path, duration_s: float, overrides: Sequence[
 class DaemonProcess:
     """The daemon as a child whose JSON log is read while it runs (for mid-run failures)."""
 
-    def __init__(self, port: str, out_dir: Path, duration_s: float, overrides: Sequence[str] = (), *,
-                 port_key: str = "backend.serial.port") -> None:
+    def __init__(
+        self,
+        port: str,
+        out_dir: Path,
+        duration_s: float,
+        overrides: Sequence[str] = (),
+        *,
+        port_key: str = "backend.serial.port",
+    ) -> None:
         self.out_dir = out_dir
         self.proc = subprocess.Popen(
-            daemon_command(port, out_dir, duration_s, overrides, port_key), cwd=ROOT, env=_env(),
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            daemon_command(port, out_dir, duration_s, overrides, port_key),
+            cwd=ROOT,
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
         )
         # Its main thread, before it starts any other: every thread it starts inherits this.
         self.scheduling = give_fifo(self.proc.pid, DAEMON_PRIORITY)
@@ -258,8 +290,9 @@ class DaemonProcess:
         self._stdout = self.proc.stdout.read()
         returncode = self.proc.wait(timeout=max(0.1, deadline_s - time.monotonic()))
         events, other = parse_json_log("\n".join(self._lines + [self._buf.decode("utf-8", "replace")]))
-        return DaemonRun(returncode, self.out_dir, events, other, self._stdout.decode("utf-8", "replace"),
-                         self.scheduling)
+        return DaemonRun(
+            returncode, self.out_dir, events, other, self._stdout.decode("utf-8", "replace"), self.scheduling
+        )
 
     def kill(self) -> None:
         if self.proc.poll() is None:
@@ -307,16 +340,29 @@ def figures(summary: Mapping[str, Any]) -> dict[str, Any]:
     }
     # passed_over: samples that arrived while the sampler was late (it measured them on its
     # next tick); a stall of the host shows here and in the jitter maximum.
-    for key in ("crc_errors", "lost_frames", "truncated", "garbage_bytes", "resyncs", "rejected_frames",
-                "stale_reads", "reconnects", "frames", "error_frames", "rejected", "timeouts", "passed_over"):
+    for key in (
+        "crc_errors",
+        "lost_frames",
+        "truncated",
+        "garbage_bytes",
+        "resyncs",
+        "rejected_frames",
+        "stale_reads",
+        "reconnects",
+        "frames",
+        "error_frames",
+        "rejected",
+        "timeouts",
+        "passed_over",
+    ):
         if key in stats:
             out[key] = stats[key]
     return out
 
 
-def report(name: str, measured: Mapping[str, Any], reference: Mapping[str, Any] | None = None,
-           **extra: Any) -> str:
+def report(name: str, measured: Mapping[str, Any], reference: Mapping[str, Any] | None = None, **extra: Any) -> str:
     """One line of figures (printed: visible with ``pytest -s`` or ``-rP``)."""
+
     def fmt(v: Any) -> str:
         return f"{v:.4g}" if isinstance(v, float) else str(v)
 
@@ -342,8 +388,18 @@ def assert_complete_record(out_dir: Path) -> tuple[dict[str, Any], list[dict[str
 
     text = (out_dir / "summary.json").read_text(encoding="utf-8")
     summary = json.loads(text)
-    for key in ("error_max_pct", "final_state", "fault", "control_steps", "last_command_v", "safe_command_v",
-                "state_history", "backend_stats", "sample_ticks", "finished_reason"):
+    for key in (
+        "error_max_pct",
+        "final_state",
+        "fault",
+        "control_steps",
+        "last_command_v",
+        "safe_command_v",
+        "state_history",
+        "backend_stats",
+        "sample_ticks",
+        "finished_reason",
+    ):
         assert key in summary, f"summary.json lacks {key!r}"
     header, rows = read_steps(out_dir / "steps.csv")
     assert header[:3] == ["t_s", "step", "mode"]
@@ -386,10 +442,16 @@ def test_serial_hil_two_processes_regulates_within_the_bound(tmp_path: Path) -> 
     assert run.returncode == 0, run.stderr_other[-20:]
     summary, _ = assert_complete_record(run.out_dir)
     measured = figures(summary)
-    report("serial HIL 20 s", measured, reference, daq=daq.scheduling,
-           daq_overruns=daq_stats.get("overruns"), daq_tx_dropped=daq_stats.get("tx_dropped"),
-           daemon_main=run.scheduling,
-           daemon_threads=";".join(summary["realtime_applied"] + summary["realtime_unavailable"]) or "-")
+    report(
+        "serial HIL 20 s",
+        measured,
+        reference,
+        daq=daq.scheduling,
+        daq_overruns=daq_stats.get("overruns"),
+        daq_tx_dropped=daq_stats.get("tx_dropped"),
+        daemon_main=run.scheduling,
+        daemon_threads=";".join(summary["realtime_applied"] + summary["realtime_unavailable"]) or "-",
+    )
     assert summary["final_state"] == "FINALIZED" and summary["finished_reason"] == "duration"
     assert summary["backend"] == "serial"
     # --duration-s is wall time; machining_time_s counts the sampler's ticks, which fall short of

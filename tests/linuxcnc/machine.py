@@ -48,8 +48,10 @@ def unavailable_reason() -> str | None:
     """Why LinuxCNC cannot run here (None = it can)."""
     for tool in ("linuxcnc", "halrun", "halsampler"):
         if shutil.which(tool) is None:
-            return (f"{tool} not found: the linuxcnc-uspace package is not installed and `make linuxcnc` "
-                    f"could not install it here")
+            return (
+                f"{tool} not found: the linuxcnc-uspace package is not installed and `make linuxcnc` "
+                f"could not install it here"
+            )
     if os.geteuid() != 0 and not os.environ.get("RTAPI_UID"):
         return "LinuxCNC's rtapi_app needs root (with RTAPI_UID) on this host; the tests run as a normal user"
     return None
@@ -62,8 +64,11 @@ def rtapi_uid() -> int:
     try:
         return pwd.getpwnam(RTAPI_USER).pw_uid
     except KeyError:
-        subprocess.run(["useradd", "--system", "--no-create-home", "--shell", "/usr/sbin/nologin", RTAPI_USER],
-                       check=True, capture_output=True)
+        subprocess.run(
+            ["useradd", "--system", "--no-create-home", "--shell", "/usr/sbin/nologin", RTAPI_USER],
+            check=True,
+            capture_output=True,
+        )
         return pwd.getpwnam(RTAPI_USER).pw_uid
 
 
@@ -189,8 +194,14 @@ def run_machine(
         subprocess.run(["halrun", "-U"], env=env, capture_output=True, timeout=30)  # a previous session's leftovers
         t0 = time.monotonic()
         log = open(folder / "linuxcnc.log", "w+")
-        proc = subprocess.Popen(["linuxcnc", "-r", str(folder / "arsc_mill.ini")], cwd=folder, env=env,
-                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        proc = subprocess.Popen(
+            ["linuxcnc", "-r", str(folder / "arsc_mill.ini")],
+            cwd=folder,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
         threading.Thread(target=raise_rtapi_threads, args=(proc,), daemon=True).start()
         try:
             if kill_daemon_at_x is not None:
@@ -214,8 +225,7 @@ def run_machine(
         output = log.read()
         log.close()
     result = json.loads(result_path.read_text()) if result_path.exists() else {}
-    return MachineRun(folder, proc.returncode, output, result, read_trace(trace_path), run_dir, wall,
-                      daemon_pid, notes)
+    return MachineRun(folder, proc.returncode, output, result, read_trace(trace_path), run_dir, wall, daemon_pid, notes)
 
 
 #: SCHED_FIFO priority given to rtapi_app's threads (LinuxCNC's servo thread among them).

@@ -17,12 +17,15 @@ def test_the_shipped_job_is_valid_and_selects_the_linuxcnc_backend(cli):
     assert "backend linuxcnc" in proc.stdout
 
 
-@pytest.mark.parametrize(("override", "key"), [
-    ("backend.linuxcnc.manual_adaptive_feed=1.5", "backend.linuxcnc.manual_adaptive_feed"),
-    ("backend.linuxcnc.component=9bad name", "backend.linuxcnc.component"),
-    ("backend.linuxcnc.watchdog_trip=ignore", "backend.linuxcnc.watchdog_trip"),
-    ("backend.linuxcnc.safe_command_v=0.5", "backend.linuxcnc.safe_command_v"),
-])
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("backend.linuxcnc.manual_adaptive_feed=1.5", "backend.linuxcnc.manual_adaptive_feed"),
+        ("backend.linuxcnc.component=9bad name", "backend.linuxcnc.component"),
+        ("backend.linuxcnc.watchdog_trip=ignore", "backend.linuxcnc.watchdog_trip"),
+        ("backend.linuxcnc.safe_command_v=0.5", "backend.linuxcnc.safe_command_v"),
+    ],
+)
 def test_a_bad_backend_key_is_one_line_naming_it_and_exit_2(cli, override, key):
     proc = cli("check", str(JOB), "--set", override)
     assert proc.returncode == 2

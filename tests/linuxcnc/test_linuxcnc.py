@@ -32,8 +32,11 @@ def rows(run) -> list[dict[str, str]]:
 
 def test_a_gcode_job_under_linuxcnc_regulates_the_force_through_adaptive_feed(tmp_path):
     run = run_machine(
-        tmp_path, program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
-        sim={"DEPTH_PROFILE": SHORT_PROFILE, "SEED": 3}, job_edits={"run.settle_s": 6.0}, timeout_s=60,
+        tmp_path,
+        program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
+        sim={"DEPTH_PROFILE": SHORT_PROFILE, "SEED": 3},
+        job_edits={"run.settle_s": 6.0},
+        timeout_s=60,
     )
     assert run.returncode == 0, run.output[-2000:]
     assert run.result["end"] == "idle"
@@ -43,8 +46,10 @@ def test_a_gcode_job_under_linuxcnc_regulates_the_force_through_adaptive_feed(tm
     assert len(rows(run)) > 60
     # Force regulation after the soft entry, over the whole (compressed) depth change.
     assert summary["error_samples"] > 40
-    print(f"compressed seed job: error after settle max {summary['error_max_pct']:.1f} %, "
-          f"rms {summary['error_rms_pct']:.2f} %")
+    print(
+        f"compressed seed job: error after settle max {summary['error_max_pct']:.1f} %, "
+        f"rms {summary['error_rms_pct']:.2f} %"
+    )
     assert summary["error_rms_pct"] <= 5.0, summary
     assert summary["error_max_pct"] <= 20.0, summary
     # M52 P1 was active: on the pass, motion's velocity is adaptive-feed x F (60 mm/s).
@@ -61,8 +66,11 @@ def test_a_gcode_job_under_linuxcnc_regulates_the_force_through_adaptive_feed(tm
 
 def test_sigkill_of_the_daemon_mid_cut_stops_the_motion_in_hal_within_50_ms(tmp_path):
     run = run_machine(
-        tmp_path, program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
-        sim={"DEPTH_PROFILE": "0,0.2 300,0.2"}, kill_daemon_at_x=120.0, timeout_s=45,
+        tmp_path,
+        program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
+        sim={"DEPTH_PROFILE": "0,0.2 300,0.2"},
+        kill_daemon_at_x=120.0,
+        timeout_s=45,
     )
     assert run.daemon_pid is not None, run.notes
     assert run.result["end"] == "held"  # run_job saw the fallback take the feed
@@ -76,8 +84,10 @@ def test_sigkill_of_the_daemon_mid_cut_stops_the_motion_in_hal_within_50_ms(tmp_
     assert np.all(af[drop + 1 : stop + 1] == 0.0)
     stop_ms = (stop - last_beat) * SERVO_PERIOD_S * 1e3
     (tmp_path / "figures.json").write_text(json.dumps({"stop_ms": stop_ms}))
-    print(f"SIGKILL: last heartbeat -> velocity 0 in {stop_ms:.0f} ms (watchdog drop after "
-          f"{(drop - last_beat) * SERVO_PERIOD_S * 1e3:.0f} ms)")
+    print(
+        f"SIGKILL: last heartbeat -> velocity 0 in {stop_ms:.0f} ms (watchdog drop after "
+        f"{(drop - last_beat) * SERVO_PERIOD_S * 1e3:.0f} ms)"
+    )
     assert stop_ms <= 50.0
     # ... and it stays stopped.
     assert np.all(vel[stop:] <= 1e-6)
@@ -85,7 +95,8 @@ def test_sigkill_of_the_daemon_mid_cut_stops_the_motion_in_hal_within_50_ms(tmp_
 
 def test_the_hard_force_limit_zeroes_adaptive_feed_on_the_same_sample(tmp_path):
     run = run_machine(
-        tmp_path, program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
+        tmp_path,
+        program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
         sim={"DEPTH_PROFILE": "0,0.2 300,0.2", "SPIKE_AT_X": 100, "SPIKE_N": 400, "SPIKE_S": 0.05},
         timeout_s=45,
     )
@@ -108,10 +119,17 @@ def test_the_hard_force_limit_zeroes_adaptive_feed_on_the_same_sample(tmp_path):
 
 
 def test_m63_m62_switch_control_per_operation_and_m67_sets_the_force_set_point(tmp_path):
-    body = ("M64 P0", "M52 P1", "G1 X250 F3600",
-            "M63 P0", "G1 X330",                 # control off: the programmed F
-            "M62 P0", "M67 E0 Q120", "G1 X700",  # control on again, set point 120 N
-            "M63 P0")
+    body = (
+        "M64 P0",
+        "M52 P1",
+        "G1 X250 F3600",
+        "M63 P0",
+        "G1 X330",  # control off: the programmed F
+        "M62 P0",
+        "M67 E0 Q120",
+        "G1 X700",  # control on again, set point 120 N
+        "M63 P0",
+    )
     run = run_machine(tmp_path, program=program(*body), sim={"DEPTH_PROFILE": "0,0.2 1000,0.2"}, timeout_s=60)
     assert run.returncode == 0, run.output[-2000:]
     summary = run.summary()
@@ -154,9 +172,14 @@ def test_a_learning_cut_on_linuxcnc_reproduces_the_shipped_model(tmp_path):
     from tests.linuxcnc.machine import CONFIG_DIR, JOB
 
     run = run_machine(
-        tmp_path, job=CONFIG_DIR / "mill_source.yaml", mode="learn", program=(CONFIG_DIR / "learn.ngc").read_text(),
-        sim={"DEPTH_PROFILE": "0,0.2 2000,0.2", "SEED": 5}, display={"STOP_WHEN_GONE": "arsc"},
-        job_edits={"commission.steps": 40}, timeout_s=60,
+        tmp_path,
+        job=CONFIG_DIR / "mill_source.yaml",
+        mode="learn",
+        program=(CONFIG_DIR / "learn.ngc").read_text(),
+        sim={"DEPTH_PROFILE": "0,0.2 2000,0.2", "SEED": 5},
+        display={"STOP_WHEN_GONE": "arsc"},
+        job_edits={"commission.steps": 40},
+        timeout_s=60,
     )
     assert run.run_dir.exists(), run.output[-2000:]
     text = run.run_dir.read_text()
@@ -164,6 +187,7 @@ def test_a_learning_cut_on_linuxcnc_reproduces_the_shipped_model(tmp_path):
     learned = yaml.safe_load(text)["model"]
     shipped = yaml.safe_load(JOB.read_text())["model"]
     assert fit["cuts"][0]["r2"][0] > 0.9
+
     # The steady-state force per unit command, learned now and shipped: y = (I - sum A_i)^-1 sum B_j u.
     def gain(model):
         theta = np.asarray(model["theta0"], dtype=float)
@@ -172,6 +196,7 @@ def test_a_learning_cut_on_linuxcnc_reproduces_the_shipped_model(tmp_path):
         b = theta[:, model["n"] * n_out :].sum(axis=1)
         return float(np.linalg.solve(np.eye(n_out) - a, b)[0])
 
-    print(f"learning cut: force gain {gain(learned):.3f} (shipped {gain(shipped):.3f}), "
-          f"R2 {fit['cuts'][0]['r2'][0]:.4f}")
+    print(
+        f"learning cut: force gain {gain(learned):.3f} (shipped {gain(shipped):.3f}), R2 {fit['cuts'][0]['r2'][0]:.4f}"
+    )
     assert gain(learned) == pytest.approx(gain(shipped), rel=0.2)

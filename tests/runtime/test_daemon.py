@@ -14,7 +14,6 @@ from pathlib import Path
 
 import pytest
 
-
 from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.realtime import RealtimeRunner
 from arsc_rt.service.record import read_steps
@@ -26,7 +25,10 @@ RUN = [sys.executable, "-m", "arsc_rt", "run"]
 def start_daemon(out: Path, *extra: str, job: Path = CUTTING, env: dict | None = None) -> subprocess.Popen:
     return subprocess.Popen(
         [*RUN, str(job), "--out", str(out), "--log", "json", *extra],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
         env={**os.environ, **(env or {})},
     )
 
@@ -129,8 +131,12 @@ def test_sd_notify_ready_watchdog_status_and_stopping(tmp_path):
     nsock = NotifySocket(tmp_path / "notify.sock")
     watchdog_s = 1.0
     try:
-        proc = start_daemon(tmp_path / "run", "--duration-s", "60",
-                            env={"NOTIFY_SOCKET": nsock.path, "WATCHDOG_USEC": str(int(watchdog_s * 1e6))})
+        proc = start_daemon(
+            tmp_path / "run",
+            "--duration-s",
+            "60",
+            env={"NOTIFY_SOCKET": nsock.path, "WATCHDOG_USEC": str(int(watchdog_s * 1e6))},
+        )
         wait_rows(tmp_path / "run" / "steps.csv", 5)
         time.sleep(3.2)
         code, _, stderr = stop(proc)
@@ -186,8 +192,15 @@ def test_sighup_to_a_case_with_another_structure_is_refused(tmp_path):
     cfg, raw = load(CUTTING)
     job = Job(cfg, raw, None)
     cases = cfg.control.pole_cases
-    other = next((n for n in cases if n != cfg.control.pole_case
-                  and load(CUTTING, f"control.pole_case={n}")[0].control.structure != cfg.control.structure), None)
+    other = next(
+        (
+            n
+            for n in cases
+            if n != cfg.control.pole_case
+            and load(CUTTING, f"control.pole_case={n}")[0].control.structure != cfg.control.structure
+        ),
+        None,
+    )
     if other is None:
         pytest.skip("every pole case of the preset shares the running structure")
     new_cfg, _ = load(CUTTING, f"control.pole_case={other}")
@@ -204,7 +217,15 @@ def test_virtual_and_real_time_runs_give_the_same_steps():
     key = lambda r: (round(r.t_s, 9), r.mode, r.output, r.u, r.feed_mm_min)  # noqa: E731
     assert [key(r) for r in real.rows] == [key(r) for r in virtual.rows]
     assert len(real.rows) == 15
-    for k in ("sample_jitter_p50_us", "sample_jitter_p99_us", "sample_jitter_max_us", "sample_overruns",
-              "estimator_exec_p99_us", "estimator_budget_us", "gain_exec_p99_us", "gain_budget_us"):
+    for k in (
+        "sample_jitter_p50_us",
+        "sample_jitter_p99_us",
+        "sample_jitter_max_us",
+        "sample_overruns",
+        "estimator_exec_p99_us",
+        "estimator_budget_us",
+        "gain_exec_p99_us",
+        "gain_budget_us",
+    ):
         assert k in summary
     assert summary["estimator_exec_p99_us"] < summary["estimator_budget_us"]

@@ -50,8 +50,7 @@ def test_force_spike_above_the_hard_limit_gives_the_safe_output_on_that_sample()
 def test_bad_sensor_gives_feed_hold_within_k_samples_and_never_a_faster_feed(kind, reason, k_limit):
     # With K = 150 (> one control period of 60 samples) boundaries fall inside the bad run,
     # so the "never faster on a window with bad samples" rule is exercised too.
-    job, writes = spied_job(faults(f"{{kind: {kind}, at_s: 15.0, duration_s: 2.0}}"),
-                            f"safety.stale_samples={k_limit}")
+    job, writes = spied_job(faults(f"{{kind: {kind}, at_s: 15.0, duration_s: 2.0}}"), f"safety.stale_samples={k_limit}")
     s = job.run_virtual()
     assert s["final_state"] == "FAULT" and s["fault"]["reason"] == reason
     first_bad = round(15.0 / DT)
@@ -91,8 +90,8 @@ def test_air_cut_and_re_entry_overshoot_at_most_30_pct():
     assert any(e["event"] == "mode_change" and e["new"] == "AIRCUT" for e in events)
     # During the air cut the idle feed is commanded and the integrator does not wind up.
     idle_v = job.cfg.safety.idle_feed_mm_min / job.cfg.actuator.feed_per_volt_mm_min
-    assert all(abs(r.u - idle_v) < 1e-9 for r in job.rows[first_air + 1:re_entry])
-    peak = max(r.output for r in job.rows[re_entry:re_entry + 40])
+    assert all(abs(r.u - idle_v) < 1e-9 for r in job.rows[first_air + 1 : re_entry])
+    peak = max(r.output for r in job.rows[re_entry : re_entry + 40])
     assert peak <= 1.3 * 150.0, peak
 
 

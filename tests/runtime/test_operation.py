@@ -73,8 +73,7 @@ def test_the_default_backend_says_nothing_and_a_silent_operation_changes_nothing
 @pytest.mark.parametrize("window", [(12.0, 16.0), (17.0, 20.0)])
 def test_disabled_operation_pauses_the_law_applies_the_manual_command_and_reenters_bumplessly(manual_v, window):
     t_off, t_on = window
-    job = job_with([(0.0, Operation()), (t_off, Operation(enabled=False)), (t_on, Operation())],
-                   manual_v=(manual_v,))
+    job = job_with([(0.0, Operation()), (t_off, Operation(enabled=False)), (t_on, Operation())], manual_v=(manual_v,))
     s = job.run_virtual()
     assert s["final_state"] == "FINALIZED"
     period = job.control_period_s
@@ -131,8 +130,15 @@ def test_a_set_point_from_the_program_replaces_the_reference_and_is_followed(pro
 
 
 def test_tool_changes_reach_every_subscriber_once_per_change_in_order():
-    job = job_with([(0.0, Operation(tool=1)), (6.0, Operation(tool=2)), (9.0, Operation(tool=2)),
-                    (12.0, Operation(tool=None)), (15.0, Operation(tool=5))])
+    job = job_with(
+        [
+            (0.0, Operation(tool=1)),
+            (6.0, Operation(tool=2)),
+            (9.0, Operation(tool=2)),
+            (12.0, Operation(tool=None)),
+            (15.0, Operation(tool=5)),
+        ]
+    )
     seen_a: list[tuple[int | None, int]] = []
     seen_b: list[int | None] = []
     task = job.estimator
@@ -160,8 +166,9 @@ def test_the_operation_reaches_the_input_task_in_real_time_too():
 
     from arsc_rt.runtime.realtime import RealtimeRunner
 
-    job = job_with([(0.0, Operation(tool=7)), (0.9, Operation(enabled=False, tool=8))], "run.duration_s=1.8",
-                   manual_v=(0.5,))
+    job = job_with(
+        [(0.0, Operation(tool=7)), (0.9, Operation(enabled=False, tool=8))], "run.duration_s=1.8", manual_v=(0.5,)
+    )
     tools: list[int | None] = []
     job.estimator.tool_change_hooks.append(tools.append)
     runner = RealtimeRunner(job)
@@ -201,8 +208,7 @@ def _sigterm_the_sampler_process(backend_cls: type[Backend]) -> tuple[dict, Job]
     from arsc_rt.runtime.realtime import RealtimeRunner
 
     cfg, raw = load(CUTTING, "run.duration_s=20", "timing.sampler=process")
-    job = Job(cfg, raw, None,
-              backend_factory=lambda: backend_cls(build.backend_section(cfg), sample_period_s=1 / 400))
+    job = Job(cfg, raw, None, backend_factory=lambda: backend_cls(build.backend_section(cfg), sample_period_s=1 / 400))
     runner = RealtimeRunner(job)
     guard = threading.Timer(40.0, runner.stop.set)
     guard.daemon = True

@@ -10,7 +10,6 @@ the samples were taken, only on the commands arriving in time (``late_commands =
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import multiprocessing
 import os
@@ -65,8 +64,9 @@ def step_table(job: Job) -> np.ndarray:
     return np.array([(r.t_s, r.output, r.u, r.feed_mm_min) for r in job.rows], dtype=float)
 
 
-def run_realtime(*overrides: str, out: Path | None = None, stop_after_rows: int | None = None,
-                 limit_s: float = 30.0) -> Run:
+def run_realtime(
+    *overrides: str, out: Path | None = None, stop_after_rows: int | None = None, limit_s: float = 30.0
+) -> Run:
     """Run the cutting job in real time; ``stop_after_rows`` stops it like SIGTERM does."""
     cfg, raw = load(CUTTING, *overrides)
     job = Job(cfg, raw, out)
@@ -76,6 +76,7 @@ def run_realtime(*overrides: str, out: Path | None = None, stop_after_rows: int 
     guard.start()
     stopper: threading.Thread | None = None
     if stop_after_rows is not None:
+
         def stop_when_rows() -> None:
             deadline = time.monotonic() + limit_s
             while len(job.rows) < stop_after_rows and time.monotonic() < deadline:
@@ -129,8 +130,15 @@ def test_process_mode_run_completes_with_the_timing_summary(process_run: Run) ->
     s = process_run.summary
     assert s["sampler_mode"] == "process"
     assert s["final_state"] == "FINALIZED" and s["finished_reason"] == "duration"
-    for key in ("sample_jitter_p50_us", "sample_jitter_p99_us", "sample_jitter_max_us",
-                "estimator_exec_p99_us", "gain_exec_p99_us", "estimator_budget_us", "gain_budget_us"):
+    for key in (
+        "sample_jitter_p50_us",
+        "sample_jitter_p99_us",
+        "sample_jitter_max_us",
+        "estimator_exec_p99_us",
+        "gain_exec_p99_us",
+        "estimator_budget_us",
+        "gain_budget_us",
+    ):
         assert isinstance(s[key], float), key
     assert isinstance(s["sample_overruns"], int)
     assert s["sample_ticks"] >= 600  # 1.575 s at 400 Hz, whatever the skipped deadlines
@@ -197,10 +205,10 @@ def test_tool_breakage_in_the_parent_makes_the_child_hold(tmp_path: Path) -> Non
     before = [r.output for r in virtual.rows if r.t_s < BREAKAGE_AT_S]
     assert before[-1] >= cfg.safety.engaged_force_n, before[-1]
     expected = step_table(virtual)
-    np.testing.assert_array_equal(run.steps()[:len(expected)], expected)
+    np.testing.assert_array_equal(run.steps()[: len(expected)], expected)
     # The virtual run ends on the breakage step; in real time the child's hold boundary may
     # still be relayed before the supervisor stops, as one more HOLD row in feed hold.
-    assert all(r.mode == "HOLD" and r.u == 0.0 for r in run.job.rows[len(expected) - 1:])
+    assert all(r.mode == "HOLD" and r.u == 0.0 for r in run.job.rows[len(expected) - 1 :])
 
 
 def test_stop_leaves_the_safe_output_and_a_complete_record(tmp_path: Path) -> None:

@@ -61,8 +61,14 @@ class Daemon:
     def __init__(self, *args: str, cwd: Path) -> None:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         env.pop("NOTIFY_SOCKET", None)
-        self.proc = subprocess.Popen([sys.executable, "-m", "arsc_rt", "run", *args, "--log", "json"], cwd=cwd,
-                                     env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "arsc_rt", "run", *args, "--log", "json"],
+            cwd=cwd,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         self.events: list[dict] = []
         self.stderr: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -97,10 +103,26 @@ class Daemon:
 @pytest.mark.parametrize("mode", ["thread", "process"])
 def test_scrapes_during_a_realtime_run_match_the_summary(tmp_path: Path, mode: str) -> None:
     prom = tmp_path / "arsc.prom"
-    daemon = Daemon(str(JOB), "--duration-s", "4", "--out", str(tmp_path / "run"),
-                    "--set", "metrics.enabled=true", "--set", "metrics.port=0",
-                    "--set", f"metrics.textfile={prom}", "--set", "metrics.textfile_every_s=1",
-                    "--set", "metrics.labels.machine=mill-07", "--set", f"timing.sampler={mode}", cwd=tmp_path)
+    daemon = Daemon(
+        str(JOB),
+        "--duration-s",
+        "4",
+        "--out",
+        str(tmp_path / "run"),
+        "--set",
+        "metrics.enabled=true",
+        "--set",
+        "metrics.port=0",
+        "--set",
+        f"metrics.textfile={prom}",
+        "--set",
+        "metrics.textfile_every_s=1",
+        "--set",
+        "metrics.labels.machine=mill-07",
+        "--set",
+        f"timing.sampler={mode}",
+        cwd=tmp_path,
+    )
     port = daemon.event("metrics_serving")["port"]
     assert daemon.event("state_change")  # the job runs
     scrapes: list[dict[tuple[str, str], float]] = []
@@ -133,8 +155,13 @@ def test_scrapes_during_a_realtime_run_match_the_summary(tmp_path: Path, mode: s
     for fam in fams.values():
         for s in fam.samples:
             assert s.labels["machine"] == "mill-07" and s.labels["job"] == "end_milling_al2024", s
-    for name in ("arsc_force_newtons", "arsc_setpoint_newtons", "arsc_feed_mm_per_minute", "arsc_feed_scale_ratio",
-                 "arsc_process_gain_newtons_per_mm_per_minute"):
+    for name in (
+        "arsc_force_newtons",
+        "arsc_setpoint_newtons",
+        "arsc_feed_mm_per_minute",
+        "arsc_feed_scale_ratio",
+        "arsc_process_gain_newtons_per_mm_per_minute",
+    ):
         assert len(fams[name].samples) == 1, name
     state = {s.labels["state"]: s.value for s in fams["arsc_state"].samples}
     assert state["ACTIVE"] == 1.0 and sum(state.values()) == 1.0
@@ -143,9 +170,22 @@ def test_scrapes_during_a_realtime_run_match_the_summary(tmp_path: Path, mode: s
 def test_the_sampler_period_histogram_holds_the_measured_intervals(tmp_path: Path) -> None:
     """Σ periods = (cycles − 1 + skipped periods) × period, up to the first and last wake's lateness."""
     prom = tmp_path / "arsc.prom"
-    daemon = Daemon(str(JOB), "--duration-s", "3", "--out", str(tmp_path / "run"),
-                    "--set", "metrics.enabled=true", "--set", "metrics.port=0",
-                    "--set", f"metrics.textfile={prom}", "--set", "timing.sampler=thread", cwd=tmp_path)
+    daemon = Daemon(
+        str(JOB),
+        "--duration-s",
+        "3",
+        "--out",
+        str(tmp_path / "run"),
+        "--set",
+        "metrics.enabled=true",
+        "--set",
+        "metrics.port=0",
+        "--set",
+        f"metrics.textfile={prom}",
+        "--set",
+        "timing.sampler=thread",
+        cwd=tmp_path,
+    )
     assert daemon.wait() == 0, "".join(daemon.stderr)[-3000:]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     hist = {}
@@ -165,9 +205,20 @@ def test_a_port_in_use_is_bad_input_naming_the_key(tmp_path: Path) -> None:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        daemon = Daemon(str(JOB), "--duration-s", "1", "--out", str(tmp_path / "run"),
-                        "--set", "metrics.enabled=true", "--set", f"metrics.port={port}",
-                        "--set", "timing.sampler=thread", cwd=tmp_path)
+        daemon = Daemon(
+            str(JOB),
+            "--duration-s",
+            "1",
+            "--out",
+            str(tmp_path / "run"),
+            "--set",
+            "metrics.enabled=true",
+            "--set",
+            f"metrics.port={port}",
+            "--set",
+            "timing.sampler=thread",
+            cwd=tmp_path,
+        )
         assert daemon.wait() == 2
     err = [line for line in daemon.stderr if line.startswith("arsc-rt:")]
     assert len(err) == 1 and "metrics.port" in err[0] and str(port) in err[0]
@@ -175,17 +226,34 @@ def test_a_port_in_use_is_bad_input_naming_the_key(tmp_path: Path) -> None:
     assert not (tmp_path / "run").exists()  # a run that never started leaves no run folder
 
 
-NO_PROMETHEUS = ("import sys; sys.modules['prometheus_client'] = None; from arsc_rt.cli import main; "
-                 "sys.exit(main(sys.argv[1:]))")
+NO_PROMETHEUS = (
+    "import sys; sys.modules['prometheus_client'] = None; from arsc_rt.cli import main; sys.exit(main(sys.argv[1:]))"
+)
 
 
 @pytest.mark.parametrize("enabled,rc", [("false", 0), ("true", 2)])
-def test_the_daemon_runs_without_prometheus_client_when_metrics_are_off(tmp_path: Path, enabled: str,
-                                                                       rc: int) -> None:
-    proc = subprocess.run([sys.executable, "-c", NO_PROMETHEUS, "run", str(JOB), "--duration-s", "0.5",
-                           "--out", str(tmp_path / "run"), "--set", f"metrics.enabled={enabled}",
-                           "--set", "timing.sampler=thread"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
+def test_the_daemon_runs_without_prometheus_client_when_metrics_are_off(tmp_path: Path, enabled: str, rc: int) -> None:
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            NO_PROMETHEUS,
+            "run",
+            str(JOB),
+            "--duration-s",
+            "0.5",
+            "--out",
+            str(tmp_path / "run"),
+            "--set",
+            f"metrics.enabled={enabled}",
+            "--set",
+            "timing.sampler=thread",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == rc, proc.stderr[-2000:]
     if rc:
         lines = [line for line in proc.stderr.splitlines() if line.startswith("arsc-rt:")]
@@ -193,26 +261,38 @@ def test_the_daemon_runs_without_prometheus_client_when_metrics_are_off(tmp_path
         assert "Traceback" not in proc.stderr
 
 
-@pytest.mark.parametrize("override,key", [
-    ("metrics.address=localhost", "metrics.address"),
-    ("metrics.port=65536", "metrics.port"),
-    ("metrics.textfile=/no/such/dir/arsc.prom", "metrics.textfile"),
-    ("metrics.textfile=arsc.txt", "metrics.textfile"),
-    ("metrics.labels.machine=a\tb", "metrics.labels.machine"),
-    ("metrics.labels.host=m1", "metrics.labels.host"),
-    ("metrics.enabled=1", "metrics.enabled"),
-])
+@pytest.mark.parametrize(
+    "override,key",
+    [
+        ("metrics.address=localhost", "metrics.address"),
+        ("metrics.port=65536", "metrics.port"),
+        ("metrics.textfile=/no/such/dir/arsc.prom", "metrics.textfile"),
+        ("metrics.textfile=arsc.txt", "metrics.textfile"),
+        ("metrics.labels.machine=a\tb", "metrics.labels.machine"),
+        ("metrics.labels.host=m1", "metrics.labels.host"),
+        ("metrics.enabled=1", "metrics.enabled"),
+    ],
+)
 def test_bad_metrics_config_is_one_line_naming_the_key(tmp_path: Path, override: str, key: str) -> None:
-    proc = subprocess.run([sys.executable, "-m", "arsc_rt", "check", str(JOB), "--set", override],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "arsc_rt", "check", str(JOB), "--set", override],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"arsc-rt: config error: {key}"), proc.stderr
 
 
 def backend_counters(text: str) -> dict[str, float]:
-    return {s.labels["counter"]: s.value for fam in text_string_to_metric_families(text) for s in fam.samples
-            if s.name == "arsc_backend_counter_total"}
+    return {
+        s.labels["counter"]: s.value
+        for fam in text_string_to_metric_families(text)
+        for s in fam.samples
+        if s.name == "arsc_backend_counter_total"
+    }
 
 
 @pytest.mark.parametrize("mode", ["thread", "process"])
@@ -222,10 +302,24 @@ def test_the_backends_counters_are_live_over_a_real_serial_link(tmp_path: Path, 
 
     prom = tmp_path / "arsc.prom"
     with DaqSimProcess() as daq:
-        daemon = Daemon(str(HIL_SERIAL), "--duration-s", "3", "--out", str(tmp_path / "run"),
-                        "--set", f"backend.serial.port={daq.port}", "--set", f"timing.sampler={mode}",
-                        "--set", "metrics.enabled=true", "--set", "metrics.port=0",
-                        "--set", f"metrics.textfile={prom}", cwd=tmp_path)
+        daemon = Daemon(
+            str(HIL_SERIAL),
+            "--duration-s",
+            "3",
+            "--out",
+            str(tmp_path / "run"),
+            "--set",
+            f"backend.serial.port={daq.port}",
+            "--set",
+            f"timing.sampler={mode}",
+            "--set",
+            "metrics.enabled=true",
+            "--set",
+            "metrics.port=0",
+            "--set",
+            f"metrics.textfile={prom}",
+            cwd=tmp_path,
+        )
         port = daemon.event("metrics_serving")["port"]
         daemon.event("state_change")
         time.sleep(2.0)

@@ -36,7 +36,7 @@ def test_drains_return_every_cycle_once_with_its_period(seed: int) -> None:
     i = 0
     while i < starts.size:
         k = int(rng.integers(0, 256 - MARGIN))  # never further behind than the ring allows
-        for s, e in zip(starts[i:i + k], execs[i:i + k]):
+        for s, e in zip(starts[i : i + k], execs[i : i + k]):
             rec.record(float(s), float(e))
         i += k
         periods, exec_s, _, _ = reader.drain()
@@ -142,11 +142,17 @@ def test_histogram_buckets_are_cumulative_and_hold_every_value() -> None:
     for j, late in enumerate(lateness):
         rec.record(j * 0.0025, 1e-4 * (j + 1), late)
     fams = {f.name: f for f in text_string_to_metric_families(generate_latest(reg).decode())}
-    late = {s.labels["le"]: s.value for s in fams["arsc_sampler_wake_lateness_seconds"].samples
-            if s.name.endswith("_bucket")}
+    late = {
+        s.labels["le"]: s.value
+        for s in fams["arsc_sampler_wake_lateness_seconds"].samples
+        if s.name.endswith("_bucket")
+    }
     assert late["1e-05"] == 2 and late["2e-05"] == 3 and late["0.005"] == 4 and late["+Inf"] == 5
-    execs = {s.labels["le"]: s.value for s in fams["arsc_task_execution_seconds"].samples
-             if s.name.endswith("_bucket") and s.labels["task"] == "sampler"}
+    execs = {
+        s.labels["le"]: s.value
+        for s in fams["arsc_task_execution_seconds"].samples
+        if s.name.endswith("_bucket") and s.labels["task"] == "sampler"
+    }
     assert execs["0.0001"] == 1 and execs["0.0002"] == 2 and execs["0.0005"] == 5
     skipped = [s.value for s in fams["arsc_overruns"].samples if s.labels["task"] == "sampler"]
     assert skipped == [int(0.2 // 0.0025) + 1]  # the 3 ms wake skipped one period, the 0.2 s one 80
@@ -219,8 +225,9 @@ def test_the_shop_supervisors_values_reach_the_gauges_and_counters() -> None:
     from arsc_rt.service.metrics import LawProvider, ShopAttributes
 
     m, reg = exporter()
-    shop = SimpleNamespace(reaction_counts={"alarm": 2, "feed_hold": 1}, process_gain=float("nan"),
-                           wear_fraction=0.42, tool=7)
+    shop = SimpleNamespace(
+        reaction_counts={"alarm": 2, "feed_hold": 1}, process_gain=float("nan"), wear_fraction=0.42, tool=7
+    )
     m.provider = ShopAttributes(shop, fallback=LawProvider(m.job))  # how the supervision is wired
     fams = {f.name: f for f in text_string_to_metric_families(generate_latest(reg).decode())}
     assert {s.labels["kind"]: s.value for s in fams["arsc_reactions"].samples} == {"alarm": 2.0, "feed_hold": 1.0}

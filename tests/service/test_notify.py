@@ -125,7 +125,9 @@ def test_abstract_namespace_socket(abstract_manager: Manager) -> None:
 
 def test_notify_address_forms() -> None:
     assert notify_address({"NOTIFY_SOCKET": "/run/systemd/notify"}) == "/run/systemd/notify"
-    assert notify_address({"NOTIFY_SOCKET": "@/org/freedesktop/systemd1/notify"}) == "\0/org/freedesktop/systemd1/notify"
+    assert (
+        notify_address({"NOTIFY_SOCKET": "@/org/freedesktop/systemd1/notify"}) == "\0/org/freedesktop/systemd1/notify"
+    )
     assert notify_address({"NOTIFY_SOCKET": ""}) is None
     assert notify_address({"NOTIFY_SOCKET": "@"}) is None
     assert notify_address({"NOTIFY_SOCKET": "vsock:2:1234"}) is None

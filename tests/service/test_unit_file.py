@@ -106,15 +106,18 @@ def test_realtime_directives(unit: dict[str, dict[str, list[str]]]) -> None:
     assert unit["Service"].get("RestrictRealtime", ["no"]) == ["no"]
 
 
-@pytest.mark.parametrize(("key", "expected"), [
-    ("SystemCallFilter", "@system-service"),
-    ("SystemCallErrorNumber", "EPERM"),
-    ("RemoveIPC", "yes"),
-    ("ProcSubset", "pid"),
-    ("PrivateMounts", "yes"),
-    ("IPAddressDeny", "any"),
-    ("KillMode", "mixed"),  # only the main process gets SIGTERM: a SIGTERM to the sampler alone is a fault
-])
+@pytest.mark.parametrize(
+    ("key", "expected"),
+    [
+        ("SystemCallFilter", "@system-service"),
+        ("SystemCallErrorNumber", "EPERM"),
+        ("RemoveIPC", "yes"),
+        ("ProcSubset", "pid"),
+        ("PrivateMounts", "yes"),
+        ("IPAddressDeny", "any"),
+        ("KillMode", "mixed"),  # only the main process gets SIGTERM: a SIGTERM to the sampler alone is a fault
+    ],
+)
 def test_hardening_directive(unit: dict[str, dict[str, list[str]]], key: str, expected: str) -> None:
     assert one(unit, "Service", key) == expected
 
@@ -127,8 +130,9 @@ def test_the_syscall_filter_keeps_what_the_realtime_settings_call() -> None:
     for name in ("@resources", "@memlock"):
         out = subprocess.run(["systemd-analyze", "syscall-filter", name], capture_output=True, text=True).stdout
         groups[name] = set(out.split())
-    listing = subprocess.run(["systemd-analyze", "syscall-filter", "@system-service"],
-                             capture_output=True, text=True).stdout.split()
+    listing = subprocess.run(
+        ["systemd-analyze", "syscall-filter", "@system-service"], capture_output=True, text=True
+    ).stdout.split()
     assert "@resources" in listing and "@memlock" in listing
     assert {"sched_setscheduler", "sched_setaffinity"} <= groups["@resources"]
     assert "mlockall" in groups["@memlock"]
@@ -137,8 +141,7 @@ def test_the_syscall_filter_keeps_what_the_realtime_settings_call() -> None:
 def test_systemd_analyze_security_exposure_is_low() -> None:
     if shutil.which("systemd-analyze") is None:
         pytest.skip("systemd-analyze is not installed")
-    proc = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(UNIT)], capture_output=True,
-                          text=True)
+    proc = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(UNIT)], capture_output=True, text=True)
     match = re.search(r"Overall exposure level for \S+: ([0-9.]+)", proc.stdout)
     if match is None:
         pytest.skip(f"this systemd-analyze has no offline security check: {proc.stderr.strip()[:200]}")

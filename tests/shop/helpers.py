@@ -51,8 +51,9 @@ def run(path: Path, *overrides: str, name: str = "run", record: bool = True) -> 
     return job, job.run_virtual()
 
 
-def wear_series(tmp: Path, *, jobs: int, seed: int, wear_per_m: float, depth_mm: float = 0.5,
-                tool: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+def wear_series(
+    tmp: Path, *, jobs: int, seed: int, wear_per_m: float, depth_mm: float = 0.5, tool: dict[str, Any] | None = None
+) -> list[dict[str, Any]]:
     """``jobs`` jobs in a row with tool 1 on the bench with the wear model, its cut length carried.
 
     Returns per job: the shop summary, the bench's true coefficient over the job's wear periods
@@ -60,19 +61,38 @@ def wear_series(tmp: Path, *, jobs: int, seed: int, wear_per_m: float, depth_mm:
     """
     table = tool_table(**{"1": tool or {}})
     path = write_job(
-        tmp, table, shop={"tool_changes": [], "engagement_mm": depth_mm},
-        backend={"name": "sim", "sim": {"depth_profile": [[0.0, depth_mm], [1000.0, depth_mm]], "noise_pct": 1.0,
-                                        "seed": seed, "cutting": {"coefficient": 0.25, "wear_per_m": wear_per_m}}},
+        tmp,
+        table,
+        shop={"tool_changes": [], "engagement_mm": depth_mm},
+        backend={
+            "name": "sim",
+            "sim": {
+                "depth_profile": [[0.0, depth_mm], [1000.0, depth_mm]],
+                "noise_pct": 1.0,
+                "seed": seed,
+                "cutting": {"coefficient": 0.25, "wear_per_m": wear_per_m},
+            },
+        },
     )
     cut_mm = 0.0
     out = []
     for i in range(jobs):
-        job, s = run(path, f"backend.sim.cutting.initial_cut_length_mm={cut_mm}",
-                     f"backend.sim.seed={seed * 100 + i}", name=f"job{i:02d}")
+        job, s = run(
+            path,
+            f"backend.sim.cutting.initial_cut_length_mm={cut_mm}",
+            f"backend.sim.seed={seed * 100 + i}",
+            name=f"job{i:02d}",
+        )
         true = [r.extra["coefficient_true"] for r in job.rows if r.mode == "AUTO" and "coefficient_true" in r.extra]
         start = job.backend.plant.coefficient_at(cut_mm)
         cut_mm = job.backend.plant.cut_length_mm
-        out.append({"summary": s, "true_start": start, "true_end": job.backend.plant.cut_coefficient,
-                    "true_median": float(sorted(true)[len(true) // 2]) if true else float("nan"),
-                    "cut_length_mm": cut_mm})
+        out.append(
+            {
+                "summary": s,
+                "true_start": start,
+                "true_end": job.backend.plant.cut_coefficient,
+                "true_median": float(sorted(true)[len(true) // 2]) if true else float("nan"),
+                "cut_length_mm": cut_mm,
+            }
+        )
     return out

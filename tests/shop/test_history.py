@@ -28,8 +28,9 @@ def consistent(db: Path, tools_per_job: int) -> tuple[int, int]:
         jobs = conn.execute("SELECT COUNT(*) FROM jobs").fetchone()[0]
         rows = conn.execute("SELECT COUNT(*) FROM tool_runs").fetchone()[0]
         orphans = conn.execute("SELECT COUNT(*) FROM tool_runs WHERE job_id NOT IN (SELECT id FROM jobs)").fetchone()[0]
-        per_job = conn.execute("SELECT j.id, COUNT(t.id) FROM jobs j LEFT JOIN tool_runs t ON t.job_id = j.id "
-                               "GROUP BY j.id").fetchall()
+        per_job = conn.execute(
+            "SELECT j.id, COUNT(t.id) FROM jobs j LEFT JOIN tool_runs t ON t.job_id = j.id GROUP BY j.id"
+        ).fetchall()
     assert orphans == 0
     assert all(n == tools_per_job for _, n in per_job), per_job
     assert rows == tools_per_job * jobs
@@ -37,15 +38,28 @@ def consistent(db: Path, tools_per_job: int) -> tuple[int, int]:
 
 
 def test_a_series_of_jobs_gives_one_row_per_job_and_tool_and_the_cli_prints_and_plots(tmp_path: Path, cli) -> None:
-    path = write_job(tmp_path, job={"name": "series", "path_length_mm": 400.0},
-                     shop={"tool_changes": [{"x_mm": 200.0, "tool": 2}]}, backend=SHORT)
+    path = write_job(
+        tmp_path,
+        job={"name": "series", "path_length_mm": 400.0},
+        shop={"tool_changes": [{"x_mm": 200.0, "tool": 2}]},
+        backend=SHORT,
+    )
     summaries = [run(path, f"backend.sim.seed={i + 1}", name=f"run{i}")[1] for i in range(3)]
     for s in summaries:
         assert [t["tool"] for t in s["shop"]["tools"]] == [1, 2]
         on_disk = json.loads((tmp_path / "runs" / f"run{summaries.index(s)}" / "summary.json").read_text())
         tool1 = on_disk["shop"]["tools"][0]
-        for key in ("machining_time_s", "control_time_s", "time_saved_s", "force_peak_n", "force_mean_n",
-                    "feed_min_mm_min", "reactions", "coefficient", "wear_fraction"):
+        for key in (
+            "machining_time_s",
+            "control_time_s",
+            "time_saved_s",
+            "force_peak_n",
+            "force_mean_n",
+            "feed_min_mm_min",
+            "reactions",
+            "coefficient",
+            "wear_fraction",
+        ):
             assert key in tool1
         assert tool1["control_time_s"] > 0 and tool1["force_peak_n"] >= tool1["force_mean_n"] > 0
     folder = tmp_path / "runs"
@@ -88,13 +102,18 @@ while True:
 
 @pytest.mark.parametrize("fraction", [0.2, 0.7])
 def test_sigkill_during_a_job_leaves_the_database_consistent(tmp_path: Path, fraction: float) -> None:
-    path = write_job(tmp_path, job={"name": "killed", "path_length_mm": 400.0},
-                     shop={"tool_changes": [{"x_mm": 200.0, "tool": 2}]}, backend=SHORT)
+    path = write_job(
+        tmp_path,
+        job={"name": "killed", "path_length_mm": 400.0},
+        shop={"tool_changes": [{"x_mm": 200.0, "tool": 2}]},
+        backend=SHORT,
+    )
     runs = tmp_path / "runs"
     db = runs / "history.sqlite"
     script = JOB_LOOP.format(root=str(ROOT), path=str(path), runs=str(runs))
-    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                            text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
+    )
     try:
         assert proc.stdout is not None
         starts: list[float] = []
@@ -140,8 +159,11 @@ while True:
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_sigkill_during_appends_leaves_whole_jobs_only(tmp_path: Path, seed: int) -> None:
     db = tmp_path / "history.sqlite"
-    proc = subprocess.Popen([sys.executable, "-c", APPEND_LOOP.format(root=str(ROOT), db=str(db))],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", APPEND_LOOP.format(root=str(ROOT), db=str(db))],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + 60.0
         while not (db.exists() and db.stat().st_size > 0) and time.monotonic() < deadline:

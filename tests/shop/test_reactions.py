@@ -20,8 +20,13 @@ PLAIN = [[0.0, 0.5], [1000.0, 0.5]]
 
 def bench_job(tmp: Path, reaction: str, seed: int, profile=HARD_SPOT, **tool: object) -> Path:
     table = tool_table(**{"1": {"overload": {"reaction": reaction}, **tool}})
-    return write_job(tmp, table, shop={"tool_changes": []}, run={"settle_s": 5.0, "duration_s": 90.0},
-                     backend={"name": "sim", "sim": {"depth_profile": profile, "noise_pct": 1.0, "seed": seed}})
+    return write_job(
+        tmp,
+        table,
+        shop={"tool_changes": []},
+        run={"settle_s": 5.0, "duration_s": 90.0},
+        backend={"name": "sim", "sim": {"depth_profile": profile, "noise_pct": 1.0, "seed": seed}},
+    )
 
 
 def events_csv(job) -> list[dict[str, str]]:

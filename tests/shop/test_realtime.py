@@ -14,9 +14,14 @@ EARLY_HARD_SPOT = [[0.0, 0.5], [60.0, 0.5], [90.0, 4.0], [100.0, 4.0], [110.0, 0
 
 def test_feed_hold_stop_ends_a_real_time_run_in_order_and_lands_in_the_history(tmp_path: Path, cli) -> None:
     table = tool_table(**{"1": {"overload": {"reaction": "feed_hold_stop"}}})
-    path = write_job(tmp_path, table, job={"name": "rt", "path_length_mm": 400.0}, shop={"tool_changes": []},
-                     timing={"sampler": "process", "realtime": {"sched_fifo": False}},
-                     backend={"name": "sim", "sim": {"depth_profile": EARLY_HARD_SPOT, "seed": 2}})
+    path = write_job(
+        tmp_path,
+        table,
+        job={"name": "rt", "path_length_mm": 400.0},
+        shop={"tool_changes": []},
+        timing={"sampler": "process", "realtime": {"sched_fifo": False}},
+        backend={"name": "sim", "sim": {"depth_profile": EARLY_HARD_SPOT, "seed": 2}},
+    )
     out = tmp_path / "runs" / "rt"
     proc = cli("run", str(path), "--out", str(out), "--duration-s", "40", "--log", "json")
     assert proc.returncode == 0, proc.stderr[-2000:]

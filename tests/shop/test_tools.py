@@ -16,8 +16,7 @@ from tests.runtime.test_operation import ScheduledOperation
 from tests.shop.helpers import JOB, run, tool_table, write_job
 
 #: Tool 2 regulates a lower force under a feed ceiling below what that force needs at this depth.
-TWO_TOOLS = {"1": {"setpoint_n": 140.0},
-             "2": {"setpoint_n": 100.0, "feed_min_mm_min": 300.0, "feed_max_mm_min": 700.0}}
+TWO_TOOLS = {"1": {"setpoint_n": 140.0}, "2": {"setpoint_n": 100.0, "feed_min_mm_min": 300.0, "feed_max_mm_min": 700.0}}
 FEED_PER_V = 450.0
 
 
@@ -120,8 +119,11 @@ def _check_two_tools(job: Job, t_change: float) -> None:
 
 @pytest.mark.parametrize("seed", [1, 2])
 def test_a_scheduled_tool_change_applies_the_new_tools_limits_and_set_point(tmp_path: Path, seed: int) -> None:
-    path = write_job(tmp_path, tool_table(**TWO_TOOLS),
-                     backend={"name": "sim", "sim": {"depth_profile": [[0.0, 0.5], [1000.0, 0.5]], "seed": seed}})
+    path = write_job(
+        tmp_path,
+        tool_table(**TWO_TOOLS),
+        backend={"name": "sim", "sim": {"depth_profile": [[0.0, 0.5], [1000.0, 0.5]], "seed": seed}},
+    )
     job, s = run(path)
     change = [e for e in s["shop"]["events"] if e["event"] == "tool_change"]
     assert len(change) == 1 and change[0]["old"] == 1 and change[0]["new"] == 2
@@ -131,8 +133,13 @@ def test_a_scheduled_tool_change_applies_the_new_tools_limits_and_set_point(tmp_
 
 
 def test_a_tool_change_the_backend_reports_applies_from_then_on(tmp_path: Path) -> None:
-    path = write_job(tmp_path, tool_table(**TWO_TOOLS), shop={"tool_changes": []}, run={"duration_s": 40.0},
-                     timing={"sampler": "thread"})
+    path = write_job(
+        tmp_path,
+        tool_table(**TWO_TOOLS),
+        shop={"tool_changes": []},
+        run={"duration_s": 40.0},
+        timing={"sampler": "thread"},
+    )
     job = scheduled_job(path, ((0.0, Operation(tool=1)), (15.0, Operation(tool=2))))
     s = job.run_virtual()
     change = [e for e in s["shop"]["events"] if e["event"] == "tool_change"]
@@ -141,8 +148,13 @@ def test_a_tool_change_the_backend_reports_applies_from_then_on(tmp_path: Path) 
 
 
 def test_an_unknown_reported_tool_keeps_the_values_in_force(tmp_path: Path) -> None:
-    path = write_job(tmp_path, tool_table(**TWO_TOOLS), shop={"tool_changes": []}, run={"duration_s": 25.0},
-                     timing={"sampler": "thread"})
+    path = write_job(
+        tmp_path,
+        tool_table(**TWO_TOOLS),
+        shop={"tool_changes": []},
+        run={"duration_s": 25.0},
+        timing={"sampler": "thread"},
+    )
     job = scheduled_job(path, ((0.0, Operation(tool=1)), (12.0, Operation(tool=9))))
     s = job.run_virtual()
     names = [e["event"] for e in s["shop"]["events"]]
@@ -154,8 +166,14 @@ def test_a_feed_hold_is_resumed_by_the_machines_re_enable(tmp_path: Path) -> Non
     from tests.shop.test_reactions import HARD_SPOT
 
     table = tool_table(**{"1": {"overload": {"reaction": "feed_hold"}}})
-    path = write_job(tmp_path, table, shop={"tool_changes": []}, run={"duration_s": 45.0},
-                     timing={"sampler": "thread"}, backend={"name": "sim", "sim": {"depth_profile": HARD_SPOT}})
+    path = write_job(
+        tmp_path,
+        table,
+        shop={"tool_changes": []},
+        run={"duration_s": 45.0},
+        timing={"sampler": "thread"},
+        backend={"name": "sim", "sim": {"depth_profile": HARD_SPOT}},
+    )
     job = scheduled_job(path, ((0.0, Operation()), (30.0, Operation(enabled=False)), (31.0, Operation())))
     s = job.run_virtual()
     fired = [e for e in s["shop"]["events"] if e["event"] == "overload_reaction"]

@@ -20,8 +20,13 @@ def first_job(series, predicate) -> int | None:
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_the_history_follows_the_true_coefficient_and_wear_limit_fires_within_one_job(tmp_path: Path, seed: int):
-    series = wear_series(tmp_path, jobs=JOBS, seed=seed, wear_per_m=WEAR_PER_M,
-                         tool={"wear": {"reference_coefficient": REF, "warning": WARNING, "limit": LIMIT}})
+    series = wear_series(
+        tmp_path,
+        jobs=JOBS,
+        seed=seed,
+        wear_per_m=WEAR_PER_M,
+        tool={"wear": {"reference_coefficient": REF, "warning": WARNING, "limit": LIMIT}},
+    )
     for j in series:
         tool = j["summary"]["shop"]["tools"][0]
         assert tool["coefficient_samples"] > 100
@@ -42,16 +47,16 @@ def test_the_history_follows_the_true_coefficient_and_wear_limit_fires_within_on
     assert all(not j["summary"]["shop"]["events"] for j in series[: max(true_warning - 1, 0)])
     # The history database holds one row per job, in order, with the estimate and its spread.
     with sqlite3.connect(tmp_path / "runs" / "history.sqlite") as db:
-        rows = db.execute("SELECT tool, coefficient, coefficient_std, coefficient_samples FROM tool_runs "
-                          "ORDER BY job_id").fetchall()
+        rows = db.execute(
+            "SELECT tool, coefficient, coefficient_std, coefficient_samples FROM tool_runs ORDER BY job_id"
+        ).fetchall()
     assert [r[0] for r in rows] == [1] * JOBS
     assert [r[1] for r in rows] == pytest.approx(estimates)
     assert all(r[2] is not None and r[2] > 0 and r[3] > 100 for r in rows)
 
 
 def test_without_wear_the_estimate_stays_and_nothing_fires(tmp_path: Path):
-    series = wear_series(tmp_path, jobs=2, seed=4, wear_per_m=0.0,
-                         tool={"wear": {"reference_coefficient": REF}})
+    series = wear_series(tmp_path, jobs=2, seed=4, wear_per_m=0.0, tool={"wear": {"reference_coefficient": REF}})
     for j in series:
         tool = j["summary"]["shop"]["tools"][0]
         assert abs(tool["wear_fraction"] - 1.0) < 0.05
@@ -59,8 +64,9 @@ def test_without_wear_the_estimate_stays_and_nothing_fires(tmp_path: Path):
 
 
 def test_the_teach_in_reference_is_the_first_job_of_the_tool(tmp_path: Path):
-    series = wear_series(tmp_path, jobs=3, seed=5, wear_per_m=WEAR_PER_M,
-                         tool={"wear": {"reference_coefficient": None}})
+    series = wear_series(
+        tmp_path, jobs=3, seed=5, wear_per_m=WEAR_PER_M, tool={"wear": {"reference_coefficient": None}}
+    )
     first = series[0]["summary"]["shop"]["tools"][0]
     assert first["reference_coefficient"] is None
     for j in series[1:]:

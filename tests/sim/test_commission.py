@@ -10,7 +10,6 @@ import math
 
 import numpy as np
 import pytest
-import yaml
 
 from arsc_rt.config import load_job, validate
 from arsc_rt.config.bounded import load_text
@@ -121,8 +120,10 @@ def test_design_refuses_the_chattering_design_with_the_reason(chattering_cfg, cl
 
 def test_online_acceptance_rejects_the_chattering_gains_and_keeps_the_loop_calm(chattering_cfg):
     """Accepted (checks off), the loop locks into a 0 V / 10 V cycle; with the checks it never applies them."""
-    off, _ = load_job(SOURCE, [*chattering_cfg, "control.acceptance.max_compensator_radius=100",
-                               "control.acceptance.robust_gain_margin=0"])
+    off, _ = load_job(
+        SOURCE,
+        [*chattering_cfg, "control.acceptance.max_compensator_radius=100", "control.acceptance.robust_gain_margin=0"],
+    )
     bad = Job(off).run_virtual()
     assert bad["saturated_fraction"] > 0.5 and bad["error_rms_pct"] > 20.0
     cfg, _ = load_job(SOURCE, chattering_cfg)
@@ -162,8 +163,13 @@ FAMILY = [
     ("spindle 600 rpm, noise 3 %", ["job.spindle_rpm=600", "sim.noise_pct=3"]),
     ("spindle 150 rpm, coefficient 0.5x", ["job.spindle_rpm=150", "sim.cutting.coefficient=0.125"]),
     ("coefficient 3x", ["sim.cutting.coefficient=0.75"]),
-    ("depth 2x steps 0.4/0.8 mm", ["sim.depth_profile=[[0,0.4],[300,0.4],[300.5,0.8],[700,0.8],[700.5,0.4],[1000,0.4]]",
-                                   "commission.depths_mm=[0.4,0.8]"]),
+    (
+        "depth 2x steps 0.4/0.8 mm",
+        [
+            "sim.depth_profile=[[0,0.4],[300,0.4],[300.5,0.8],[700,0.8],[700.5,0.4],[1000,0.4]]",
+            "commission.depths_mm=[0.4,0.8]",
+        ],
+    ),
 ]
 
 
@@ -189,10 +195,16 @@ def test_the_learned_preset_model_is_the_bench_s_control_rate_model():
     sim, job = cfg.backend.sim.model_dump(), cfg.job.model_dump()
 
     def theta(depth: float) -> np.ndarray:
-        return lifted_theta(sim, job, sample_period_s=1.0 / cfg.timing.sample_rate_hz,
-                            samples_per_control=cfg.samples_per_control(), depth_mm=depth,
-                            force_scale_n=cfg.measurement.outputs[0].scale,
-                            feed_scale_mm_min=cfg.measurement.outputs[1].scale, u_scale_v=cfg.actuator.scale_v)
+        return lifted_theta(
+            sim,
+            job,
+            sample_period_s=1.0 / cfg.timing.sample_rate_hz,
+            samples_per_control=cfg.samples_per_control(),
+            depth_mm=depth,
+            force_scale_n=cfg.measurement.outputs[0].scale,
+            feed_scale_mm_min=cfg.measurement.outputs[1].scale,
+            u_scale_v=cfg.actuator.scale_v,
+        )
 
     # Both rows: the model at the starting depth and its move to the deepest one. The feed row moves
     # too (the force reacts on the drive): adapted freely it drifts, held fixed it is wrong at depth.

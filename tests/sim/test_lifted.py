@@ -30,8 +30,17 @@ def test_lifted_model_is_exact_for_the_bench_and_the_chain(depth, window):
     bench = CuttingBench(sim, job, sample_period_s=dt, noise_ref_n=150.0)
     _, chain = sampler_checks(cfg, ("force_n", "position_mm"))
     A, B, C, D = lifted_model(sim, job, sample_period_s=dt, samples_per_control=spc, depth_mm=depth, window=window)
-    theta = lifted_theta(sim, job, sample_period_s=dt, samples_per_control=spc, depth_mm=depth,
-                         force_scale_n=150.0, feed_scale_mm_min=900.0, u_scale_v=2.0, window=window)
+    theta = lifted_theta(
+        sim,
+        job,
+        sample_period_s=dt,
+        samples_per_control=spc,
+        depth_mm=depth,
+        force_scale_n=150.0,
+        feed_scale_mm_min=900.0,
+        u_scale_v=2.0,
+        window=window,
+    )
     rng = np.random.default_rng(3)
     s = np.zeros(2)
     ys, us = [], []
@@ -67,8 +76,13 @@ def test_the_robot_preset_direction_is_the_arm_extension_line():
 
     cfg, _ = load(ROBOT)
     sim = cfg.backend.sim.model_dump()
-    arm = RobotArm(sim, sample_period_s=1 / 400, plant_period_s=cfg.control.period_s,
-                   amplitude_rad=cfg.setpoint.amplitude, frequency_hz=cfg.setpoint.frequency_hz)
+    arm = RobotArm(
+        sim,
+        sample_period_s=1 / 400,
+        plant_period_s=cfg.control.period_s,
+        amplitude_rad=cfg.setpoint.amplitude,
+        frequency_hz=cfg.setpoint.frequency_hz,
+    )
 
     def theta(t: float) -> np.ndarray:
         a1, a2, _, b1 = arm.coefficients(t, sim["robot"]["wa"])
