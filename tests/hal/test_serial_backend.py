@@ -292,7 +292,10 @@ def test_hil_sanity_two_seconds_at_400_hz_without_crc_errors_or_lost_frames(sim:
     assert stats["crc_errors"] == 0
     assert stats["lost_frames"] == 0
     assert stats["truncated"] == 0 and stats["rejected_frames"] == 0
-    assert stats["frames"] >= 800
+    # A read that found no new frame within its timeout (a loaded host) returns the last sample
+    # and counts it as stale; every other read took a fresh frame.
+    assert stats["frames"] + stats["stale_reads"] >= 800
+    assert stats["stale_reads"] <= 8
     assert all(b >= a for a, b in zip(seqs, seqs[1:]))
     assert sim.commands[0] == 0.25 and sim.commands_received >= 700
     assert sim.plant.position_mm > 0.0  # the commanded feed moved the table

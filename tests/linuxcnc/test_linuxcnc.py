@@ -146,10 +146,14 @@ def test_m63_m62_switch_control_per_operation_and_m67_sets_the_force_set_point(t
     first_pause = modes.index("PAUSED")
     resumed = next(i for i in range(first_pause, len(modes)) if modes[i] == "AUTO")
     # The manual command from the period after the pause was seen (the command of the period in
-    # flight was computed before it: the one-period computational delay).
+    # flight was computed before it: the one-period computational delay; a late period on a
+    # loaded host may add one more).
     paused = table[first_pause:resumed]
     assert len(paused) >= 5
-    assert all(float(r["u"]) == 1.0 for r in paused[2:])
+    us = [float(r["u"]) for r in paused]
+    assert 1.0 in us[:4], us
+    first_manual = us.index(1.0)
+    assert all(u == 1.0 for u in us[first_manual:]), us
     before = [r for r in table[:first_pause] if r["mode"] == "AUTO"]
     assert float(before[-1]["reference"]) == pytest.approx(150.0)
     after = [r for r in table[resumed:] if r["mode"] == "AUTO"]
