@@ -4,7 +4,7 @@
 the run record from a validated config. :meth:`Job.run_virtual` drives the three tasks in a
 fixed order on a virtual clock (``simulate``, the tests); :mod:`arsc_rt.runtime.realtime`
 drives the same objects from priority threads (``run``). Both go through the very same
-``Sampler.tick``, ``EstimatorTask.step`` and ``GainTask`` code.
+``Sampler.tick``, ``InputTask.step`` and ``GainTask`` code.
 """
 
 from __future__ import annotations

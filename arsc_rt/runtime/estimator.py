@@ -324,7 +324,3 @@ class InputTask:
         outs = list(b.outputs) if b.outputs else [math.nan] * len(self.y_scales)
         feed = outs[self.feed] if self.feed is not None else math.nan
         self.on_row(StepRow(t, b.index, self.mode.value, r_phys, outs[self.reg], feed, u_v, outs))
-
-
-#: The former name of :class:`InputTask` (it estimates nothing itself: the law does).
-EstimatorTask = InputTask

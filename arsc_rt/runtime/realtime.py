@@ -4,7 +4,7 @@
   thread (``timing.sampler: thread``) or in its own process (``process``, see
   :mod:`arsc_rt.runtime.procsampler`: the child owns the backend, and a relay thread here
   takes the sampler thread's place);
-- estimator/input thread: one ``EstimatorTask.step`` per control boundary;
+- input thread: one ``InputTask.step`` per control boundary;
 - gain thread (lowest): ``GainTask.run_thread``, never waited for.
 
 The main thread handles signals, the systemd notify protocol (READY once the backend is

@@ -60,7 +60,7 @@ from arsc_rt.config.tools import ShopSection, ToolEntry
 
 if TYPE_CHECKING:
     from arsc_rt.config.schema import JobConfig
-    from arsc_rt.runtime.estimator import EstimatorTask
+    from arsc_rt.runtime.estimator import InputTask
     from arsc_rt.runtime.supervisor import PeriodGuard
 
 log = structlog.get_logger("arsc_rt.shop")
@@ -140,7 +140,7 @@ class ShopSupervisor:
         self,
         cfg: "JobConfig",
         *,
-        estimator: "EstimatorTask",
+        estimator: "InputTask",
         guard: "PeriodGuard",
         theta: Callable[[], list[float]],
         job_reference: Callable[[float], float],
