@@ -41,7 +41,18 @@ LOCK_PATH = Path(tempfile.gettempdir()) / "arsc-rt-linuxcnc.lock"
 RTAPI_USER = "arsc-rtapi"
 SERVO_PERIOD_S = 0.001
 #: Columns of trace.hal's sampler, in order.
-TRACE_COLUMNS = ("vel", "adaptive_feed", "force", "x", "watchdog_ok", "active", "heartbeat")
+TRACE_COLUMNS = (
+    "vel",
+    "adaptive_feed",
+    "force",
+    "x",
+    "watchdog_ok",
+    "active",
+    "heartbeat",
+    "dt_ns",
+    "last_period",
+    "heartbeat_age",
+)
 
 
 def unavailable_reason() -> str | None:
@@ -144,12 +155,17 @@ def run_machine(
     trace: bool = True,
     timeout_s: float = 240.0,
     kill_daemon_at_x: float | None = None,
+    stall_servo_at_x: float | None = None,
+    stall_s: float = 0.08,
 ) -> MachineRun:
     """One LinuxCNC session on the test mill; see the module docstring.
 
     ``program``: G-code text (default: the shipped job.ngc). ``sim``/``display``: keys of the
     INI's ``[ARSC_SIM]``/``[DISPLAY]``. ``job_edits``: dotted keys set in a copy of ``job``.
     ``kill_daemon_at_x``: SIGKILL the daemon once the trace's X passes this position.
+    ``stall_servo_at_x``: there, stop rtapi_app (SIGSTOP, its servo thread with it) for
+    ``stall_s`` seconds while the daemon runs on, as a host that preempts the servo thread's
+    CPU does; on SIGCONT the thread runs its missed periods back to back.
     """
     import yaml
 
@@ -208,6 +224,8 @@ def run_machine(
                 daemon_pid = _kill_at(proc, trace_path, kill_daemon_at_x, str(bin_dir / "arsc-rt"), timeout_s)
                 if daemon_pid is None:
                     notes.append("the daemon was not killed (X never reached, or no daemon found)")
+            if stall_servo_at_x is not None and not _stall_at(proc, trace_path, stall_servo_at_x, stall_s, timeout_s):
+                notes.append("the servo thread was not stalled (X never reached, or no rtapi_app found)")
             proc.wait(timeout=max(1.0, timeout_s - (time.monotonic() - t0)))
         except subprocess.TimeoutExpired:
             notes.append(f"LinuxCNC did not end within {timeout_s} s; killed")
@@ -291,8 +309,8 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _kill_at(proc: subprocess.Popen[bytes], trace_path: Path, x_mm: float, exe: str, timeout_s: float) -> int | None:
-    """SIGKILL the daemon once the trace file's newest X is past ``x_mm``."""
+def _reached_x(proc: subprocess.Popen[bytes], trace_path: Path, x_mm: float, timeout_s: float) -> bool:
+    """Wait until the trace file's newest X is past ``x_mm`` (False: the session ended first)."""
     end = time.monotonic() + timeout_s
     col = 1 + TRACE_COLUMNS.index("x")
     while time.monotonic() < end and proc.poll() is None:
@@ -308,19 +326,44 @@ def _kill_at(proc: subprocess.Popen[bytes], trace_path: Path, x_mm: float, exe: 
         if len(lines) < 2:
             continue
         parts = lines[-2].split()
-        if len(parts) != 1 + len(TRACE_COLUMNS) or float(parts[col]) < x_mm:
+        if len(parts) == 1 + len(TRACE_COLUMNS) and float(parts[col]) >= x_mm:
+            return True
+    return False
+
+
+def _kill_at(proc: subprocess.Popen[bytes], trace_path: Path, x_mm: float, exe: str, timeout_s: float) -> int | None:
+    """SIGKILL the daemon once the trace file's newest X is past ``x_mm``."""
+    if not _reached_x(proc, trace_path, x_mm, timeout_s):
+        return None
+    pid = _daemon_pid(exe)
+    if pid is not None:
+        # The whole daemon at once: its sampler process (which owns the HAL component) too,
+        # so nothing of arsc-rt writes a last feed hold: only HAL's fallback can stop the motion.
+        for victim in [*_children(pid), pid]:
+            try:
+                os.kill(victim, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    return pid
+
+
+def _stall_at(proc: subprocess.Popen[bytes], trace_path: Path, x_mm: float, stall_s: float, timeout_s: float) -> bool:
+    """SIGSTOP rtapi_app for ``stall_s`` once the trace's X is past ``x_mm``, then SIGCONT."""
+    if not _reached_x(proc, trace_path, x_mm, timeout_s):
+        return False
+    pids = []
+    for entry in os.listdir("/proc"):
+        try:
+            if entry.isdigit() and (Path("/proc") / entry / "comm").read_text().strip() == "rtapi_app":
+                pids.append(int(entry))
+        except OSError:
             continue
-        pid = _daemon_pid(exe)
-        if pid is not None:
-            # The whole daemon at once: its sampler process (which owns the HAL component) too,
-            # so nothing of arsc-rt writes a last feed hold: only HAL's fallback can stop the motion.
-            for victim in [*_children(pid), pid]:
-                try:
-                    os.kill(victim, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-        return pid
-    return None
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    time.sleep(stall_s)
+    for pid in pids:
+        os.kill(pid, signal.SIGCONT)
+    return bool(pids)
 
 
 def program(*body: str) -> str:

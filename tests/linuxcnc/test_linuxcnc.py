@@ -93,6 +93,46 @@ def test_sigkill_of_the_daemon_mid_cut_stops_the_motion_in_hal_within_50_ms(tmp_
     assert np.all(vel[stop:] <= 1e-6)
 
 
+def longest_constant_run(values: np.ndarray) -> int:
+    """The most consecutive samples over which ``values`` did not change."""
+    edges = np.nonzero(np.diff(values) != 0)[0]
+    bounds = np.concatenate(([-1], edges, [len(values) - 1]))
+    return int(np.diff(bounds).max())
+
+
+def test_a_late_servo_thread_catching_up_does_not_trip_the_fallback(tmp_path):
+    # rtapi_app (its servo thread with it) is stopped for 150 ms mid-cut while the daemon beats
+    # on; resumed, the thread runs the missed periods back to back. In servo periods the
+    # heartbeat then looks stopped for far more than the timeout (a watchdog that counts
+    # periods drops), in wall time it never was: the fallback must keep the daemon's feed.
+    run = run_machine(
+        tmp_path,
+        program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
+        sim={"DEPTH_PROFILE": "0,0.2 300,0.2"},
+        stall_servo_at_x=120.0,
+        stall_s=0.15,
+        timeout_s=45,
+    )
+    assert not run.notes, run.notes
+    dt_ms = run.column("dt_ns") * 1e-6
+    late = int(np.argmax(dt_ms))
+    burst = int(np.argmax(dt_ms[late + 1 :] > 0.5 * SERVO_PERIOD_S * 1e3))
+    hb = run.column("heartbeat")
+    unchanged = longest_constant_run(hb)
+    print(
+        f"servo stall: one period of {dt_ms[late]:.0f} ms, then {burst} periods back to back in "
+        f"{dt_ms[late + 1 : late + 1 + burst].sum():.1f} ms; heartbeat unchanged for up to {unchanged} "
+        f"periods; heartbeat age max {run.column('heartbeat_age').max() * 1e3:.1f} ms"
+    )
+    assert dt_ms[late] >= 100.0 and burst >= 50  # the stall happened and the thread caught up
+    assert unchanged > 30  # 30 periods: a period-counting 30 ms watchdog would have dropped
+    ok, active = run.column("watchdog_ok"), run.column("active")
+    assert ok[late] == 1.0
+    assert not np.any((np.diff(ok) < 0) & (active[:-1] == 1.0)), "the fallback took the feed"
+    assert run.summary()["backend_stats"]["watchdog_trips"] == 0
+    assert run.result["end"] == "idle"
+
+
 def test_the_hard_force_limit_zeroes_adaptive_feed_on_the_same_sample(tmp_path):
     run = run_machine(
         tmp_path,
