@@ -107,9 +107,9 @@ def test_a_late_servo_thread_catching_up_does_not_trip_the_fallback(tmp_path):
     # periods drops), in wall time it never was: the fallback must keep the daemon's feed.
     run = run_machine(
         tmp_path,
-        program=program("M64 P0", "M52 P1", "G1 X300 F3600", "M63 P0"),
-        sim={"DEPTH_PROFILE": "0,0.2 300,0.2"},
-        stall_servo_at_x=120.0,
+        program=program("M64 P0", "M52 P1", "G1 X200 F3600", "M63 P0"),
+        sim={"DEPTH_PROFILE": "0,0.2 200,0.2"},
+        stall_servo_at_x=100.0,
         stall_s=0.15,
         timeout_s=45,
     )
