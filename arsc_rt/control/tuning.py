@@ -288,6 +288,19 @@ def _steady_output(spec: DesignSpec, th: np.ndarray, u: float) -> np.ndarray:
     return np.linalg.solve(np.eye(a) - A, B * u)
 
 
+def _failed_run() -> dict[str, float]:
+    """The figures of a simulated run that could not run (gains refused) or diverged: the worst."""
+    return {
+        "rms": math.inf,
+        "max": math.inf,
+        "peak": math.inf,
+        "sat": 1.0,
+        "u_noise": math.inf,
+        "floor": 1.0,
+        "rms_all": math.inf,
+    }
+
+
 def simulate_design(
     spec: DesignSpec,
     cand: Candidate,
@@ -336,15 +349,7 @@ def simulate_design(
             reset_period=spec.reset_period,
         )
     except GainRejectedError:
-        return {
-            "rms": math.inf,
-            "max": math.inf,
-            "peak": math.inf,
-            "sat": 1.0,
-            "u_noise": math.inf,
-            "floor": 1.0,
-            "rms_all": math.inf,
-        }
+        return _failed_run()
     regr = Regressor(st)
     for _ in range(st.history_ticks + 1):
         regr.push(y, [u0])
@@ -387,15 +392,7 @@ def simulate_design(
         y = th @ regr.phi()
         y[reg] += spec.noise_sd * float(rng.standard_normal())
         if not np.all(np.isfinite(y)) or abs(y[reg]) > 1e3:
-            return {
-                "rms": math.inf,
-                "max": math.inf,
-                "peak": math.inf,
-                "sat": 1.0,
-                "u_noise": math.inf,
-                "floor": 1.0,
-                "rms_all": math.inf,
-            }
+            return _failed_run()
         err[t] = (float(y[reg]) - ref) / ref
         peak = max(peak, float(y[reg]) / ref)
     settle = min(int(round(10.0 / spec.period_s)), T // 2)
