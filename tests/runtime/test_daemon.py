@@ -213,7 +213,9 @@ def test_virtual_and_real_time_runs_give_the_same_steps():
     virtual = Job(cfg, raw, None)
     virtual.run_virtual()
     real = Job(cfg, raw, None)
-    summary = RealtimeRunner(real, duration_s=2.25).run()
+    # The job ends itself after its 2.25 s (run.duration_s, on the sample clock); the wall-time
+    # limit is only a backstop, so it cannot race the last boundary at exactly 2.25 s.
+    summary = RealtimeRunner(real, duration_s=3.0).run()
     key = lambda r: (round(r.t_s, 9), r.mode, r.output, r.u, r.feed_mm_min)  # noqa: E731
     assert [key(r) for r in real.rows] == [key(r) for r in virtual.rows]
     assert len(real.rows) == 15
