@@ -85,6 +85,10 @@ limits:
   feed_min_mm_min: 0.0       # Lowest allowed feed, mm/min, >= 0. default: 0.0
   feed_max_mm_min: 6000.0    # Highest allowed feed, mm/min, > 0 and greater than feed_min_mm_min.
                              # default: 6000.0
+  feed_max_tolerance_pct: null  # How far, %, a measured feed may read over feed_max_mm_min before the
+                             # feed governor cuts the command, 0..20. null: the feed slope's resolution,
+                             # one sample at each end of the control period (2 / samples per period:
+                             # 3.3 % at 400 Hz and 0.15 s). default: null
 
 # ----------------------------------------------------------------------------- model
 # ARMA model of the plant (docs/arsc.md, section 1):

@@ -16,6 +16,7 @@ SAFETY_VALUES: tuple[str, ...] = (
     "actuator.feed_per_volt_mm_min",
     "limits.feed_min_mm_min",
     "limits.feed_max_mm_min",
+    "limits.feed_max_tolerance_pct",
     "safe_command_v",
     "backend.value_range",
 )

@@ -109,6 +109,10 @@ class ActuatorSection(Strict):
 class LimitsSection(Strict):
     feed_min_mm_min: NonNegFloat = 0.0
     feed_max_mm_min: PositiveFloat = 6000.0
+    #: How far, in %, a measured feed may read over ``feed_max_mm_min`` before the feed governor
+    #: cuts the command. ``null``: the feed slope's own resolution, one sample at each end of
+    #: the window (2 / samples per control period: 3.3 % at 400 Hz and 0.15 s).
+    feed_max_tolerance_pct: Annotated[float, Field(ge=0.0, le=20.0)] | None = None
 
     @model_validator(mode="after")
     def _range(self) -> "LimitsSection":

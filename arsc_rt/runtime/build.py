@@ -97,6 +97,19 @@ def output_index(cfg: JobConfig, kind: str) -> int | None:
     return None
 
 
+def feed_max_tolerance(cfg: JobConfig, samples_per_control: int) -> float:
+    """The feed governor's tolerance over the maximum feed, as a fraction.
+
+    ``limits.feed_max_tolerance_pct`` if given; else the resolution of the feed slope measured
+    over one control period: a position read one sample off its instant at either end of the
+    window (a late read, a servo thread of its own) moves the slope by 2 / samples per period.
+    """
+    pct = cfg.limits.feed_max_tolerance_pct
+    if pct is not None:
+        return pct / 100.0
+    return 2.0 / max(samples_per_control, 1)
+
+
 def u_limits_nd(cfg: JobConfig) -> tuple[float, float]:
     a = cfg.actuator
     return a.min_v / a.scale_v, a.max_v / a.scale_v

@@ -205,6 +205,7 @@ class Job:
             u_min_v=cfg.actuator.min_v,
             u_max_v=cfg.actuator.max_v,
             feed_per_volt_mm_min=cfg.actuator.feed_per_volt_mm_min,
+            feed_max_tolerance=build.feed_max_tolerance(cfg, self.spc),
         )
 
     def _make_input_task(self, safe_v: float) -> InputTask:

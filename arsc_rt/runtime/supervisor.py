@@ -151,6 +151,10 @@ class PeriodGuard:
     u_min_v: float
     u_max_v: float
     feed_per_volt_mm_min: float
+    #: The feed measurement's relative uncertainty: the governor cuts the ceiling only for a feed
+    #: over ``feed_max_mm_min × (1 + feed_max_tolerance)``, so that a reading jittered over the
+    #: limit by the sampling (a feed programmed at exactly the limit) does not cut the feed.
+    feed_max_tolerance: float = 0.0
     last_force_n: float = math.nan
     feed_ceiling_v: float = math.inf
     breakage_events: int = 0
@@ -193,17 +197,18 @@ class PeriodGuard:
     def governor(self, y_phys: list[float], u_prev_v: float) -> float:
         """Update the feed governor from this period's measured feed; return the command ceiling.
 
-        The ceiling drops at once in proportion when the feed is over its maximum, and creeps
-        back up while it is below. It is computed before the law runs, so that the law can take
+        The ceiling drops at once in proportion when the feed is over its maximum by more than
+        the measurement's tolerance, holds inside the tolerance, and creeps back up while the
+        feed is below the maximum. It is computed before the law runs, so that the law can take
         it as its own input limit (anti-windup as at the drive's limit) and :meth:`limit` then
         rarely has to cut the law's command.
         """
         if self.feed_output is not None:
             feed = y_phys[self.feed_output]
             if feed == feed:
-                if feed > self.feed_max_mm_min:
+                if feed > self.feed_max_mm_min * (1.0 + self.feed_max_tolerance):
                     self.feed_ceiling_v = min(self.feed_ceiling_v, u_prev_v) * self.feed_max_mm_min / feed
-                else:
+                elif feed < self.feed_max_mm_min:
                     gap_v = (self.feed_max_mm_min - feed) / self.feed_per_volt_mm_min
                     self.feed_ceiling_v = min(self.u_max_v, self.feed_ceiling_v + 0.2 * gap_v)
             return self.feed_ceiling_v

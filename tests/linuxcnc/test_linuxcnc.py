@@ -170,10 +170,19 @@ def test_m63_m62_switch_control_per_operation_and_m67_sets_the_force_set_point(t
         "G1 X700",  # control on again, set point 120 N
         "M63 P0",
     )
-    run = run_machine(tmp_path, program=program(*body), sim={"DEPTH_PROFILE": "0,0.2 1000,0.2"}, timeout_s=60)
+    # The feed limit is the machine's (100 mm/s), over the programmed F: the feed governor, which
+    # may cut a manual command on an over-speed reading, stays out of this test of the switching.
+    run = run_machine(
+        tmp_path,
+        program=program(*body),
+        sim={"DEPTH_PROFILE": "0,0.2 1000,0.2"},
+        job_edits={"limits.feed_max_mm_min": 6000.0},
+        timeout_s=60,
+    )
     assert run.returncode == 0, run.output[-2000:]
     summary = run.summary()
     assert summary["final_state"] == "FINALIZED", summary.get("fault")
+    assert "feed_max" not in summary["supervisor_clamps"]
     vel, x = run.column("vel"), run.column("x")
     # While disabled the daemon writes adaptive-feed 1: the programmed F3600 = 60 mm/s.
     off = (x > 265) & (x < 315)

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import os
 
+import pytest
 from structlog.testing import capture_logs
 
+from arsc_rt.runtime import build
 from arsc_rt.runtime import scheduling as rt
 from arsc_rt.runtime.engine import Job
 from arsc_rt.runtime.realtime import RealtimeRunner
+from arsc_rt.runtime.supervisor import PeriodGuard
 from tests.conftest import CUTTING, load
 
 
@@ -38,6 +41,53 @@ def test_feed_max_override_never_lets_the_feed_run_past_it():
     assert max(feeds) <= 1200 * 1.35
     # Capped feed means a longer job than the unconstrained 61.5 s.
     assert s["machining_time_s"] > 65
+
+
+def _guard(tolerance: float) -> PeriodGuard:
+    return PeriodGuard(
+        force_output=0,
+        feed_output=1,
+        air_cut_force_n=10.0,
+        engaged_force_n=50.0,
+        breakage_drop=0.6,
+        feed_min_mm_min=0.0,
+        feed_max_mm_min=3600.0,
+        rate_v_per_period=0.0,
+        u_min_v=0.0,
+        u_max_v=1.0,
+        feed_per_volt_mm_min=3600.0,
+        feed_max_tolerance=tolerance,
+    )
+
+
+@pytest.mark.parametrize("over", [0.002, 0.006, 0.015, 0.03])
+def test_the_feed_governor_ignores_a_reading_over_the_maximum_within_its_tolerance(over):
+    """A feed programmed at exactly the maximum reads a little over it now and then (the slope's
+    sampling): inside the tolerance the ceiling holds; past it, it drops in proportion."""
+    tolerance = 2.0 / 60  # the default at 400 Hz and 0.15 s
+    guard = _guard(tolerance)
+    for _ in range(20):
+        assert guard.governor([150.0, 3600.0 * (1 + over)], 1.0) == 1.0
+        assert guard.limit(1.0, 1.0, [150.0, 3600.0 * (1 + over)], 0) == 1.0
+    assert "feed_max" not in guard.clamp_events
+    # A real over-speed, past the tolerance: the ceiling drops at once to the maximum's share.
+    for feed in (3600.0 * (1 + tolerance) * 1.01, 4000.0, 7200.0):
+        guard = _guard(tolerance)
+        assert guard.governor([150.0, feed], 1.0) == pytest.approx(3600.0 / feed)
+        assert guard.limit(1.0, 1.0, [150.0, feed], 0) == pytest.approx(3600.0 / feed)
+    # Without a tolerance any reading over the maximum cuts the ceiling (the old strict rule).
+    strict = _guard(0.0)
+    assert strict.governor([150.0, 3600.0 * (1 + over)], 1.0) == pytest.approx(1 / (1 + over))
+
+
+def test_the_feed_governor_tolerance_is_the_feed_slopes_resolution_unless_set():
+    cfg, _ = load(CUTTING)
+    spc = round(cfg.control.period_s * 400.0)
+    assert build.feed_max_tolerance(cfg, spc) == pytest.approx(2.0 / spc)
+    cfg, _ = load(CUTTING, "limits.feed_max_tolerance_pct=0.5")
+    assert build.feed_max_tolerance(cfg, spc) == pytest.approx(0.005)
+    job, _ = run("run.duration_s=1")
+    assert job.period_guard.feed_max_tolerance == pytest.approx(2.0 / job.spc)
 
 
 def test_degraded_gain_health_switches_to_the_conservative_law_and_logs_it():
