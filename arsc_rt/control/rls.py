@@ -92,17 +92,19 @@ def _adapt_mask(adapt_mask: Any, a: int, p: int) -> np.ndarray:
 
 def _initial_covariance(
     mask: np.ndarray, adapt_directions: Sequence[Any] | None, k0: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(mask, P0)``: ``P0_i = diag(mask_i) / k0``, or ``Σ d̂ d̂ᵀ / k0`` where directions are given.
+) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
+    """``(mask, P0, projectors)``: ``P0_i = diag(mask_i) / k0``, or ``Σ d̂ d̂ᵀ / k0`` where
+    directions are given, with then the orthogonal projector onto their span per output.
 
     A direction row replaces output ``i``'s mask: the parameters it touches adapt.
     """
     a, p = mask.shape
     P0 = np.zeros((a, p, p))
+    projectors: dict[int, np.ndarray] = {}
     for i in range(a):
         P0[i][np.diag(mask[i])] = 1.0 / k0
     if adapt_directions is None:
-        return mask, P0
+        return mask, P0, projectors
     if len(adapt_directions) != a:
         raise DimensionError(f"adapt_directions has {len(adapt_directions)} entries; expected α={a}")
     for i, dirs in enumerate(adapt_directions):
@@ -117,7 +119,11 @@ def _initial_covariance(
         D = D / norms[:, None]
         P0[i] = D.T @ D / k0
         mask[i] = np.abs(D).max(axis=0) > 0
-    return mask, P0
+        if not np.all(np.isin(np.abs(D), (0.0, 1.0)).all(axis=1) & (np.count_nonzero(D, axis=1) == 1)):
+            # Not unit (mask) directions: round-off would leave their span (below).
+            Q, _ = np.linalg.qr(D.T)
+            projectors[i] = Q @ Q.T
+    return mask, P0, projectors
 
 
 class RLSEstimator:
@@ -170,7 +176,15 @@ class RLSEstimator:
         a, p = structure.n_outputs, structure.n_params
         _check_scalars(dead_zone, k0, reset_period, trace_max)
         lam = _forgetting_factors(forgetting, a)
-        mask, self._P0 = _initial_covariance(_adapt_mask(adapt_mask, a, p), adapt_directions, float(k0))
+        mask, self._P0, projectors = _initial_covariance(_adapt_mask(adapt_mask, a, p), adapt_directions, float(k0))
+        # Outputs adapted along directions that are not parameter axes: every update is
+        # projected back onto θ_anchor + span(d) (θ) and span(d) (P). In exact arithmetic the
+        # gain Pφ already stays in the span; in floating point each downdate leaves a round-off
+        # component outside it, which forgetting then multiplies by 1/λ every sample (with
+        # λ = 0.9, by 1e13 in 300 samples) until the estimate walks off its line.
+        self._proj_rows = np.array(sorted(projectors), dtype=int)
+        self._proj = np.array([projectors[i] for i in sorted(projectors)]).reshape(-1, p, p)
+        self._anchor = th[self._proj_rows].copy()
         self._mask = mask
         self._mask.setflags(write=False)
         self._dead_zone_sq = float(dead_zone) ** 2
@@ -299,11 +313,21 @@ class RLSEstimator:
                 if min(row) <= 0.0 and any(row[j] <= 0.0 for j in self._adapted[i]):
                     Z_new[i, :p] = self._P0[i]
                     self.n_repairs += 1
+            if self._proj_rows.size:
+                self._project(Z_new)
             if upd is self._all_outputs:
                 self._Z = Z_new
             else:
                 self._Z = np.where(upd[:, None, None], Z_new, Z)
         return self._finish(upd, el)
+
+    def _project(self, Z: np.ndarray) -> None:
+        """Project the directed outputs' ``P`` onto span(d) and θ onto θ_anchor + span(d), in place."""
+        rows, proj, p = self._proj_rows, self._proj, self._n_params
+        P = proj @ Z[rows, :p] @ proj
+        Z[rows, :p] = 0.5 * (P + P.transpose(0, 2, 1))
+        dev = Z[rows, p] - self._anchor
+        Z[rows, p] = self._anchor + np.einsum("rjk,rk->rj", proj, dev)
 
     def _reject(self, a: int) -> RLSUpdate:
         self.n_rejected += 1
@@ -336,6 +360,7 @@ class RLSEstimator:
         Z[:, :p] = P
         Z[:, p] = th
         self._Z = Z
+        self._anchor = th[self._proj_rows].copy()
         self.n_updates = int(state["n_updates"])
         self.n_rejected = int(state["n_rejected"])
         self.n_resets = int(state["n_resets"])

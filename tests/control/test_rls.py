@@ -176,6 +176,35 @@ def test_directions_keep_the_estimate_on_the_line_and_find_its_position() -> Non
     assert est.adapt_mask.all()
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("forgetting", [0.8, 0.9])
+def test_directions_hold_under_forgetting_over_a_long_run(seed: int, forgetting: float) -> None:
+    """Forgetting multiplies whatever round-off leaves outside the directions' span by 1/λ every
+    sample. With regressors nearly collinear (a closed loop: the feed follows the command) and
+    thousands of samples the estimate must still stay on its line, at the line's true position."""
+    structure, theta0, d, theta, w = _line_plant()
+    rng = np.random.default_rng(seed)
+    est = RLSEstimator(structure, theta0, adapt_directions=[d[:1], d[1:]], k0=1.0, forgetting=forgetting)
+    for t in range(6000):
+        u = 0.5 + 0.01 * rng.normal()
+        phi = np.array([1.0 + 0.01 * rng.normal(), u * 0.97, u, u])
+        y = theta @ phi + 1e-3 * rng.normal(size=2)
+        est.update(phi, y)
+        if t % 1000 == 999:
+            moved = est.theta - theta0
+            for i in range(2):
+                w_hat = moved[i] @ d[i] / (d[i] @ d[i])
+                np.testing.assert_allclose(moved[i], w_hat * d[i], rtol=0, atol=1e-12)
+            P = est.P_full
+            for i in range(2):
+                off = P[i] - np.outer(d[i], d[i]) * (d[i] @ P[i] @ d[i]) / (d[i] @ d[i]) ** 2
+                assert np.abs(off).max() <= 1e-12 * max(1.0, np.abs(P[i]).max())
+    for i in range(2):
+        w_hat = (est.theta - theta0)[i] @ d[i] / (d[i] @ d[i])
+        assert abs(w_hat - w[i]) < 0.05, (i, w_hat, w[i])
+    assert est.n_repairs == 0
+
+
 def test_unit_directions_are_the_mask() -> None:
     structure, theta = _cut()
     phis, ys = _record(structure, theta, 200, noise=0.01)
