@@ -4,14 +4,17 @@ A job names the tool it starts with (``shop.tool``) and the file of the tool tab
 (``shop.tools_file``, relative to the job file). Each entry of the table, keyed by tool
 number, holds what applies while that tool is in the spindle:
 
-- the force set point (``setpoint_n``; absent = the job's ``setpoint.value``);
+- the force set point (``setpoint_n``; absent = the job's ``setpoint.value``), or the learned
+  reference (``learned_setpoint``: the set point is ``factor`` × the reference force recorded
+  in the tool's teach-in cut, stored next to the table, see :mod:`arsc_rt.shop.teachin`);
 - the feed limits: ``feed_min_mm_min`` (the overload floor), ``feed_max_mm_min``, the idle
   (air-cut) feed ``idle_feed_mm_min`` and the soft entry ``entry_ramp_s``; absent = the job's;
 - the graded overload reaction (``overload``: ``alarm`` | ``feed_hold`` | ``feed_hold_stop``,
   with its margin above the set point and its time);
 - the wear limits (``wear``: the process gain as a multiple of the fresh tool's);
 - the tool's learned model (``learned_model``: a fragment written by ``arsc-rt learn --out``,
-  relative to the tool file), applied to the job that starts with this tool.
+  relative to the tool file): the model of a job that starts with this tool, and the model
+  the estimator is re-seeded with at a tool change to it in the middle of a job.
 
 The table is validated as strictly as the job: unknown keys, NaN or infinity, a string for a
 number, a duplicate key are each one error line naming the key. The values of a tool apply
@@ -61,9 +64,26 @@ class WearSpec(Strict):
         return self
 
 
+class LearnedSetpoint(Strict):
+    """The set point is learned: ``factor`` × the reference force of the tool's teach-in cut.
+
+    The teach-in is a job that names the tool in ``shop.teach_in``: while the tool is in the
+    spindle the control is off and the feed is the tool's ``programmed_feed_mm_min``; the
+    reference is the median of the per-period peak force over the engaged periods (force at
+    least ``safety.air_cut_force_n``), leaving out the first ``skip_s`` of each engagement.
+    """
+
+    #: The set point as a multiple of the learned reference (HEIDENHAIN AFC's percentages).
+    factor: Annotated[float, Field(gt=0, le=10)] = 1.0
+    #: The force's entry transient left out of the teach-in statistic, s from each engagement.
+    skip_s: NonNegFloat = 1.0
+
+
 class ToolEntry(Strict):
     description: str = ""
     setpoint_n: PositiveFloat | None = None
+    #: The set point is learned in a teach-in cut (instead of ``setpoint_n``).
+    learned_setpoint: LearnedSetpoint | None = None
     feed_min_mm_min: NonNegFloat | None = None
     feed_max_mm_min: PositiveFloat | None = None
     idle_feed_mm_min: NonNegFloat | None = None
@@ -82,6 +102,13 @@ class ToolEntry(Strict):
         lo, hi = self.feed_min_mm_min, self.feed_max_mm_min
         if lo is not None and hi is not None and not hi > lo:
             raise ValueError(f"feed_max_mm_min ({hi}) must be greater than feed_min_mm_min ({lo})")
+        if self.learned_setpoint is not None:
+            if self.setpoint_n is not None:
+                raise ValueError("learned_setpoint: got setpoint_n too; expected one of the two")
+            if self.programmed_feed_mm_min is None:
+                raise ValueError(
+                    "learned_setpoint: got no programmed_feed_mm_min; expected the feed of the teach-in cut"
+                )
         return self
 
 
@@ -109,8 +136,17 @@ class ShopSection(Strict):
     engagement_mm: PositiveFloat | list[Pair] | None = None
     #: Append the job's savings and wear figures to the history database in record.dir.
     history: bool = True
+    #: Tools whose cut in this job is their teach-in (tools with ``learned_setpoint``): control
+    #: off at the programmed feed while the tool is in the spindle, the reference recorded.
+    teach_in: list[ToolNumber] = Field(default_factory=list)
     _table: ToolTable | None = PrivateAttr(default=None)
     _table_path: str | None = PrivateAttr(default=None)
+    #: The learned references in force (tool → stored record), and the file they are kept in.
+    _learned: dict[int, dict[str, Any]] = PrivateAttr(default_factory=dict)
+    _learned_path: str | None = PrivateAttr(default=None)
+    #: The validated job config with each tool's learned model merged in (the tools of the job
+    #: that have one): the model the estimator is re-seeded with at a change to that tool.
+    _tool_models: dict[int, Any] = PrivateAttr(default_factory=dict)
 
     @model_validator(mode="after")
     def _changes(self) -> "ShopSection":
@@ -134,6 +170,22 @@ class ShopSection(Strict):
     def entry(self, tool: int) -> ToolEntry:
         return self.table.tools[tool]
 
+    def tools(self) -> list[int]:
+        """The job's tools: the first, then those of the scheduled changes (each once)."""
+        return list(dict.fromkeys([self.tool] + [c.tool for c in self.tool_changes]))
+
+    def learned_setpoint_n(self, tool: int) -> float | None:
+        """The tool's learned set point (factor × stored reference), or None (none stored, not learned)."""
+        spec = self.entry(tool).learned_setpoint
+        rec = self._learned.get(tool)
+        if spec is None or rec is None:
+            return None
+        return spec.factor * float(rec["reference_n"])
+
+    def tool_model(self, tool: int) -> Any:
+        """The job config with ``tool``'s learned model merged in, or None (the tool has none)."""
+        return self._tool_models.get(tool)
+
 
 def _validation_message(where: str, err: ValidationError, data: Any) -> str:
     from arsc_rt.config.loader import _format_error
@@ -148,7 +200,9 @@ def _validation_message(where: str, err: ValidationError, data: Any) -> str:
     if first.get("type") == "extra_forbidden" and len(loc) >= 3 and loc[0] == "tools":
         model: Any = ToolEntry
         for name in loc[2:-1]:
-            model = {"overload": OverloadSpec, "wear": WearSpec}.get(str(name), model)
+            model = {"overload": OverloadSpec, "wear": WearSpec, "learned_setpoint": LearnedSetpoint}.get(
+                str(name), model
+            )
         from arsc_rt.config.bounded import dotted
 
         keys = ", ".join(model.model_fields)
@@ -180,8 +234,38 @@ def _table_path(shop: dict[str, Any], job_path: str | Path) -> Path:
     return p if p.is_absolute() else Path(job_path).parent / p
 
 
+#: The sections of a ``arsc-rt learn --out`` fragment.
+FRAGMENT_SECTIONS = ("model", "estimator", "commission")
+
+
+def read_fragment(table_path: Path, entry: ToolEntry) -> tuple[Path, dict[str, Any]]:
+    """The tool's ``learned_model`` fragment (path, mapping); ConfigError naming the file and section."""
+    from arsc_rt.config.loader import read_yaml
+
+    assert entry.learned_model is not None
+    mpath = Path(entry.learned_model)
+    mpath = mpath if mpath.is_absolute() else table_path.parent / mpath
+    fragment = read_yaml(mpath)
+    unknown = sorted(set(fragment) - set(FRAGMENT_SECTIONS))
+    if unknown:
+        raise ConfigError(
+            f"{mpath}: {unknown[0]}: got an unknown section; expected the model, estimator and commission "
+            f"sections written by `arsc-rt learn --out`"
+        )
+    return mpath, fragment
+
+
+def merge_fragment(data: dict[str, Any], fragment: dict[str, Any]) -> dict[str, Any]:
+    """``data`` with the fragment's sections merged over the job's own (key by key)."""
+    out = dict(data)
+    for section in FRAGMENT_SECTIONS:
+        if isinstance(fragment.get(section), dict):
+            out[section] = {**(out.get(section) or {}), **fragment[section]}
+    return out
+
+
 def apply_tool_model(data: dict[str, Any], job_path: str | Path) -> dict[str, Any]:
-    """The job mapping with its first tool's learned model (``model:`` and ``commission:`` merged in).
+    """The job mapping with its first tool's learned model (``model:``, ``estimator:``, ``commission:`` merged in).
 
     A job without a ``shop:`` section, or whose tool has no ``learned_model``, is returned as it is.
     Errors in the section itself are left to the job's validation.
@@ -198,22 +282,71 @@ def apply_tool_model(data: dict[str, Any], job_path: str | Path) -> dict[str, An
     entry = table.tools.get(shop["tool"])
     if entry is None or entry.learned_model is None:
         return data
-    from arsc_rt.config.loader import read_yaml
+    return merge_fragment(data, read_fragment(path, entry)[1])
 
-    mpath = Path(entry.learned_model)
-    mpath = mpath if mpath.is_absolute() else path.parent / mpath
-    fragment = read_yaml(mpath)
-    unknown = sorted(set(fragment) - {"model", "commission"})
-    if unknown:
-        raise ConfigError(
-            f"{mpath}: {unknown[0]}: got an unknown section; expected the model and commission "
-            f"sections written by `arsc-rt learn --out`"
-        )
-    out = dict(data)
-    for section in ("model", "commission"):
-        if isinstance(fragment.get(section), dict):
-            out[section] = {**(out.get(section) or {}), **fragment[section]}
-    return out
+
+#: What a tool's model must share with the job's to take over in the middle of it (the
+#: regressor, the gain structure and the records are built for it at the start).
+STRUCTURE_KEYS = ("n", "m", "d", "computational_delay", "inputs", "regulated")
+
+
+def _tool_model(cfg: Any, path: Path, number: int, entry: ToolEntry) -> Any:
+    """The job config with the tool's learned model merged in, validated as the job's own."""
+    from arsc_rt.config.loader import validate
+
+    mpath, fragment = read_fragment(path, entry)
+    data = merge_fragment(cfg.model_dump(exclude_unset=True), fragment)
+    data.pop("shop", None)
+    where = f"{path}: tools[{number}].learned_model ({mpath})"
+    try:
+        tool_cfg = validate(data)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: {err}") from None
+    for key in STRUCTURE_KEYS:
+        got, want = getattr(tool_cfg.model, key), getattr(cfg.model, key)
+        if got != want:
+            raise ConfigError(
+                f"{where}: model.{key}: got {got}; expected the job's {want} (a tool's model takes over "
+                f"in the middle of a job only with the job's model structure)"
+            )
+    return tool_cfg
+
+
+def _attach_learned(cfg: Any, shop: "ShopSection", path: Path, table: ToolTable) -> None:
+    """The stored learned references; a job tool that needs one and has none is refused."""
+    from arsc_rt.shop.teachin import learned_path, load_learned
+
+    store = learned_path(path)
+    learned = load_learned(store)
+    tools = shop.tools()
+    for i, tool in enumerate(shop.teach_in):
+        if tool not in tools:
+            raise ConfigError(f"shop.teach_in[{i}]: got tool {tool}; expected a tool of this job ({tools})")
+        if table.tools[tool].learned_setpoint is None:
+            raise ConfigError(
+                f"shop.teach_in[{i}]: got tool {tool}, whose entry in {path} has no learned_setpoint; "
+                f"expected a tool whose set point is learned"
+            )
+    hard = cfg.safety.hard_force_limit_n
+    for tool in tools:
+        spec = table.tools[tool].learned_setpoint
+        if spec is None or tool in shop.teach_in:
+            continue
+        rec = learned.get(tool)
+        if rec is None:
+            raise ConfigError(
+                f"{path}: tools[{tool}].learned_setpoint: tool {tool} has no learned reference in {store}; "
+                f"expected a teach-in first (shop.teach_in: [{tool}])"
+            )
+        sp = spec.factor * float(rec["reference_n"])
+        if sp * 1.2 > hard:
+            raise ConfigError(
+                f"{path}: tools[{tool}].learned_setpoint: the learned set point {sp:g} N "
+                f"({spec.factor:g} x {float(rec['reference_n']):g} N) is over {hard / 1.2:g} "
+                f"(20 % under the job's safety.hard_force_limit_n {hard:g})"
+            )
+    shop._learned = {t: learned[t] for t in tools if t in learned}
+    shop._learned_path = str(store)
 
 
 def attach_table(cfg: Any, job_path: str | Path) -> None:
@@ -235,5 +368,9 @@ def attach_table(cfg: Any, job_path: str | Path) -> None:
                 f"{path}: tools[{number}].setpoint_n: got {entry.setpoint_n:g}; expected at most "
                 f"{hard / 1.2:g} (20 % under the job's safety.hard_force_limit_n {hard:g})"
             )
+    _attach_learned(cfg, shop, path, table)
+    shop._tool_models = {
+        t: _tool_model(cfg, path, t, table.tools[t]) for t in shop.tools() if table.tools[t].learned_model is not None
+    }
     shop._table = table
     shop._table_path = str(path)

@@ -114,6 +114,9 @@ class InputTask:
         self.tool_change_hooks: list[Callable[[int | None], None]] = []
         self.tool: int | None = None
         self._program_setpoint: float | None = None
+        #: Gain solves submitted before this step are dropped unoffered: they were solved for a
+        #: model the law no longer runs (a tool's model re-seeded at a tool change).
+        self.reseed_step = -1
 
     def on_tool_change(self, tool: int | None) -> None:
         """The tool in the spindle changed: tell every subscriber (see ``tool_change_hooks``)."""
@@ -153,6 +156,9 @@ class InputTask:
             return
         outcome = self.gain_task.collect(step_index)
         if outcome is None:
+            return
+        if outcome.step_index < self.reseed_step:
+            log.info("gain_dropped", step=step_index, reason="solved for the model before the re-seed")
             return
         accepted, reason = self.law.offer(outcome.result)
         if accepted:
@@ -261,6 +267,13 @@ class InputTask:
     ) -> tuple[float, float]:
         """The command of this period's mode, in volts, and the reference it was computed for."""
         op = b.operation
+        teach_v = self.shop.teach_in_v if self.shop is not None else None
+        if teach_v is not None:
+            # A tool's teach-in cut: control off at the programmed feed, the law kept up to
+            # date as in PAUSED (re-entry is bumpless).
+            self._set_mode(Mode.PAUSED, t)
+            self.law.observe(y, u_applied)
+            return teach_v, r_phys
         if op is not None and not op.enabled:
             # The program disabled control: the backend's manual command, the law kept up to
             # date but not driving (re-entry is bumpless, as after an air cut).

@@ -123,6 +123,10 @@ class Law:
     def set_poles(self, poles: Sequence[complex]) -> None:
         """Laws without pole placement ignore new poles."""
 
+    def reseed(self, theta0: np.ndarray, **estimator: Any) -> tuple[bool, str]:
+        """Laws without an estimated model keep running as they are (see :meth:`ArscLaw.reseed`)."""
+        return False, "this law has no estimated model"
+
     @property
     def counts(self) -> tuple[int, int]:
         return 0, 0
@@ -174,6 +178,7 @@ class ArscLaw(Law):
 
     name = "arsc"
     uses_gain_task = True
+    _RLS_KEYS = ("dead_zone", "k0", "reset_period", "forgetting", "adapt_mask", "adapt_directions", "trace_max")
 
     def __init__(
         self,
@@ -185,6 +190,10 @@ class ArscLaw(Law):
         degraded_after: int,
     ) -> None:
         self.fallback = fallback
+        #: The estimator settings the law was built with (the defaults of a re-seed).
+        self._rls_kwargs = {k: servo_kwargs[k] for k in self._RLS_KEYS if k in servo_kwargs}
+        mask = servo_kwargs.get("adapt_mask")
+        self._fixed = mask is not None and not np.any(mask) and servo_kwargs.get("adapt_directions") is None
         self.degraded_mode = degraded_mode
         self.degraded_after = int(degraded_after)
         self.initial_design_reason = "accepted"
@@ -264,6 +273,32 @@ class ArscLaw(Law):
 
     def set_poles(self, poles: Sequence[complex]) -> None:
         self.servo.set_poles(poles)
+
+    def reseed(self, theta0: np.ndarray, **estimator: Any) -> tuple[bool, str]:
+        """Another model from now on (a tool's learned model at a tool change).
+
+        The estimator starts again at ``theta0`` with its initial covariance (``estimator``:
+        the RLS settings of the new model, e.g. ``adapt_directions``, ``k0``, ``forgetting``;
+        those not given are the law's own), the regressor keeps the measured history, and the
+        gains are designed for ``theta0`` with the poles in force. A design the acceptance
+        policy rejects leaves the gains in use. A law built without adaptation (all of
+        ``adapt_mask`` false) stays without. Call :meth:`resume` before the next step (the
+        re-entry is bumpless). Returns the design's verdict (accepted, reason).
+        """
+        from arsc_rt.control.rls import RLSEstimator
+
+        kwargs = {**self._rls_kwargs, **{k: v for k, v in estimator.items() if k in self._RLS_KEYS}}
+        if self._fixed:
+            kwargs["adapt_mask"] = np.zeros_like(np.asarray(theta0, dtype=float), dtype=bool)
+            kwargs["adapt_directions"] = None
+        s = self.servo
+        s.estimator = RLSEstimator(s.structure, np.asarray(theta0, dtype=float), **kwargs)
+        verdict = s.update_gains()
+        if verdict.accepted:
+            self.good = True
+            self.consecutive_rejections = 0
+            self.degraded = False
+        return bool(verdict.accepted), str(verdict.reason)
 
     @property
     def counts(self) -> tuple[int, int]:

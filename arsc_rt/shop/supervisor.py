@@ -10,7 +10,17 @@ the wear estimate and the savings figures; it returns the command to post).
 change it at points of the path (the position is the integral of the measured feed), and a
 backend that reports the tool (``Operation.tool``, e.g. LinuxCNC's ``iocontrol.0.tool-number``)
 changes it through the input task's ``tool_change_hooks`` (:meth:`backend_tool`). From the change on, the new tool's
-set point, feed limits (floor, maximum), idle feed and soft entry apply.
+set point, feed limits (floor, maximum), idle feed and soft entry apply. A new tool with a
+learned model (``learned_model``) re-seeds the law with it: the estimator starts again at the
+tool's θ0 with its directions and estimator settings and the initial covariance, the gains are
+designed for that θ0, and the law re-enters bumpless (as after an air cut); gain solves of the
+old model still under way are dropped. A tool without one keeps the running model.
+
+**Teach-in.** A tool whose set point is learned (``learned_setpoint``) and that the job names in
+``shop.teach_in`` cuts with the control off at its programmed feed (the input task's PAUSED
+mode, :attr:`teach_in_v`); its reference force is recorded over the engaged periods and stored
+when the tool leaves the spindle or the job ends in order (:mod:`arsc_rt.shop.teachin`). The
+jobs after it run that tool at ``factor`` × the reference.
 
 **Graded overload reactions.** The force above the set point by the tool's ``margin_pct`` for
 longer than its ``time_s``, while the command already sits on the feed floor (the law wants
@@ -57,6 +67,8 @@ import numpy as np
 import structlog
 
 from arsc_rt.config.tools import ShopSection, ToolEntry
+from arsc_rt.errors import ConfigError
+from arsc_rt.shop.teachin import TeachIn, store_reference
 
 if TYPE_CHECKING:
     from arsc_rt.config.schema import JobConfig
@@ -146,6 +158,7 @@ class ShopSupervisor:
         job_reference: Callable[[float], float],
         out_dir: Path | None,
         reference_coefficients: dict[int, float] | None = None,
+        law: Any = None,
     ) -> None:
         shop = cfg.shop
         assert shop is not None
@@ -162,6 +175,11 @@ class ShopSupervisor:
         self.depth = depth_fn(shop.engagement_mm)
         self.settle_s = cfg.run.settle_s
         self.history_refs = dict(reference_coefficients or {})
+        self.law = law
+        #: The teach-in of the tool in the spindle (None: not a teach-in) and those finished.
+        self.teach: TeachIn | None = None
+        self.teach_in_results: dict[int, dict[str, Any]] = {}
+        self._job_failed = False
         self.tool: int = shop.tool
         self.entry: ToolEntry = shop.entry(shop.tool)
         self._changes = list(shop.tool_changes)
@@ -212,6 +230,7 @@ class ShopSupervisor:
             job_reference=build.reference_fn(cfg),
             out_dir=job.out_dir,
             reference_coefficients=refs,
+            law=job.law,
         )
         shop.history_path = db if cfg.shop is not None and cfg.shop.history else None
         job.estimator.shop = shop
@@ -233,6 +252,7 @@ class ShopSupervisor:
                 note="the tool is not in the tool table; the previous tool's values stay in force",
             )
             return
+        self._end_teach_in(t_s)
         old, self.tool = self.tool, tool
         self.entry = self.section.entry(tool)
         self._event("tool_change", t_s, -1, old=old, new=tool, x_mm=round(self.x_mm, 3))
@@ -240,8 +260,10 @@ class ShopSupervisor:
 
     def _apply(self, t_s: float, *, first: bool) -> None:
         e, cfg, est, g = self.entry, self.cfg, self.estimator, self.guard
-        if e.setpoint_n is not None:
-            sp = float(e.setpoint_n)
+        learned = self.section.learned_setpoint_n(self.tool)
+        teaching = e.learned_setpoint is not None and self.tool in self.section.teach_in
+        if e.setpoint_n is not None or (learned is not None and not teaching):
+            sp = float(e.setpoint_n if e.setpoint_n is not None else learned)  # type: ignore[arg-type]
             est.reference = lambda t: sp
         elif not first:
             est.reference = self.job_reference
@@ -255,6 +277,87 @@ class ShopSupervisor:
         self._wear_median = math.nan
         self._wear_fired = set()
         self.stats.append(ToolStats(self.tool, t_first_s=t_s, t_last_s=t_s))
+        if teaching:
+            assert e.learned_setpoint is not None and e.programmed_feed_mm_min is not None
+            self.teach = TeachIn(
+                self.tool,
+                feed_mm_min=e.programmed_feed_mm_min,
+                skip_s=e.learned_setpoint.skip_s,
+                engaged_n=max(g.air_cut_force_n, 0.0),
+                period_s=self.period_s,
+            )
+            self._event("teach_in_start", t_s, -1, feed_mm_min=e.programmed_feed_mm_min)
+        if not first:
+            self._apply_model(t_s)
+
+    def _apply_model(self, t_s: float) -> None:
+        """The new tool's learned model takes over (see the module); a tool without one keeps the running model."""
+        from arsc_rt.runtime.supervisor import Mode
+
+        tool_cfg = self.section.tool_model(self.tool)
+        if tool_cfg is None or self.law is None:
+            return
+        m, e = tool_cfg.model, tool_cfg.estimator
+        theta0 = np.array(m.theta0, dtype=float)
+        accepted, reason = self.law.reseed(
+            theta0,
+            adapt_mask=None if m.adapt is None else np.array(m.adapt, dtype=bool),
+            adapt_directions=m.directions,
+            dead_zone=e.dead_zone,
+            k0=e.k0,
+            reset_period=e.reset_period,
+            forgetting=e.forgetting,
+        )
+        step = int(round(t_s / self.period_s))
+        self.estimator.reseed_step = step
+        if self.estimator.mode.value in CLOSED_LOOP:
+            self.estimator.mode = Mode.AIRCUT  # the next cutting period re-enters bumpless
+        self._event(
+            "tool_model",
+            t_s,
+            step,
+            level="info" if accepted else "warning",
+            design_accepted=accepted,
+            design=reason,
+            theta0=[round(float(v), 6) for v in theta0.ravel()],
+            gains=[round(float(v), 6) for v in self.law.gains()],
+        )
+
+    @property
+    def teach_in_v(self) -> float | None:
+        """The command of a teach-in period (the programmed feed, volts), or None: not a teach-in."""
+        if self.teach is None or self.holding:
+            return None
+        return self.guard.idle_command_v(self.teach.feed_mm_min)
+
+    def _end_teach_in(self, t_s: float) -> None:
+        """The teach-in tool leaves the spindle (or the job ends): store its reference."""
+        teach, self.teach = self.teach, None
+        if teach is None:
+            return
+        if self._job_failed or not teach.forces:
+            why = "the job did not end in order" if self._job_failed else "no engaged period in the cut"
+            self._event("teach_in_failed", t_s, -1, level="error", reason=why, periods=len(teach.forces))
+            self.teach_in_results[teach.tool] = {"stored": False, "reason": why}
+            return
+        rec = teach.record(self.cfg.job.name, self.out_dir)
+        store = self.section._learned_path
+        try:
+            assert store is not None
+            store_reference(store, teach.tool, rec)
+            stored = True
+        except (OSError, ConfigError, AssertionError) as err:
+            log.error("teach_in_store_failed", tool=teach.tool, error=str(err))
+            stored = False
+        self.teach_in_results[teach.tool] = {**rec, "stored": stored, "store": store}
+        self._event(
+            "teach_in",
+            t_s,
+            -1,
+            reference_n=rec["reference_n"],
+            periods=rec["periods"],
+            stored=stored,
+        )
 
     def reference_coefficient(self, tool: int | None = None) -> float | None:
         tool = self.tool if tool is None else tool
@@ -312,6 +415,8 @@ class ShopSupervisor:
         force = y_phys[self.gain.force] if self.gain.force < len(y_phys) else math.nan
         feed_i = self.gain.feed if self.gain.feed is not None else self.estimator.feed
         feed = y_phys[feed_i] if feed_i is not None else math.nan
+        if self.teach is not None and mode == "PAUSED":
+            self.teach.add(t_s, force)
         if mode not in CLOSED_LOOP or force != force:
             self._closed_since = None
             self._over_since = None
@@ -499,6 +604,12 @@ class ShopSupervisor:
             "coefficient": self.coefficient,
             "wear_fraction": self.wear_fraction,
             "tools": self.tool_figures(),
+            "teach_in": {str(k): v for k, v in self.teach_in_results.items()},
+            "learned_setpoints": {
+                str(t): self.section.learned_setpoint_n(t)
+                for t in self.section.tools()
+                if self.section.learned_setpoint_n(t) is not None
+            },
             "events": list(self.events),
         }
 
@@ -506,6 +617,8 @@ class ShopSupervisor:
         """At the end of the job: the shop part of summary.json, appended once to the history."""
         if self._finished is not None:
             return self._finished
+        self._job_failed = job_summary.get("final_state") == "FAULT" or bool(job_summary.get("fault"))
+        self._end_teach_in(self.stats[-1].t_last_s if self.stats else 0.0)
         self.close()
         out = self.summary()
         if self.history_path is not None and self.out_dir is not None:
