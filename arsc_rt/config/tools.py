@@ -295,21 +295,21 @@ def _tool_model(cfg: Any, path: Path, number: int, entry: ToolEntry) -> Any:
     from arsc_rt.config.loader import validate
 
     mpath, fragment = read_fragment(path, entry)
-    data = merge_fragment(cfg.model_dump(exclude_unset=True), fragment)
-    data.pop("shop", None)
     where = f"{path}: tools[{number}].learned_model ({mpath})"
-    try:
-        tool_cfg = validate(data)
-    except ConfigError as err:
-        raise ConfigError(f"{where}: {err}") from None
+    model = fragment.get("model") if isinstance(fragment.get("model"), dict) else {}
     for key in STRUCTURE_KEYS:
-        got, want = getattr(tool_cfg.model, key), getattr(cfg.model, key)
+        got, want = model.get(key, getattr(cfg.model, key)), getattr(cfg.model, key)
         if got != want:
             raise ConfigError(
                 f"{where}: model.{key}: got {got}; expected the job's {want} (a tool's model takes over "
                 f"in the middle of a job only with the job's model structure)"
             )
-    return tool_cfg
+    data = merge_fragment(cfg.model_dump(exclude_unset=True), fragment)
+    data.pop("shop", None)
+    try:
+        return validate(data)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: {err}") from None
 
 
 def _attach_learned(cfg: Any, shop: "ShopSection", path: Path, table: ToolTable) -> None:

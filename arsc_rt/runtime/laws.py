@@ -293,6 +293,9 @@ class ArscLaw(Law):
             kwargs["adapt_directions"] = None
         s = self.servo
         s.estimator = RLSEstimator(s.structure, np.asarray(theta0, dtype=float), **kwargs)
+        # The compensator starts afresh, as at the start of a job: its error integral belongs
+        # to the old loop, whose gains weighed it differently.
+        s.controller.reset()
         verdict = s.update_gains()
         if verdict.accepted:
             self.good = True

@@ -96,3 +96,45 @@ def wear_series(
             }
         )
     return out
+
+
+#: The bench of the two-model job: tool 1 cuts 0.5 mm, the path leaves the cut for the tool
+#: change at x = 500 mm, and tool 2 cuts 1.0 mm from x = 530 mm: twice the process gain (the
+#: force is the cutting coefficient × the depth × the feed), as a tool twice as hard to push.
+TWO_MODEL_DEPTHS = [[0.0, 0.5], [470.0, 0.5], [470.01, 0.0], [530.0, 0.0], [530.01, 1.0], [1000.0, 1.0]]
+
+
+def learn_tool_models(tmp: Path, coefficients: tuple[float, ...] = (0.25, 0.5)) -> tuple[list[Path], dict[str, Any]]:
+    """One ``arsc-rt learn --out`` fragment per tool, each learned on the bench with its cutting
+    coefficient (at the job's 0.5 mm), and the ``design --auto`` control section for the first."""
+    from arsc_rt.commission import auto_job
+    from arsc_rt.runtime.learn import run_learning, write_snippet
+
+    paths = []
+    for i, k in enumerate(coefficients):
+        over = [f"backend.sim.cutting.coefficient={k}"]
+        cfg, _ = load_job(JOB, over)
+        path = tmp / f"tool{i + 1}.model.yaml"
+        write_snippet(run_learning(cfg), cfg, path)
+        paths.append(path)
+    _, text = auto_job(JOB, [f"backend.sim.cutting.coefficient={coefficients[0]}"], model_fragment=paths[0])
+    return paths, yaml.safe_load(text)["control"]
+
+
+def two_model_job(
+    tmp: Path, models: list[Path], control: dict[str, Any], *, seed: int, tool2_model: bool
+) -> Path:
+    """The tools job with the learned models: tool 1's always, tool 2's if ``tool2_model``."""
+    t2: dict[str, Any] = {"setpoint_n": 150.0, "feed_min_mm_min": 200.0, "feed_max_mm_min": 6000.0}
+    if tool2_model:
+        t2["learned_model"] = str(models[1])
+    t1 = {"setpoint_n": 150.0, "feed_min_mm_min": 200.0, "learned_model": str(models[0])}
+    path = write_job(
+        tmp,
+        tool_table(**{"1": t1, "2": t2}),
+        backend={"name": "sim", "sim": {"depth_profile": TWO_MODEL_DEPTHS, "seed": seed, "noise_pct": 1.0}},
+    )
+    job = yaml.safe_load(path.read_text())
+    job["control"] = control  # the design for tool 1's model replaces the hand-placed one
+    path.write_text(yaml.safe_dump(job, sort_keys=False))
+    return path
