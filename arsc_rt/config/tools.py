@@ -109,6 +109,12 @@ class ToolEntry(Strict):
                 raise ValueError(
                     "learned_setpoint: got no programmed_feed_mm_min; expected the feed of the teach-in cut"
                 )
+            pf = self.programmed_feed_mm_min
+            if (lo is not None and pf < lo) or (hi is not None and pf > hi):
+                raise ValueError(
+                    f"programmed_feed_mm_min: got {pf:g}; expected the feed of the teach-in cut within "
+                    f"feed_min_mm_min and feed_max_mm_min ({lo}, {hi})"
+                )
         return self
 
 

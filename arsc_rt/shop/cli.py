@@ -23,7 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--tools",
         default=None,
         metavar="TOOLS_YAML",
-        help="a tool table: the plot draws each tool's wear warning and limit",
+        help="a tool table: its learned (teach-in) set points are printed, and the plot draws each "
+        "tool's wear warning and limit",
     )
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
 
@@ -39,6 +40,17 @@ def run(args: argparse.Namespace) -> int:
         )
     rows = History(db).rows(args.tool)
     print(dumps(rows) if args.json else format_table(rows))
+    if args.tools and not args.json:
+        from arsc_rt.config.tools import load_table
+        from arsc_rt.shop.teachin import format_learned
+
+        table = load_table(args.tools)
+        factors = {
+            n: e.learned_setpoint.factor
+            for n, e in table.tools.items()
+            if e.learned_setpoint is not None and (args.tool is None or n == args.tool)
+        }
+        print(format_learned(args.tools, factors))
     if args.plot:
         limits = limits_from_table(args.tools) if args.tools else None
         if not rows:

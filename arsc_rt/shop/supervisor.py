@@ -416,7 +416,7 @@ class ShopSupervisor:
         feed_i = self.gain.feed if self.gain.feed is not None else self.estimator.feed
         feed = y_phys[feed_i] if feed_i is not None else math.nan
         if self.teach is not None and mode == "PAUSED":
-            self.teach.add(t_s, force)
+            self.teach.add(t_s, force, feed)
         if mode not in CLOSED_LOOP or force != force:
             self._closed_since = None
             self._over_since = None

@@ -103,9 +103,11 @@ class TeachIn:
         self.engaged_n = float(engaged_n)
         self.period_s = float(period_s)
         self.forces: list[float] = []
+        self.feeds: list[float] = []
         self._engaged_since: float | None = None
 
-    def add(self, t_s: float, force: float) -> None:
+    def add(self, t_s: float, force: float, feed: float = math.nan) -> None:
+        """One teach-in period: its regulated force (N) and measured feed (mm/min)."""
         if not (force == force and force >= self.engaged_n and force > 0):
             self._engaged_since = None
             return
@@ -113,6 +115,8 @@ class TeachIn:
             self._engaged_since = t_s
         if t_s - self._engaged_since >= self.skip_s - 1e-9:
             self.forces.append(float(force))
+            if feed == feed:
+                self.feeds.append(float(feed))
 
     @property
     def reference_n(self) -> float:
@@ -128,6 +132,7 @@ class TeachIn:
             "force_p05_n": round(float(np.percentile(f, 5)), 6),
             "force_p95_n": round(float(np.percentile(f, 95)), 6),
             "feed_mm_min": self.feed_mm_min,
+            "feed_measured_mm_min": round(float(np.median(self.feeds)), 3) if self.feeds else None,
             "skip_s": self.skip_s,
             "job": job,
             "run_dir": str(run_dir) if run_dir is not None else None,
