@@ -50,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
             for n, e in table.tools.items()
             if e.learned_setpoint is not None and (args.tool is None or n == args.tool)
         }
-        print(format_learned(args.tools, factors))
+        if factors:
+            print(format_learned(args.tools, factors))
     if args.plot:
         limits = limits_from_table(args.tools) if args.tools else None
         if not rows:

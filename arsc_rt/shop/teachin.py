@@ -144,8 +144,6 @@ def format_learned(table_path: str | Path, factors: dict[int, float]) -> str:
     """The learned references of a tool table, one line per tool (for ``arsc-rt history --tools``)."""
     store = learned_path(table_path)
     learned = load_learned(store)
-    if not factors:
-        return f"{store}: no tool of the table has a learned set point"
     lines = [f"learned set points ({store}):"]
     for tool in sorted(factors):
         rec = learned.get(tool)
