@@ -60,3 +60,4 @@ shop:
     - {x_mm: 500.0, tool: 2}
   engagement_mm: 0.5           # Declared depth of cut (mm), or [[x_mm, depth_mm], ...] along the path.
   history: true                # Append the job to record.dir/history.sqlite.
+  teach_in: []                 # Tools (with learned_setpoint) whose cut in this job is their teach-in.

@@ -8,7 +8,10 @@
 tools:
   1:
     description: 4-flute end mill 9.525 mm, roughing
-    setpoint_n: 150.0          # Force set point, N, > 0 (at most hard_force_limit_n / 1.2).
+    setpoint_n: 150.0          # Force set point, N, > 0 (at most hard_force_limit_n / 1.2). Or, instead,
+                               # a learned one: learned_setpoint: {factor: 1.0, skip_s: 1.0} (set point =
+                               # factor x the reference force of the tool's teach-in cut, a job with
+                               # shop.teach_in: [1] at programmed_feed_mm_min; kept in table.learned.json).
     feed_min_mm_min: 1200.0    # Feed floor, mm/min: the command never asks for less; the overload
                                # reaction watches the force while the command sits on it.
     feed_max_mm_min: 6000.0    # Highest feed, mm/min.
@@ -25,7 +28,8 @@ tools:
       min_periods: 100         # Wear estimates (control periods at the set point) of the tool in this job
                                # before its wear is judged: their running median resists a hard spot.
     learned_model: null        # A fragment of `arsc-rt learn --out`, relative to this file: the model
-                               # of a job that starts with this tool.
+                               # of a job that starts with this tool, and the model that takes over
+                               # at a change to this tool in the middle of a job (same structure).
   2:
     description: 4-flute end mill 9.525 mm, finishing
     setpoint_n: 100.0
