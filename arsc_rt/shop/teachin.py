@@ -53,8 +53,10 @@ def load_learned(path: str | Path) -> dict[int, dict[str, Any]]:
             if not (math.isfinite(ref) and ref > 0):
                 raise ValueError(f"tool {tool}: reference_n {ref} is not a positive number")
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
-        raise ConfigError(f"{p}: got an unreadable store of learned references ({err}); expected the JSON "
-                          f"file arsc-rt writes after a teach-in (remove it to teach the tools again)") from None
+        raise ConfigError(
+            f"{p}: got an unreadable store of learned references ({err}); expected the JSON "
+            f"file arsc-rt writes after a teach-in (remove it to teach the tools again)"
+        ) from None
     return out
 
 

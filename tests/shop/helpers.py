@@ -121,9 +121,7 @@ def learn_tool_models(tmp: Path, coefficients: tuple[float, ...] = (0.25, 0.5)) 
     return paths, yaml.safe_load(text)["control"]
 
 
-def two_model_job(
-    tmp: Path, models: list[Path], control: dict[str, Any], *, seed: int, tool2_model: bool
-) -> Path:
+def two_model_job(tmp: Path, models: list[Path], control: dict[str, Any], *, seed: int, tool2_model: bool) -> Path:
     """The tools job with the learned models: tool 1's always, tool 2's if ``tool2_model``."""
     t2: dict[str, Any] = {"setpoint_n": 150.0, "feed_min_mm_min": 200.0, "feed_max_mm_min": 6000.0}
     if tool2_model:

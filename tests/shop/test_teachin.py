@@ -97,7 +97,11 @@ def test_a_job_needing_a_learned_reference_that_is_missing_is_refused(tmp_path: 
     [
         ({"setpoint_n": 150.0}, {}, "learned_setpoint: got setpoint_n too"),
         ({"programmed_feed_mm_min": None}, {}, "expected the feed of the teach-in cut"),
-        ({"learned_setpoint": {"factr": 1.0}}, {}, "tools[1].learned_setpoint.factr: unknown key; expected one of factor"),
+        (
+            {"learned_setpoint": {"factr": 1.0}},
+            {},
+            "tools[1].learned_setpoint.factr: unknown key; expected one of factor",
+        ),
         ({"learned_setpoint": {"factor": 0.0}}, {}, "factor"),
         ({"programmed_feed_mm_min": 1000.0}, {}, "programmed_feed_mm_min: got 1000; expected the feed of the teach-in"),
         ({}, {"teach_in": [2]}, "shop.teach_in[0]: got tool 2, whose entry"),
