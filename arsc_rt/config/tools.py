@@ -153,6 +153,8 @@ class ShopSection(Strict):
     #: The validated job config with each tool's learned model merged in (the tools of the job
     #: that have one): the model the estimator is re-seeded with at a change to that tool.
     _tool_models: dict[int, Any] = PrivateAttr(default_factory=dict)
+    #: Tools of the table outside the job's schedule whose model does not fit the job (why).
+    _tool_model_errors: dict[int, str] = PrivateAttr(default_factory=dict)
 
     @model_validator(mode="after")
     def _changes(self) -> "ShopSection":
@@ -326,8 +328,8 @@ def _attach_learned(cfg: Any, shop: "ShopSection", path: Path, table: ToolTable)
     learned = load_learned(store)
     tools = shop.tools()
     for i, tool in enumerate(shop.teach_in):
-        if tool not in tools:
-            raise ConfigError(f"shop.teach_in[{i}]: got tool {tool}; expected a tool of this job ({tools})")
+        if tool not in table.tools:
+            raise ConfigError(f"shop.teach_in[{i}]: got tool {tool}; expected a tool of {path} ({sorted(table.tools)})")
         if table.tools[tool].learned_setpoint is None:
             raise ConfigError(
                 f"shop.teach_in[{i}]: got tool {tool}, whose entry in {path} has no learned_setpoint; "
@@ -351,7 +353,8 @@ def _attach_learned(cfg: Any, shop: "ShopSection", path: Path, table: ToolTable)
                 f"({spec.factor:g} x {float(rec['reference_n']):g} N) is over {hard / 1.2:g} "
                 f"(20 % under the job's safety.hard_force_limit_n {hard:g})"
             )
-    shop._learned = {t: learned[t] for t in tools if t in learned}
+    # (every tool of the table: a machine may report one the job does not schedule)
+    shop._learned = {t: learned[t] for t in table.tools if t in learned}
     shop._learned_path = str(store)
 
 
@@ -375,8 +378,17 @@ def attach_table(cfg: Any, job_path: str | Path) -> None:
                 f"{hard / 1.2:g} (20 % under the job's safety.hard_force_limit_n {hard:g})"
             )
     _attach_learned(cfg, shop, path, table)
-    shop._tool_models = {
-        t: _tool_model(cfg, path, t, table.tools[t]) for t in shop.tools() if table.tools[t].learned_model is not None
-    }
+    # The job's own tools must have models that fit the job; another tool of the table (one a
+    # machine may report) with a model that does not fit keeps the running model, with an event.
+    shop._tool_models, shop._tool_model_errors = {}, {}
+    for t, e in table.tools.items():
+        if e.learned_model is None:
+            continue
+        try:
+            shop._tool_models[t] = _tool_model(cfg, path, t, e)
+        except ConfigError as err:
+            if t in shop.tools():
+                raise
+            shop._tool_model_errors[t] = str(err)
     shop._table = table
     shop._table_path = str(path)

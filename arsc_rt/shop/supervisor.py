@@ -267,6 +267,15 @@ class ShopSupervisor:
             est.reference = lambda t: sp
         elif not first:
             est.reference = self.job_reference
+        if e.learned_setpoint is not None and learned is None and not teaching:
+            # (a tool the machine reports outside the job's schedule: the job's were checked at load)
+            self._event(
+                "no_learned_reference",
+                t_s,
+                -1,
+                level="error",
+                note="the tool's set point is learned but has no reference yet; the job's set point applies",
+            )
         g.feed_min_mm_min = e.feed_min_mm_min if e.feed_min_mm_min is not None else cfg.limits.feed_min_mm_min
         g.feed_max_mm_min = e.feed_max_mm_min if e.feed_max_mm_min is not None else cfg.limits.feed_max_mm_min
         g.feed_ceiling_v = min(g.u_max_v, g.feed_max_mm_min / g.feed_per_volt_mm_min)
@@ -295,6 +304,9 @@ class ShopSupervisor:
         from arsc_rt.runtime.supervisor import Mode
 
         tool_cfg = self.section.tool_model(self.tool)
+        refused = self.section._tool_model_errors.get(self.tool)
+        if refused is not None:
+            self._event("tool_model_refused", t_s, -1, level="error", reason=refused, note="the running model stays")
         if tool_cfg is None or self.law is None:
             return
         m, e = tool_cfg.model, tool_cfg.estimator

@@ -105,7 +105,7 @@ def test_a_job_needing_a_learned_reference_that_is_missing_is_refused(tmp_path: 
         ({"learned_setpoint": {"factor": 0.0}}, {}, "factor"),
         ({"programmed_feed_mm_min": 1000.0}, {}, "programmed_feed_mm_min: got 1000; expected the feed of the teach-in"),
         ({}, {"teach_in": [2]}, "shop.teach_in[0]: got tool 2, whose entry"),
-        ({}, {"teach_in": [7]}, "shop.teach_in[0]: got tool 7; expected a tool of this job"),
+        ({}, {"teach_in": [7]}, "shop.teach_in[0]: got tool 7; expected a tool of"),
     ],
 )
 def test_bad_learned_set_point_settings_are_one_line(tmp_path: Path, tool1, shop, needle) -> None:

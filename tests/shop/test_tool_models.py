@@ -155,3 +155,38 @@ def test_a_learn_fragment_with_its_estimator_section_is_a_tools_model(tmp_path: 
     assert tool2.model.theta0 == frags[1]["model"]["theta0"]
     assert tool2.estimator.k0 == pytest.approx(frags[1]["estimator"]["k0"])
     assert tool2.control == cfg.control  # the job's control: the structure is the job's
+
+
+def test_a_tool_change_the_backend_reports_re_seeds_with_the_tools_model(
+    tmp_path: Path, models, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from hal.base import Operation
+    from tests.shop.test_tools import scheduled_job
+
+    paths, control = models
+    theta2 = np.array(yaml.safe_load(paths[1].read_text())["model"]["theta0"], dtype=float)
+    path = two_model_job(tmp_path, paths, control, seed=1, tool2_model=True)
+    job_data = yaml.safe_load(path.read_text())
+    job_data["shop"]["tool_changes"] = []  # the machine reports the tool (Operation.tool), not the schedule
+    job_data["timing"] = {"sampler": "thread"}
+    path.write_text(yaml.safe_dump(job_data, sort_keys=False))
+    captured: list[np.ndarray] = []
+    original = ShopSupervisor._apply_model
+
+    def spy(self: ShopSupervisor, t_s: float) -> None:
+        original(self, t_s)
+        captured.append(self.law.servo.estimator.theta)
+
+    monkeypatch.setattr(ShopSupervisor, "_apply_model", spy)
+    # The change in the air gap between the two cuts (tool 1 leaves the cut at about 25 s).
+    job = scheduled_job(path, ((0.0, Operation(tool=1)), (25.6, Operation(tool=2))))
+    s = job.run_virtual()
+    assert s["final_state"] == "FINALIZED"
+    events = [e for e in s["shop"]["events"] if e["event"] in ("tool_change", "tool_model")]
+    assert [e["event"] for e in events] == ["tool_change", "tool_model"]
+    assert 25.6 <= events[1]["t_s"] <= 25.6 + 2 * job.control_period_s
+    assert len(captured) == 1
+    np.testing.assert_allclose(captured[0], theta2, rtol=0, atol=1e-12)
+    # The re-entry into tool 2's cut is as good as the job's first entry, as with the schedule.
+    w = _windows(job, s)
+    assert w["re_entry"][1] <= 1.2 * w["entry"][1], w
