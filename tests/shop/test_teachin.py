@@ -188,3 +188,24 @@ def test_a_process_killed_while_storing_leaves_a_readable_store(tmp_path: Path) 
         data = teachin.load_learned(store)  # never half written
         assert 1 in data and all(v["reference_n"] > 0 for v in data.values())
         json.loads(store.read_text())
+
+
+def test_a_teach_in_of_the_second_tool_after_a_mid_job_change(tmp_path: Path) -> None:
+    table = tool_table(
+        **{"2": {"learned_setpoint": {"factor": 1.0}, "programmed_feed_mm_min": 1200.0, "feed_min_mm_min": 300.0}}
+    )
+    del table["tools"][2]["setpoint_n"]
+    teach, st = run(write_job(tmp_path, table, shop={"teach_in": [2]}), name="teach")
+    assert st["final_state"] == "FINALIZED"
+    t_change = next(e["t_s"] for e in st["shop"]["events"] if e["event"] == "tool_change")
+    # Tool 1 is controlled at its own 150 N; tool 2 cuts with the control off at 1200 mm/min.
+    assert {r.reference for r in teach.rows if r.mode == "AUTO" and r.t_s < t_change - 1e-6} == {150.0}
+    after = [r for r in teach.rows if r.t_s > t_change + 1e-6]
+    assert {r.mode for r in after} == {"PAUSED"}
+    ref = teachin.load_learned(tmp_path / "tools.learned.json")[2]["reference_n"]
+    engaged = [r for r in after if r.t_s > t_change + 3.0]
+    assert ref == pytest.approx(float(np.median([0.25 * 0.5 * r.feed_mm_min for r in engaged])), rel=0.01)
+    job, s = run(write_job(tmp_path, table), name="controlled")
+    t2 = next(e["t_s"] for e in s["shop"]["events"] if e["event"] == "tool_change")
+    refs = [r.reference for r in job.rows if r.mode == "AUTO" and r.t_s > t2 + 1e-6]
+    assert refs and all(r == pytest.approx(ref, rel=1e-12) for r in refs)

@@ -190,3 +190,24 @@ def test_a_tool_change_the_backend_reports_re_seeds_with_the_tools_model(
     # The re-entry into tool 2's cut is as good as the job's first entry, as with the schedule.
     w = _windows(job, s)
     assert w["re_entry"][1] <= 1.2 * w["entry"][1], w
+
+
+def test_a_reported_tool_whose_model_does_not_fit_keeps_the_running_model(tmp_path: Path) -> None:
+    from hal.base import Operation
+    from tests.shop.test_tools import scheduled_job
+
+    frag = {"model": {"n": 2, "theta0": [[0.1] * 6, [0.1] * 6]}}
+    (tmp_path / "t3.model.yaml").write_text(yaml.safe_dump(frag))
+    table = tool_table(**{"3": {"setpoint_n": 120.0, "learned_model": "t3.model.yaml"}})
+    path = write_job(tmp_path, table, shop={"tool_changes": []}, run={"duration_s": 25.0}, timing={"sampler": "thread"})
+    cfg, _ = load_job(path)  # tool 3 is not the job's: its model does not refuse the job
+    assert cfg.shop.tool_model(3) is None
+    job = scheduled_job(path, ((0.0, Operation(tool=1)), (12.0, Operation(tool=3))))
+    s = job.run_virtual()
+    names = [e["event"] for e in s["shop"]["events"]]
+    assert names == ["tool_change", "tool_model_refused"], names
+    assert "model.n: got 2; expected the job's 1" in s["shop"]["events"][1]["reason"]
+    # The set point of tool 3 applies; the model is the job's, adapting on.
+    t = s["shop"]["events"][0]["t_s"]
+    assert {r.reference for r in job.rows if r.mode == "AUTO" and r.t_s > t + 1e-6} == {120.0}
+    assert s["final_state"] == "FINALIZED"
