@@ -293,7 +293,6 @@ class ShopSupervisor:
                 feed_mm_min=e.programmed_feed_mm_min,
                 skip_s=e.learned_setpoint.skip_s,
                 engaged_n=max(g.air_cut_force_n, 0.0),
-                period_s=self.period_s,
             )
             self._event("teach_in_start", t_s, -1, feed_mm_min=e.programmed_feed_mm_min)
         if not first:
@@ -354,13 +353,15 @@ class ShopSupervisor:
             return
         rec = teach.record(self.cfg.job.name, self.out_dir)
         store = self.section._learned_path
-        try:
-            assert store is not None
-            store_reference(store, teach.tool, rec)
-            stored = True
-        except (OSError, ConfigError, AssertionError) as err:
-            log.error("teach_in_store_failed", tool=teach.tool, error=str(err))
-            stored = False
+        stored = False
+        if store is None:
+            log.error("teach_in_store_failed", tool=teach.tool, error="the tool table was not loaded")
+        else:
+            try:
+                store_reference(store, teach.tool, rec)
+                stored = True
+            except (OSError, ConfigError) as err:
+                log.error("teach_in_store_failed", tool=teach.tool, error=str(err))
         self.teach_in_results[teach.tool] = {**rec, "stored": stored, "store": store}
         self._event(
             "teach_in",

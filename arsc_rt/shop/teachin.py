@@ -98,12 +98,11 @@ def store_reference(path: str | Path, tool: int, record: dict[str, Any]) -> None
 class TeachIn:
     """The teach-in statistic of one tool's cut (fed one period at a time)."""
 
-    def __init__(self, tool: int, *, feed_mm_min: float, skip_s: float, engaged_n: float, period_s: float) -> None:
+    def __init__(self, tool: int, *, feed_mm_min: float, skip_s: float, engaged_n: float) -> None:
         self.tool = tool
         self.feed_mm_min = float(feed_mm_min)
         self.skip_s = float(skip_s)
         self.engaged_n = float(engaged_n)
-        self.period_s = float(period_s)
         self.forces: list[float] = []
         self.feeds: list[float] = []
         self._engaged_since: float | None = None

@@ -144,7 +144,7 @@ def test_a_faulted_teach_in_stores_nothing(tmp_path: Path) -> None:
 
     job = Job(cfg, raw, None)
     shop = job.shop
-    shop.teach = teachin.TeachIn(1, feed_mm_min=PROGRAMMED, skip_s=0.0, engaged_n=5.0, period_s=0.15)
+    shop.teach = teachin.TeachIn(1, feed_mm_min=PROGRAMMED, skip_s=0.0, engaged_n=5.0)
     shop.teach.add(1.0, 90.0)
     out = shop.finish({"final_state": "FAULT", "fault": {"reason": "hard_force_limit"}})
     assert out["teach_in"]["1"]["stored"] is False
