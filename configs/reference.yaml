@@ -418,6 +418,9 @@ commission:                  # The learning cut and the automatic robust design 
 #                            # the wear estimate is the process gain divided by it. default: null (no estimate)
 #   history: true            # Append the job's savings and wear figures to record.dir/history.sqlite.
 #                            # default: true
+#   teach_in: []             # Tools (with learned_setpoint in the table) whose cut in this job is their
+#                            # teach-in: control off at the programmed feed, the reference force stored
+#                            # beside the table (docs/shop.md). default: []
 
 # --------------------------------------------------------------------------- metrics
 metrics:                     # Prometheus metrics of `arsc-rt run` (needs the extra: pip install
