@@ -94,7 +94,7 @@ class ToolEntry(Strict):
     overload: OverloadSpec = Field(default_factory=OverloadSpec)
     wear: WearSpec = Field(default_factory=WearSpec)
     #: A ``arsc-rt learn --out`` fragment (relative to the tool file): the model of a job
-    #: that starts with this tool.
+    #: that starts with this tool, and the model that takes over at a change to it mid-job.
     learned_model: str | None = None
 
     @model_validator(mode="after")
