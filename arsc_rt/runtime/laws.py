@@ -25,6 +25,7 @@ from arsc_rt.control import (
     GainStructure,
     InternalModel,
     ModelStructure,
+    RLSEstimator,
     ServoController,
     desired_coefficients,
 )
@@ -285,8 +286,6 @@ class ArscLaw(Law):
         ``adapt_mask`` false) stays without. Call :meth:`resume` before the next step (the
         re-entry is bumpless). Returns the design's verdict (accepted, reason).
         """
-        from arsc_rt.control.rls import RLSEstimator
-
         kwargs = {**self._rls_kwargs, **{k: v for k, v in estimator.items() if k in self._RLS_KEYS}}
         if self._fixed:
             kwargs["adapt_mask"] = np.zeros_like(np.asarray(theta0, dtype=float), dtype=bool)
