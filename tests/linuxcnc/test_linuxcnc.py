@@ -162,12 +162,12 @@ def test_m63_m62_switch_control_per_operation_and_m67_sets_the_force_set_point(t
     body = (
         "M64 P0",
         "M52 P1",
-        "G1 X250 F3600",
+        "G1 X200 F3600",
         "M63 P0",
-        "G1 X330",  # control off: the programmed F
+        "G1 X270",  # control off: the programmed F
         "M62 P0",
         "M67 E0 Q120",
-        "G1 X700",  # control on again, set point 120 N
+        "G1 X560",  # control on again, set point 120 N
         "M63 P0",
     )
     # The feed limit is the machine's (100 mm/s), over the programmed F: the feed governor, which
@@ -185,9 +185,9 @@ def test_m63_m62_switch_control_per_operation_and_m67_sets_the_force_set_point(t
     assert "feed_max" not in summary["supervisor_clamps"]
     vel, x = run.column("vel"), run.column("x")
     # While disabled the daemon writes adaptive-feed 1: the programmed F3600 = 60 mm/s.
-    off = (x > 265) & (x < 315)
+    off = (x > 215) & (x < 255)
     assert np.median(vel[off]) == pytest.approx(60.0, rel=0.01)
-    on1, on2 = (x > 100) & (x < 230), (x > 550) & (x < 690)
+    on1, on2 = (x > 100) & (x < 190), (x > 440) & (x < 550)
     assert np.median(vel[on1]) < 55.0 and np.median(vel[on2]) < 55.0
     table = rows(run)
     modes = [r["mode"] for r in table]
