@@ -18,9 +18,10 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/arsc-rt simulate $(JOB) --out $(OUT)
 
-## Install what the tests need (LinuxCNC too), lint, and run every test.
+## Install what the tests need (LinuxCNC too), lint, and run every test on two workers (pytest-xdist);
+## the LinuxCNC tests share one xdist group, so they run one after another on a single worker.
 test: lint linuxcnc
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -p xdist -n 2 --dist loadgroup
 
 ## The quick loop while editing: every test not marked slow (under a minute).
 quick: $(STAMP)

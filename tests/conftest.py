@@ -117,3 +117,30 @@ def cli():
         )
 
     return run
+
+
+def _xdist_group(item: pytest.Item) -> str | None:
+    """The pytest-xdist group of a test under ``--dist loadgroup`` (``make test``), or None.
+
+    The LinuxCNC tests share one group: only one LinuxCNC runs per host, so they run one after
+    another on a single worker. A test that uses a module- or class-scoped fixture of its own
+    module stays with the other users of that fixture, which is then computed once, not once per
+    worker; every other test goes to whichever worker is free.
+    """
+    if item.nodeid.startswith("tests/linuxcnc/"):
+        return "linuxcnc"
+    info = getattr(item, "_fixtureinfo", None)
+    module = item.nodeid.partition("::")[0]
+    for defs in (info.name2fixturedefs.values() if info is not None else ()):
+        for fixturedef in defs:
+            if fixturedef.scope in ("module", "class") and fixturedef.baseid == module:
+                return module
+    return None
+
+
+def pytest_itemcollected(item: pytest.Item) -> None:
+    # During collection, before pytest-xdist reads the groups in its own collection hook.
+    if item.config.pluginmanager.hasplugin("xdist"):
+        group = _xdist_group(item)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
