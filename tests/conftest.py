@@ -130,8 +130,10 @@ def _xdist_group(item: pytest.Item) -> str | None:
     if item.nodeid.startswith("tests/linuxcnc/"):
         return "linuxcnc"
     info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return None
     module = item.nodeid.partition("::")[0]
-    for defs in (info.name2fixturedefs.values() if info is not None else ()):
+    for defs in info.name2fixturedefs.values():
         for fixturedef in defs:
             if fixturedef.scope in ("module", "class") and fixturedef.baseid == module:
                 return module
