@@ -1,9 +1,11 @@
 """Broken job files: ``arsc-rt check`` exits 2 with one line naming the key, the value and what was expected.
 
 Each case starts from a minimal valid job built from configs/reference.yaml (its required
-sections only) and applies one mutation. The check runs in a subprocess, in an empty working
-directory, exactly as an operator would run it; afterwards that directory must hold nothing
-but the config file (``check`` starts nothing: no run directory, no records).
+sections only) and applies one mutation. The check runs in a process of its own, in an empty
+working directory; afterwards that directory must hold nothing but the config file (``check``
+starts nothing: no run directory, no records). The cases run in one batch, each a process forked
+from a runner that imported the CLI once (:mod:`tests.config.cli_runner`); the valid job and a
+few cases also run in a new interpreter, exactly as an operator would run them.
 """
 
 from __future__ import annotations
@@ -221,14 +223,49 @@ def test_the_minimal_job_is_valid(tmp_path: Path) -> None:
     assert files_in(tmp_path) == [config]
 
 
-@pytest.mark.parametrize("case", CASES, ids=[case.id for case in CASES])
-def test_bad_config_is_rejected_with_one_clear_line(case: Case, tmp_path: Path) -> None:
-    config = _write(case, tmp_path)
-    proc = run_check(config, *case.args)
+def run_batch(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Run many command lines through :mod:`tests.config.cli_runner`: one process each, forked from
+    a runner that imported the CLI once (or a new interpreter for a ``fresh`` run)."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    proc = subprocess.run(
+        [sys.executable, "-m", "tests.config.cli_runner"],
+        input=json.dumps(runs),
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout)
 
-    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1, proc.stderr
+
+@pytest.fixture(scope="module")
+def checked(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, dict[str, Any]]]:
+    """``check`` of every case, each in an empty folder of its own: case id -> (config, result)."""
+    root = tmp_path_factory.mktemp("checks")
+    configs, runs = [], []
+    for case in CASES:
+        tmp = root / case.id
+        tmp.mkdir()
+        config = _write(case, tmp)
+        configs.append(config)
+        runs.append({"argv": ["check", str(config), *case.args], "cwd": str(tmp), "fresh": case.fresh})
+    results = run_batch(runs)
+    return {case.id: (config, res) for case, config, res in zip(CASES, configs, results, strict=True)}
+
+
+@pytest.mark.parametrize("case", CASES, ids=[case.id for case in CASES])
+def test_bad_config_is_rejected_with_one_clear_line(
+    case: Case, checked: dict[str, tuple[Path, dict[str, Any]]]
+) -> None:
+    config, res = checked[case.id]
+
+    assert res["code"] == 2, (res["code"], res["stdout"], res["stderr"])
+    lines = res["stderr"].splitlines()
+    assert len(lines) == 1, res["stderr"]
     line = lines[0]
     assert line.startswith("arsc-rt: config error: "), line
     assert case.key in line, f"the key {case.key!r} is not named: {line}"
@@ -236,9 +273,9 @@ def test_bad_config_is_rejected_with_one_clear_line(case: Case, tmp_path: Path) 
     assert "expected" in line, line
     if case.text is not None:
         assert str(config) in line
-    assert proc.stdout == ""
+    assert res["stdout"] == ""
     # `check` starts nothing: no run directory, no record, nothing but the config file.
-    assert files_in(tmp_path) == [config]
+    assert files_in(config.parent) == [config]
 
 
 def test_yaml_syntax_error_names_the_line(tmp_path: Path) -> None:
@@ -647,20 +684,7 @@ def test_acceptance_every_bad_config_exits_2_with_one_line_within_bounds(
 ) -> None:
     before = {p for p in _outside_probe() if p.exists()}
     cases, runs, configs = _acceptance_runs(tmp_path, record_places)
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
-    proc = subprocess.run(
-        [sys.executable, "-m", "tests.config.cli_runner"],
-        input=json.dumps(runs),
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    results = json.loads(proc.stdout)
+    results = run_batch(runs)
     table = []
     failures = []
     for case, _run, config, res in zip(cases, runs, configs, results, strict=True):
