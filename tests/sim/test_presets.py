@@ -124,14 +124,14 @@ def test_robot_case3_tracks_with_adaptation():
 
 def test_seeds_faithful_mode_finishes_safely():
     """Every parameter adapted (ARV(2)), the seeds' poles: poor, and reported as such."""
-    for case in (1, 2):
-        s = simulate(SEEDS, f"control.pole_case={case}")
+    runs = {case: simulate(SEEDS, f"control.pole_case={case}") for case in (1, 2)}
+    for s in runs.values():
         assert s["all_finite"]
         # Either the path was finished or the hard force limit stopped it in feed hold.
         if s["final_state"] == "FAULT":
             assert s["fault"]["reason"] == "hard_force_limit"
             assert s["last_command_v"] == s["safe_command_v"]
-    case2 = simulate(SEEDS, "control.pole_case=2")
+    case2 = runs[2]
     # 000 CASE 2 is singular at the eq. 29 estimates: the initial design is refused.
     assert "singular" in case2["initial_design"] or "rank" in case2["initial_design"]
 
