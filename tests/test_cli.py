@@ -93,23 +93,29 @@ def test_logs_go_to_stderr_and_results_to_stdout(cli, tmp_path):
     assert any(json.loads(line)["event"] == "state_change" for line in proc.stderr.splitlines() if line.startswith("{"))
 
 
-def test_a_job_check_accepts_starts(cli, tmp_path):
-    """`check` runs what start-up runs: each shipped simulated job it accepts also simulates (exit 0)."""
+def test_a_job_check_accepts_starts(tmp_path):
+    """`check` runs what start-up runs: each shipped simulated job it accepts also simulates (exit 0).
+
+    Each command is a process of its own, forked from one runner that imported the CLI once
+    (``check`` and ``simulate`` in a new interpreter each are end-to-end tests elsewhere)."""
+    from tests.config.cli_runner import run_batch
     from tests.conftest import CONFIGS, ROBOT, SEEDS
 
-    for config in (CUTTING, SEEDS, ROBOT, CONFIGS / "reference.yaml"):
-        proc = cli("check", str(config), cwd=tmp_path)
-        assert proc.returncode == 0 and proc.stderr == "", proc.stderr
-        assert list(tmp_path.iterdir()) == []  # the record-folder probe leaves nothing behind
-        out = tmp_path / config.stem
-        proc = cli(
-            "simulate", str(config), "--set", "run.duration_s=1", "--no-figures", "--out", str(out), cwd=tmp_path
-        )
-        assert proc.returncode == 0, proc.stderr
-        assert (out / "steps.csv").is_file()
-        for p in out.iterdir():
-            p.unlink()
-        out.rmdir()
+    configs = (CUTTING, SEEDS, ROBOT, CONFIGS / "reference.yaml")
+    runs = []
+    for config in configs:
+        (tmp_path / "check" / config.stem).mkdir(parents=True)
+        runs.append({"argv": ["check", str(config)], "cwd": str(tmp_path / "check" / config.stem)})
+        out = tmp_path / "simulate" / config.stem
+        runs.append({"argv": ["simulate", str(config), "--set", "run.duration_s=1", "--no-figures", "--out", str(out)]})
+        runs[-1]["cwd"] = str(tmp_path)
+    results = run_batch(runs)
+    for config, check, simulate in zip(configs, results[::2], results[1::2], strict=True):
+        assert check["code"] == 0 and check["stderr"] == "", (config, check["stderr"])
+        # The record-folder probe leaves nothing behind.
+        assert list((tmp_path / "check" / config.stem).iterdir()) == [], config
+        assert simulate["code"] == 0, (config, simulate["stderr"])
+        assert (tmp_path / "simulate" / config.stem / "steps.csv").is_file()
 
 
 def test_config_errors_are_one_line_and_exit_2_for_every_command(cli, tmp_path):

@@ -1,7 +1,7 @@
 """Run many ``arsc-rt`` command lines, each in its own process, measuring each one.
 
 Usage: ``python -m tests.config.cli_runner < runs.json > results.json``, where each run is
-``{"argv": [...], "cwd": "...", "fresh": bool}``.
+``{"argv": [...], "cwd": "...", "fresh": bool}``; from a test, :func:`run_batch`.
 
 - ``fresh: false``: the runner, which has imported the CLI once (as a CLI process would),
   forks a child per run that calls :func:`arsc_rt.cli.main` with the run's argv. The child
@@ -120,6 +120,26 @@ def preload() -> None:
     import arsc_rt.config.preflight  # noqa: F401
     import arsc_rt.runtime.build  # noqa: F401
     import arsc_rt.runtime.engine  # noqa: F401
+
+
+def run_batch(runs: list[dict[str, Any]], timeout_s: float = 600) -> list[dict[str, Any]]:
+    """Run ``runs`` through this runner in a new interpreter (as ``python -m tests.config.cli_runner``);
+    their results, in order."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    proc = subprocess.run(
+        [sys.executable, "-m", "tests.config.cli_runner"],
+        input=json.dumps(runs),
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        check=False,
+    )
+    if proc.returncode != 0:
+        raise AssertionError(f"the runner failed (exit {proc.returncode}): {proc.stderr[-3000:]}")
+    return json.loads(proc.stdout)
 
 
 def main() -> None:

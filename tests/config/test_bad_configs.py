@@ -11,7 +11,6 @@ few cases also run in a new interpreter, exactly as an operator would run them.
 from __future__ import annotations
 
 import copy
-import json
 import math
 import os
 import random
@@ -25,6 +24,8 @@ from typing import Any
 
 import pytest
 import yaml
+
+from tests.config.cli_runner import run_batch
 
 REPO = Path(__file__).resolve().parents[2]
 REFERENCE = REPO / "configs" / "reference.yaml"
@@ -221,25 +222,6 @@ def test_the_minimal_job_is_valid(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == ""
     assert files_in(tmp_path) == [config]
-
-
-def run_batch(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Run many command lines through :mod:`tests.config.cli_runner`: one process each, forked from
-    a runner that imported the CLI once (or a new interpreter for a ``fresh`` run)."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
-    proc = subprocess.run(
-        [sys.executable, "-m", "tests.config.cli_runner"],
-        input=json.dumps(runs),
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads(proc.stdout)
 
 
 @pytest.fixture(scope="module")
