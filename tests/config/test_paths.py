@@ -1,4 +1,8 @@
-"""job.name cannot write outside record.dir: the real ``simulate`` and ``run`` commands, in subprocesses."""
+"""job.name cannot write outside record.dir: the real ``simulate`` and ``run`` commands, in processes of their own.
+
+The escaping names run in one batch, each command a process forked from a runner that imported
+the CLI once (:mod:`tests.config.cli_runner`); the plain name runs in a new interpreter.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ import yaml
 
 from arsc_rt.config import run_dir, validate
 from arsc_rt.errors import ConfigError
+from tests.config.cli_runner import run_batch
 from tests.conftest import CONFIGS, ROOT
 
 REFERENCE = CONFIGS / "reference.yaml"
@@ -35,11 +40,10 @@ def tree(root: Path) -> set[Path]:
     return {p.relative_to(root) for p in root.rglob("*")}
 
 
-@pytest.fixture
-def sandbox(tmp_path: Path) -> tuple[Path, Path]:
+def make_sandbox(tmp_path: Path) -> tuple[Path, Path]:
     """``tmp/work/job.yaml`` with record.dir ``tmp/work/deep/er/runs``: ``../../x`` would land in ``tmp/work/deep``."""
     work = tmp_path / "work"
-    work.mkdir()
+    work.mkdir(parents=True)
     data = yaml.safe_load(REFERENCE.read_text(encoding="utf-8"))
     data["record"]["dir"] = str(work / "deep" / "er" / "runs")
     data["record"]["figures"] = False
@@ -49,15 +53,37 @@ def sandbox(tmp_path: Path) -> tuple[Path, Path]:
     return tmp_path, config
 
 
-@pytest.mark.parametrize("command", ["simulate", "run"])
-@pytest.mark.parametrize("name", ["../../x", "../x", "/tmp/arsc-path-escape", "a/../../x", ".."])
-def test_job_name_cannot_write_outside_record_dir(sandbox: tuple[Path, Path], command: str, name: str) -> None:
-    root, config = sandbox
-    before = tree(root)
-    extra = ["--duration-s", "0.5"] if command == "run" else ["--no-figures"]
-    proc = arsc(config.parent, command, str(config), "--set", f"job.name={name}", *extra)
-    assert proc.returncode == 2, proc.stderr
-    (line,) = proc.stderr.splitlines()
+@pytest.fixture
+def sandbox(tmp_path: Path) -> tuple[Path, Path]:
+    return make_sandbox(tmp_path)
+
+
+COMMANDS = ("simulate", "run")
+NAMES = ("../../x", "../x", "/tmp/arsc-path-escape", "a/../../x", "..")
+
+
+@pytest.fixture(scope="module")
+def escapes(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, str], tuple[Path, set[Path], dict]]:
+    """Each command with each escaping name, in a sandbox of its own: (command, name) -> (root, tree before, result)."""
+    cases, runs = [], []
+    for command in COMMANDS:
+        for name in NAMES:
+            root, config = make_sandbox(tmp_path_factory.mktemp(command))
+            extra = ["--duration-s", "0.5"] if command == "run" else ["--no-figures"]
+            cases.append(((command, name), root, tree(root)))
+            runs.append(
+                {"argv": [command, str(config), "--set", f"job.name={name}", *extra], "cwd": str(config.parent)}
+            )
+    results = run_batch(runs)
+    return {key: (root, before, res) for (key, root, before), res in zip(cases, results, strict=True)}
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("name", NAMES)
+def test_job_name_cannot_write_outside_record_dir(escapes: dict, command: str, name: str) -> None:
+    root, before, res = escapes[command, name]
+    assert res["code"] == 2, res["stderr"]
+    (line,) = res["stderr"].splitlines()
     assert line.startswith("arsc-rt: config error: job.name: got ")
     assert tree(root) == before  # nothing written anywhere, inside record.dir or out of it
     assert not Path("/tmp/arsc-path-escape").exists()
