@@ -261,29 +261,36 @@ def test_the_daemon_runs_without_prometheus_client_when_metrics_are_off(tmp_path
         assert "Traceback" not in proc.stderr
 
 
-@pytest.mark.parametrize(
-    "override,key",
-    [
-        ("metrics.address=localhost", "metrics.address"),
-        ("metrics.port=65536", "metrics.port"),
-        ("metrics.textfile=/no/such/dir/arsc.prom", "metrics.textfile"),
-        ("metrics.textfile=arsc.txt", "metrics.textfile"),
-        ("metrics.labels.machine=a\tb", "metrics.labels.machine"),
-        ("metrics.labels.host=m1", "metrics.labels.host"),
-        ("metrics.enabled=1", "metrics.enabled"),
-    ],
-)
-def test_bad_metrics_config_is_one_line_naming_the_key(tmp_path: Path, override: str, key: str) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "arsc_rt", "check", str(JOB), "--set", override],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"arsc-rt: config error: {key}"), proc.stderr
+BAD_METRICS = [
+    ("metrics.address=localhost", "metrics.address"),
+    ("metrics.port=65536", "metrics.port"),
+    ("metrics.textfile=/no/such/dir/arsc.prom", "metrics.textfile"),
+    ("metrics.textfile=arsc.txt", "metrics.textfile"),
+    ("metrics.labels.machine=a\tb", "metrics.labels.machine"),
+    ("metrics.labels.host=m1", "metrics.labels.host"),
+    ("metrics.enabled=1", "metrics.enabled"),
+]
+
+
+@pytest.fixture(scope="module")
+def bad_metrics_checks(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
+    """``check --set OVERRIDE`` of each bad metrics setting, each a process of its own in an empty folder,
+    forked from one runner that imported the CLI once: override -> result."""
+    from tests.config.cli_runner import run_batch
+
+    runs = [
+        {"argv": ["check", str(JOB), "--set", override], "cwd": str(tmp_path_factory.mktemp("check"))}
+        for override, _ in BAD_METRICS
+    ]
+    return {override: res for (override, _), res in zip(BAD_METRICS, run_batch(runs), strict=True)}
+
+
+@pytest.mark.parametrize("override,key", BAD_METRICS)
+def test_bad_metrics_config_is_one_line_naming_the_key(bad_metrics_checks: dict, override: str, key: str) -> None:
+    res = bad_metrics_checks[override]
+    assert res["code"] == 2
+    lines = res["stderr"].strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"arsc-rt: config error: {key}"), res["stderr"]
 
 
 def backend_counters(text: str) -> dict[str, float]:
