@@ -19,7 +19,7 @@ run: $(STAMP)
 	$(BIN)/arsc-rt simulate $(JOB) --out $(OUT)
 
 ## Install what the tests need (LinuxCNC too), lint, and run every test on two workers (pytest-xdist);
-## the LinuxCNC tests share one xdist group, so they run one after another on a single worker.
+## the real-time tests (LinuxCNC among them) share one xdist group: one worker runs them one after another.
 test: lint linuxcnc
 	$(BIN)/python -m pytest -q -p xdist -n 2 --dist loadgroup
 

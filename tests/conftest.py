@@ -119,16 +119,48 @@ def cli():
     return run
 
 
+#: Tests that run real processes in real time (daemons at SCHED_FIFO where permitted, DAQ emulators
+#: on pseudo-terminals and CAN, LinuxCNC). Under pytest-xdist they share the group ``realtime``:
+#: one worker runs them one after another, as a single run does, so two of them never compete for
+#: the two cores (two such runs side by side overran their sample periods). The same
+#: ``folder/``, ``file`` or ``file::test`` entries as :data:`SLOW`.
+REALTIME = (
+    "tests/faults/",
+    "tests/hil/",
+    "tests/linuxcnc/",
+    "tests/runtime/test_daemon.py",
+    "tests/runtime/test_procsampler.py",
+    "tests/runtime/test_operation.py",
+    "tests/runtime/test_supervisor.py::test_sched_fifo_refused_falls_back_with_one_warning",
+    "tests/service/test_metrics.py",
+    "tests/hal/test_serial_backend.py",
+    "tests/hal/test_contract.py",
+    "tests/hal/test_backend_registry.py::test_sigterm_from_the_host_of_a_host_stopped_backend_is_an_orderly_stop",
+    "tests/shop/test_realtime.py",
+    "tests/test_user_surface.py::test_run_on_the_sim_backend_writes_the_same_figures_as_simulate",
+    "tests/test_user_surface.py::test_daq_sim_process_exits_after_its_host_closed_the_port",
+)
+
+
+def _in_realtime(nodeid: str) -> bool:
+    path, _, rest = nodeid.partition("::")
+    name = rest.split("[", 1)[0]
+    return any(
+        path.startswith(entry) if entry.endswith("/") else entry in (path, f"{path}::{name}") for entry in REALTIME
+    )
+
+
 def _xdist_group(item: pytest.Item) -> str | None:
     """The pytest-xdist group of a test under ``--dist loadgroup`` (``make test``), or None.
 
-    The LinuxCNC tests share one group: only one LinuxCNC runs per host, so they run one after
-    another on a single worker. A test that uses a module- or class-scoped fixture of its own
-    module stays with the other users of that fixture, which is then computed once, not once per
-    worker; every other test goes to whichever worker is free.
+    The real-time tests (:data:`REALTIME`, the LinuxCNC tests among them: only one LinuxCNC runs
+    per host) share one group, so they run one after another on a single worker. A test that uses
+    a module- or class-scoped fixture of its own module stays with the other users of that
+    fixture, which is then computed once, not once per worker; every other test goes to whichever
+    worker is free.
     """
-    if item.nodeid.startswith("tests/linuxcnc/"):
-        return "linuxcnc"
+    if _in_realtime(item.nodeid):
+        return "realtime"
     info = getattr(item, "_fixtureinfo", None)
     if info is None:
         return None
