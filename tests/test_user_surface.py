@@ -373,9 +373,22 @@ def test_every_slow_entry_names_a_test_that_exists() -> None:
 
 
 def test_building_the_package_gives_no_setuptools_warning(tmp_path: Path) -> None:
-    # The same build as `pip install .` (isolated, with the build-system requirements), into a wheel.
+    # The same build as `pip install .` (isolated, with the build-system requirements), into a wheel,
+    # of a copy of the tree: setuptools writes build/ and the egg-info into the tree it builds,
+    # which daemons of other tests, started from the repository, would read half-written.
+    import shutil
+
+    src = tmp_path / "src"
+    shutil.copytree(
+        ROOT,
+        src,
+        ignore=shutil.ignore_patterns(
+            ".git", ".venv", "build", "*.egg-info", "runs", "__pycache__", ".mypy_cache", ".ruff_cache", ".pytest_cache"
+        ),
+    )
+    wheels = tmp_path / "wheels"
     proc = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "-w", str(tmp_path), "-v"],
+        [sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "-w", str(wheels), "-v"],
         capture_output=True,
         text=True,
         timeout=300,
@@ -387,7 +400,7 @@ def test_building_the_package_gives_no_setuptools_warning(tmp_path: Path) -> Non
         assert marker not in text.replace("WARNING: Location", ""), [
             line for line in text.splitlines() if marker in line
         ][:5]
-    assert [p.name for p in tmp_path.glob("*.whl")] == ["arsc_rt-0.1.0-py3-none-any.whl"]
+    assert [p.name for p in wheels.glob("*.whl")] == ["arsc_rt-0.1.0-py3-none-any.whl"]
 
 
 def test_figures_that_do_not_fit_on_the_disk_are_one_warning_and_leave_no_torn_png(cli, tmp_path: Path) -> None:

@@ -94,7 +94,10 @@ class Daemon:
             if self.proc.poll() is not None and not self._reader.is_alive():
                 break
             time.sleep(0.01)
-        raise AssertionError(f"no {name!r} event {fields} within {timeout_s} s; log tail: {self.events[-5:]}")
+        raise AssertionError(
+            f"no {name!r} event {fields} within {timeout_s} s; log tail: {self.events[-5:]}; "
+            f"other output: {self.other[-30:]}; returncode {self.proc.poll()}"
+        )
 
     def signal(self, sig: int) -> float:
         self.proc.send_signal(sig)

@@ -219,12 +219,19 @@ def tiny_package(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         version = "0.1"
     """)
     )
-    p = _pip("install", "--no-deps", "--no-build-isolation", "--no-index", str(src))
+    # Installed by pip into a folder of its own that only these tests' processes see (on their
+    # PYTHONPATH): the venv the other tests run from, maybe at the same time, stays as it is.
+    target = tmp_path_factory.mktemp("tiny_backend_site")
+    p = _pip("install", "--no-deps", "--no-build-isolation", "--no-index", "--target", str(target), str(src))
     assert p.returncode == 0, p.stdout + p.stderr
-    try:
-        yield src
-    finally:
-        _pip("uninstall", "-y", "arsc_tiny_backend")
+    assert (target / "arsc_tiny_backend-0.1.dist-info" / "entry_points.txt").exists()
+    yield target
+
+
+def _env(site: Path) -> dict[str, str]:
+    """The environment of a daemon that has the tiny backend installed (``site`` on its path)."""
+    paths = [str(site), *filter(None, [os.environ.get("PYTHONPATH")])]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(paths)}
 
 
 def _job(*extra: str) -> list[str]:
@@ -248,6 +255,7 @@ def test_a_third_party_backend_runs_a_job_through_its_entry_point(tiny_package: 
         text=True,
         timeout=300,
         cwd=tmp_path,
+        env=_env(tiny_package),
     )
     assert p.returncode == 0, p.stderr[-2000:]
     assert "FINALIZED" in p.stdout
@@ -265,6 +273,7 @@ def test_the_third_party_section_is_validated_by_its_own_model(tiny_package: Pat
         text=True,
         timeout=120,
         cwd=tmp_path,
+        env=_env(tiny_package),
     )
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
@@ -278,6 +287,7 @@ def test_a_registered_backend_whose_module_is_missing_is_one_line_naming_it(tiny
         text=True,
         timeout=120,
         cwd=tmp_path,
+        env=_env(tiny_package),
     )
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
@@ -312,6 +322,7 @@ def test_sigterm_from_the_host_of_a_host_stopped_backend_is_an_orderly_stop(
         stderr=subprocess.PIPE,
         text=True,
         cwd=tmp_path,
+        env=_env(tiny_package),
     )
     try:
         deadline = time.monotonic() + 60
