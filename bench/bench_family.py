@@ -53,6 +53,23 @@ MEMBERS: list[tuple[str, list[str]]] = [
     ),
 ]
 
+#: Members off the table above (other corners of the family), run with ``--extra``.
+EXTRA: list[tuple[str, list[str]]] = [
+    ("coefficient 2x, 300 rpm", ["sim.cutting.coefficient=0.5"]),
+    (
+        "noise 3 %, time constants 1.5x",
+        ["sim.noise_pct=3", "sim.servo.time_constant_s=0.375", "sim.cutting.time_constant_s=0.3"],
+    ),
+    (
+        "set point 200 N, depth 0.1 -> 1.5 mm",
+        [
+            "setpoint.value=200",
+            "sim.depth_profile=[[0,0.1],[500,1.5],[1000,0.1]]",
+            "commission.depths_mm=[0.1,1.5]",
+        ],
+    ),
+]
+
 
 def row(label: str, overrides: list[str], seed: int = 1) -> dict:
     from arsc_rt.commission import commission_and_run
@@ -102,9 +119,10 @@ def main() -> int:
     p.add_argument("--quick", action="store_true", help="the first 8 members only")
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
     p.add_argument("--only", nargs="+", default=None, help="members whose label contains one of these words")
+    p.add_argument("--extra", action="store_true", help="the members off the table instead")
     args = p.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL))
-    members = MEMBERS[:8] if args.quick else MEMBERS
+    members = EXTRA if args.extra else MEMBERS[:8] if args.quick else MEMBERS
     if args.only:
         members = [m for m in members if any(w in m[0] for w in args.only)]
     head = "max %  rms % entry%  sat%  state"
@@ -112,13 +130,16 @@ def main() -> int:
     print(f"{'':<44}    | {head} | {head} |  rms")
     passed = 0
     total = 0
+    tuned = 0
     for label, ov in members:
         for seed in args.seeds:
             r = row(label, ov, seed)
             total += 1
             passed += r["ok"]
+            tuned += r["design"]["accepted"]
             print(fmt(r), flush=True)
     print(f"{passed}/{total} members meet FINALIZED, saturation <= 5 % (or oracle saturates too), rms <= 2x oracle")
+    print(f"{tuned}/{total} designs accepted (`arsc-rt tune` exits 0)")
     return 0
 
 
