@@ -346,26 +346,21 @@ def _template_config() -> dict[str, Any]:
     return gain_structure_for(SEEDS_FIXED)
 
 
-def tune(raw: dict[str, Any], *, cases: list[int] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Learning cut(s), then the automatic robust design of every pole case: the commissioned job.
-
-    Returns the new job mapping and a report (the learning report and one design per case).
-    """
+def _commission(
+    raw: dict[str, Any], learned: Any, cfg: JobConfig, cases: list[int] | None
+) -> tuple[dict[str, Any], dict[Any, Any]]:
+    """The job commissioned from one learning result: the merged model, one design per pole case."""
     from arsc_rt.config import validate
-    from arsc_rt.runtime.learn import run_learning
 
-    cfg = validate(raw)
-    learned = run_learning(cfg)
     reg = learned.structure.regulated[0]
     noise_n = float(learned.fits[0].rms_error[reg] * cfg.measurement.outputs[reg].scale)
     out = merge_learned(raw, learned.model_block(cfg), noise_n, learned.commission_block()["learned_thetas"])
     out["estimator"] = {**(out.get("estimator") or {}), **learned.estimator}
     control = out["control"]
-    designs: dict[int, Any] = {}
+    designs: dict[Any, Any] = {}
     todo = sorted(control.get("pole_cases") or {}) or [None]
-    cases_env = cases
     for case in todo:
-        if cases_env and case not in cases_env:
+        if cases and case not in cases:
             continue
         trial = dict(out, control=dict(control, pole_case=case)) if case is not None else out
         rep = auto_design(validate(trial))
@@ -381,4 +376,42 @@ def tune(raw: dict[str, Any], *, cases: list[int] | None = None) -> tuple[dict[s
     base = designs.get(first) or next(iter(designs.values()))
     control["structure"] = base["config"]["control.structure"]
     out.setdefault("setpoint", {})["entry_ramp_s"] = base["config"]["setpoint.entry_ramp_s"]
+    return out, designs
+
+
+#: Structures tried, by hold-out error, when the chosen one has no robust design for some case.
+STRUCTURE_FALLBACKS = 2
+
+
+def tune(raw: dict[str, Any], *, cases: list[int] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Learning cut(s), then the automatic robust design of every pole case: the commissioned job.
+
+    The structure (n, m, d) is the learning's choice by hold-out error. Where it has no design
+    that passes every check for some case, the next structures by hold-out error are tried (at
+    most :data:`STRUCTURE_FALLBACKS`), and the first for which every case passes is kept, said
+    so in the learning report. Returns the new job mapping and a report (the learning report
+    and one design per case).
+    """
+    from arsc_rt.config import validate
+    from arsc_rt.runtime.learn import run_learning
+
+    cfg = validate(raw)
+    learned = run_learning(cfg)
+    out, designs = _commission(raw, learned, cfg, cases)
+    if not all(d["accepted"] for d in designs.values()):
+        chosen = (learned.structure.n, learned.structure.m, learned.structure.d)
+        refused = next(d["reason"] for d in designs.values() if not d["accepted"])
+        others = sorted((k for k in learned.validation if k != chosen), key=lambda k: learned.validation[k])
+        for alt in others[:STRUCTURE_FALLBACKS]:
+            trial = run_learning(cfg, candidates=(alt,))
+            alt_out, alt_designs = _commission(raw, trial, cfg, cases)
+            if all(d["accepted"] for d in alt_designs.values()):
+                trial.validation = learned.validation
+                trial.choice_reason = (
+                    f"n={alt[0]}, m={alt[1]}, d={alt[2]}, next by hold-out error "
+                    f"({learned.validation[alt]:.4g}): the hold-out choice had no robust design "
+                    f"({learned.choice_reason}; {refused})"
+                )
+                learned, out, designs = trial, alt_out, alt_designs
+                break
     return out, {"learning": learned.report(), "designs": designs}

@@ -19,8 +19,8 @@ A candidate set of fixed entries is **feasible** when, over the declared process
    parameter is off by that much (random sign patterns);
 4. a simulation of the learned model with the drive's saturation, noise at the learned level
    and the process gain moving over its range shows no limit cycle (saturated ≤ 2 % of the
-   regulated time; where noise saturates the drive more, the same scenario without noise must,
-   as a limit cycle sustains itself) and a bounded noise gain (the drive's noise motion ≤ 5 %
+   regulated time; with a range end held the job's set point stands, and a drive at its upper
+   limit below an unreachable set point is not saturated but out of reach) and a bounded noise gain (the drive's noise motion ≤ 5 %
    of its range, or ≤ 5× the force noise relative to the set point on a noisier plant).
 
 Among feasible candidates the one with the smallest simulated tracking cost wins.
@@ -311,7 +311,7 @@ def simulate_design(
     entry_ramp_s: float,
     noise_seed: int,
     clamp: float | None = None,
-    frozen: bool = False,
+    near_reach: bool = True,
 ) -> dict[str, float]:
     """The learned model in closed loop with the on-line ARSC of this design.
 
@@ -323,9 +323,10 @@ def simulate_design(
     supervisor caps the command there (a feed limit below the set point's need) and the controller
     takes the cap as its upper input limit, as the runtime's feed governor does.
 
-    With ``frozen`` the controller is the frozen-time reference instead: the same structure,
-    poles and drive, its gains placed for the plant as it is at each period (no estimation),
-    what this design can do on this plant with a perfect model.
+    Where the drive cannot reach the set point, the loop regulates at 85 % of its reach (to
+    exercise the regulation there) or, without ``near_reach``, keeps the job's set point, as
+    the job does: the drive then sits at its upper limit with the force below the set point,
+    which is out of reach and not counted as saturated.
     """
     from .arsc import AdaptiveServo
     from .errors import GainRejectedError
@@ -344,7 +345,7 @@ def simulate_design(
             st,
             spec.internal_model,
             _gain_structure(cand.fixed),
-            spec.plant_at(float(lam_path[0])) if frozen else spec.theta0,
+            spec.theta0,
             list(cand.poles),
             u_min=spec.u_min,
             u_max=spec.u_max,
@@ -372,7 +373,7 @@ def simulate_design(
         float(_steady_output(spec, spec.plant_at(float(lam)), spec.u_max)[reg])
         for lam in (lam_path.min(), lam_path.max())
     )
-    ref = min(spec.y_ref, 0.85 * reach) if reach > 0 else spec.y_ref
+    ref = min(spec.y_ref, 0.85 * reach) if reach > 0 and near_reach else spec.y_ref
     ramp_steps = entry_ramp_s / spec.period_s
     y0 = float(y[reg])
     T = len(lam_path)
@@ -383,18 +384,11 @@ def simulate_design(
     peak = 0.0
     ua = u0
     span = spec.u_max - spec.u_min
-    placed_at = float(lam_path[0])
     for t in range(T):
         r = ref if t >= ramp_steps else y0 + (ref - y0) * t / max(ramp_steps, 1e-9)
         servo.input_applied([ua])
         u = float(servo.control_step(y, [r]).u[0])
-        if not frozen:
-            servo.update_gains()
-        elif float(lam_path[t]) != placed_at:
-            placed_at = float(lam_path[t])
-            res = place_poles_theta(servo.closed_loop, spec.plant_at(placed_at), servo.desired, servo.gains)
-            if spec.policy.judge(res).accepted:
-                servo.controller.set_gains(res.gains)
+        servo.update_gains()
         # At the upper limit with the force still below the set point the set point is simply out
         # of the drive's reach; every other saturated period counts.
         sat[t] = u <= spec.u_min + 1e-9 * span or (u >= spec.u_max - 1e-9 * span and y[reg] >= 0.98 * r)
@@ -435,59 +429,15 @@ def _scenarios(spec: DesignSpec, T: int = 150) -> list[np.ndarray]:
     return [tri * min(hi, 1.0), step, np.full(T, hi), np.full(T, lo)]
 
 
-#: Saturated share of the regulated time that, sustained without noise, is a limit cycle: in the
-#: job and with the range ends held; in the 2× depth step scenario, beyond the frozen-time
-#: reference's (its transient saturates any controller for a while).
+#: Saturated share of the regulated time that is a limit cycle: in the job and with the range
+#: ends held, and in the 2× depth step scenario (whose transient saturates for a while).
 SAT_BOUND = 0.02
 STEP_SAT_BOUND = 0.15
 #: The bounded noise gain: the drive's period-to-period noise motion, as a share of its range,
 #: per unit of the measured force noise relative to the set point (5 % of the range per 1 %).
 #: Below 1 % noise the motion bound is 5 % of the range.
 NOISE_GAIN_MAX = 5.0
-#: With the learned noise, the simulated job may keep the drive saturated this share of its
-#: regulated time (the acceptance bar of a run).
-JOB_SAT_BOUND = 0.05
 NOISE_MOTION_FLOOR = 0.05
-
-
-def _noise_free(
-    spec: DesignSpec,
-    cand: Candidate,
-    paths: list[np.ndarray],
-    entry_ramp_s: float,
-    per: dict[str, dict[str, float]],
-    scenarios: Sequence[int],
-) -> None:
-    """The noise-free run of every scenario just simulated whose drive saturates past its bound.
-
-    A limit cycle sustains itself: it is there without noise. With the learned noise, a loop
-    regulating near the drive's reach (the range's softest end, where the scenario asks for
-    85 % of what the drive can give and the gains are highest) meets the limit now and then;
-    that is the noise gain's doing, bounded by its own check, not a cycle. So the saturation
-    that refuses a design is the one that stays when the same scenario runs without noise.
-    """
-    quiet = replace(spec, noise_sd=0.0)
-    for i in scenarios:
-        key = str(i)
-        if i > 3 or key not in per or "sat_quiet" in per[key]:
-            continue
-        bound = STEP_SAT_BOUND if i == 1 else SAT_BOUND
-        if per[key]["sat"] <= bound:
-            continue
-        run = simulate_design(quiet, cand, paths[i], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17 * i)
-        per[key] = {**per[key], "sat_quiet": run["sat"]}
-        if i == 1 and run["sat"] > bound:
-            # A 2× step saturates any controller for a while: what counts is the adaptive loop's
-            # saturation beyond the frozen-time reference's, which knows the new gain at once.
-            ref = simulate_design(
-                quiet, cand, paths[i], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17 * i, frozen=True
-            )
-            per[key]["sat_reference"] = ref["sat"] if math.isfinite(ref["rms"]) else 0.0
-
-
-def _quiet_sat(m: dict[str, float]) -> float:
-    """The scenario's saturated share without noise (the noisy one where it stayed under its bound)."""
-    return m.get("sat_quiet", m["sat"])
 
 
 def _sim_checks(
@@ -503,7 +453,11 @@ def _sim_checks(
     per: dict[str, dict[str, float]] = dict(previous or {})
     paths = _scenarios(spec)
     for i in (k for k in scenarios if k < len(paths)):
-        per[str(i)] = simulate_design(spec, cand, paths[i], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17 * i)
+        # The range ends held are corners of the declared range the job may sit in: there it asks
+        # for its set point, reachable or not (scenarios 0 and 1 exercise the regulation near reach).
+        per[str(i)] = simulate_design(
+            spec, cand, paths[i], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17 * i, near_reach=i not in (2, 3)
+        )
     if "4" not in per and 4 in scenarios:
         # A supervisor feed limit at 60 % of what the set point needs at the job's start: the
         # set point is out of reach there, and the loop must sit at the limit, not cycle.
@@ -520,7 +474,6 @@ def _sim_checks(
             noise_seed=spec.seed + 71,
             clamp=min(0.6 * need, spec.u_max),
         )
-    _noise_free(spec, cand, paths, entry_ramp_s, per, scenarios)
     job, step = per["0"], per["1"]
     ends = [per["2"], per["3"]]
     cand.sim = {
@@ -533,12 +486,7 @@ def _sim_checks(
         "step_peak": step["peak"],
         "range_rms": max(e["rms"] for e in ends),
         "sat": max([job["sat"]] + [e["sat"] for e in ends]),
-        "job_sat": job["sat"],
         "step_sat": step["sat"],
-        # The same without noise (where the noisy share passed its bound): the limit cycle.
-        "sat_quiet": max(_quiet_sat(per[k]) for k in ("0", "2", "3")),
-        "step_sat_quiet": _quiet_sat(step),
-        "step_sat_reference": step.get("sat_reference", 0.0),
         "clamped_floor": per["4"]["floor"] if "4" in per else 0.0,
         "rejected": sum(m.get("rejected", 0.0) for m in per.values()),
     }
@@ -562,19 +510,11 @@ def _sim_checks(
             f"regulated time when a supervisor caps the feed below the set point's need"
         )
         return
-    if w["sat_quiet"] > SAT_BOUND:
+    if w["sat"] > SAT_BOUND or w["step_sat"] > STEP_SAT_BOUND:
         cand.feasible = False
         cand.reason = (
-            f"limit cycle under saturation: the drive is saturated {w['sat_quiet']:.0%} of the regulated time "
-            f"in a noise-free simulation of the learned model"
-        )
-        return
-    if w["step_sat_quiet"] - w["step_sat_reference"] > STEP_SAT_BOUND:
-        cand.feasible = False
-        cand.reason = (
-            f"limit cycle under saturation after a 2× depth step: the drive is saturated "
-            f"{w['step_sat_quiet']:.0%} of the regulated time in a noise-free simulation of the learned model, "
-            f"the frozen-time reference {w['step_sat_reference']:.0%}"
+            f"limit cycle under saturation: the drive is saturated {max(w['sat'], w['step_sat']):.0%} of "
+            f"the regulated time in a simulation of the learned model"
         )
         return
     if spec.check_step_peak and w["step_peak"] * spec.y_ref > 0.9 * spec.y_limit:
@@ -582,13 +522,6 @@ def _sim_checks(
         cand.reason = (
             f"a 2× depth step overshoots to {w['step_peak']:.2f}× the set point in a simulation of the "
             f"learned model, beyond 90 % of the hard limit ({spec.y_limit / spec.y_ref:.2f}×)"
-        )
-        return
-    if w["job_sat"] > JOB_SAT_BOUND:
-        cand.feasible = False
-        cand.reason = (
-            f"the drive is saturated {w['job_sat']:.0%} of the regulated time in a simulation of the job on "
-            f"the learned model with the learned noise (bound {JOB_SAT_BOUND:.0%})"
         )
         return
     noise_rel = spec.noise_sd / abs(spec.y_ref) if spec.y_ref else 0.0
