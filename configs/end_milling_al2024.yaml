@@ -16,12 +16,16 @@
 #    process-gain range, no limit cycle under saturation, a bounded noise gain and a simulated
 #    2× depth step under 90 % of the hard limit; soft entry chosen from the simulated entry peak);
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes; the nearest feasible design
-#    moves the poles of case 3: radii × 1, angles × 0.7 (no robust design at the requested poles: limit cycle under
-#    saturation: the drive is saturated 100% of the regulated time in a noise-free simulation of the learned model).
+#    moves the poles of case 1: radii × 1.5, angles × 1 (no robust design at the requested poles: limit cycle under
+#    saturation: the drive is saturated 28% of the regulated time in a simulation of the learned model); case 3:
+#    radii × 1.2, angles × 0.7 (no robust design at the requested poles: limit cycle under saturation: the drive is
+#    saturated 100% of the regulated time in a simulation of the learned model); case 4: radii × 1.2, angles × 0.7
+#    (no robust design at the requested poles: limit cycle under saturation: the drive is saturated 8% of the
+#    regulated time in a simulation of the learned model).
 # Learning: 0.2 mm: R² 0.9992/1.0000, whiteness 0.396 (5 % bound 0.148); 1.0 mm: R² 0.9993/0.9999, whiteness 0.33 (5
 #    % bound 0.148)
 job: {name: end_milling_al2024, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300, path_length_mm: 1000}
-setpoint: {kind: constant, value: 150.0, entry_ramp_s: 8.0}
+setpoint: {kind: constant, value: 150.0, entry_ramp_s: 4.0}
 measurement:
   outputs:
   - {kind: force_peak, channel: force_n, scale: 150.0}
@@ -56,24 +60,24 @@ control:
     1:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.21, times: 6}
+      - {r: 0.315, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, 0.064274]
-        - [0.0, -0.614615]
+        - [g01, 0.371764]
+        - [0.0, -0.383844]
         control.structure.G1: &id002
-        - [g11, 0.987918]
+        - [g11, 2.719052]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [1.106732]
+        - [0.037984]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [0.67802, 2.503786]
+        - [0.065333, 1.518181]
         control.structure.Kn: &id006
         - [k]
-        setpoint.entry_ramp_s: 8.0
+        setpoint.entry_ramp_s: 4.0
     2:
       poles:
       - {r: 0.0, times: 3}
@@ -98,45 +102,45 @@ control:
     3:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.2, deg: 48.16, times: 3}
+      - {r: 0.24, deg: 48.16, times: 3}
       set:
         control.structure.G0:
-        - [g01, 3.133192]
-        - [0.0, -0.270014]
+        - [g01, 1.984565]
+        - [0.0, -0.410855]
         control.structure.G1:
-        - [g11, -2.856496]
+        - [g11, -1.94506]
         - [0.0, g13]
         control.structure.G2:
-        - [-2.019095]
+        - [-1.70724]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-1.400994, 0.645933]
+        - [-1.453181, 1.578771]
         control.structure.Kn:
         - [k]
         setpoint.entry_ramp_s: 4.0
     4:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.3, deg: 51.8, times: 3}
+      - {r: 0.36, deg: 36.26, times: 3}
       set:
         control.structure.G0:
-        - [g01, 1.770024]
-        - [0.0, -0.197516]
+        - [g01, 0.371764]
+        - [0.0, -0.383844]
         control.structure.G1:
-        - [g11, -3.029117]
+        - [g11, 2.719052]
         - [0.0, g13]
         control.structure.G2:
-        - [-2.187024]
+        - [0.037984]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-1.142932, 2.189816]
+        - [0.065333, 1.518181]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 2.0
+        setpoint.entry_ramp_s: 4.0
   structure:
     G0: *id001
     G1: *id002

@@ -19,8 +19,7 @@ A candidate set of fixed entries is **feasible** when, over the declared process
    parameter is off by that much (random sign patterns);
 4. a simulation of the learned model with the drive's saturation, noise at the learned level
    and the process gain moving over its range shows no limit cycle (saturated ≤ 2 % of the
-   regulated time; with a range end held the job's set point stands, and a drive at its upper
-   limit below an unreachable set point is not saturated but out of reach) and a bounded noise gain (the drive's noise motion ≤ 5 %
+   regulated time) and a bounded noise gain (the drive's noise motion ≤ 5 %
    of its range, or ≤ 5× the force noise relative to the set point on a noisier plant).
 
 Among feasible candidates the one with the smallest simulated tracking cost wins.
@@ -132,6 +131,10 @@ class DesignSpec:
     y_limit: float = math.inf
     #: Refuse a design whose simulated 2× depth step reaches 90 % of ``y_limit``.
     check_step_peak: bool = True
+    #: With a range end held where the drive cannot reach the set point, regulate at 85 % of the
+    #: drive's reach (a test of the regulation near the limit). False: keep the job's set point
+    #: there, as the job does (the drive sits at its limit, out of reach, not saturated).
+    ends_near_reach: bool = True
 
     def row_directions(self) -> list[np.ndarray | None]:
         """Per output, the direction that λ moves (the regulated row's is ``direction``)."""
@@ -453,10 +456,13 @@ def _sim_checks(
     per: dict[str, dict[str, float]] = dict(previous or {})
     paths = _scenarios(spec)
     for i in (k for k in scenarios if k < len(paths)):
-        # The range ends held are corners of the declared range the job may sit in: there it asks
-        # for its set point, reachable or not (scenarios 0 and 1 exercise the regulation near reach).
         per[str(i)] = simulate_design(
-            spec, cand, paths[i], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17 * i, near_reach=i not in (2, 3)
+            spec,
+            cand,
+            paths[i],
+            entry_ramp_s=entry_ramp_s,
+            noise_seed=spec.seed + 17 * i,
+            near_reach=spec.ends_near_reach or i not in (2, 3),
         )
     if "4" not in per and 4 in scenarios:
         # A supervisor feed limit at 60 % of what the set point needs at the job's start: the
@@ -711,22 +717,36 @@ def robust_design(
     if not seeds.feasible:
         head.append(f"the seeds' fixed gains (000 eq. 32) at the requested poles: {seeds.reason}")
     best, used, evaluated = _over_moves(spec, requested, moves, n_random, n_sim, notes)
-    if not best.feasible and spec.check_step_peak and math.isfinite(spec.y_limit):
-        # No design keeps a simulated 2× depth step under the hard limit: the best design that meets
-        # every other check, said so (a job without such a step runs well; one with it may stop).
-        relaxed = replace(spec, check_step_peak=False)
+    # Two checks go beyond what the loop needs to run: the regulation at 85 % of the drive's reach
+    # in the softest corner of the range, where the set point is out of reach (noise there saturates
+    # a fast loop now and then), and a simulated 2× depth step under 90 % of the hard limit. Where no
+    # design meets them, the best design that meets every other check, said so.
+    relaxations = []
+    if spec.ends_near_reach:
+        relaxations.append(
+            (
+                {"ends_near_reach": False},
+                "regulation at 85 % of the drive's reach where the set point is out of reach at a range end",
+            )
+        )
+    if spec.check_step_peak and math.isfinite(spec.y_limit):
+        relaxations.append(({"check_step_peak": False}, "a simulated 2× depth step under 90 % of the hard limit"))
+    if len(relaxations) == 2:
+        relaxations.append(({**relaxations[0][0], **relaxations[1][0]}, f"{relaxations[0][1]}; {relaxations[1][1]}"))
+    for change, what in relaxations if not best.feasible else []:
         alt_notes: list[str] = []
-        alt, alt_used, n = _over_moves(relaxed, requested, moves, n_random, n_sim, alt_notes)
+        alt, alt_used, n = _over_moves(replace(spec, **change), requested, moves, n_random, n_sim, alt_notes)
         evaluated += n
         if alt.feasible:
-            peak = alt.sim.get("step_peak", math.nan)
-            notes = [
-                f"no design keeps a simulated 2× depth step under 90 % of the hard limit ({best.reason}); this "
-                f"one meets every other check, its 2× step reaches {peak:.2f}× the set point "
-                f"(hard limit {spec.y_limit / spec.y_ref:.2f}×)",
-                *alt_notes,
-            ]
+            note = f"no design meets {what} ({best.reason}); this one meets every other check"
+            if "check_step_peak" in change:
+                note += (
+                    f", its 2× step reaches {alt.sim.get('step_peak', math.nan):.2f}× the set point "
+                    f"(hard limit {spec.y_limit / spec.y_ref:.2f}×)"
+                )
+            notes = [note, *alt_notes]
             best, used = alt, alt_used
+            break
     notes = [n for n in head + notes if n]
     return DesignResult(
         best=best,

@@ -78,13 +78,17 @@ def test_the_shipped_preset_holds_with_other_noise(seed):
         assert s["entry_peak_pct"] <= 115.0, (case, s["entry_peak_pct"])
 
 
-def test_case3_says_why_the_seeds_structure_fails_and_moves_the_poles(regenerated):
+def test_case3_says_why_the_seeds_structure_fails_and_gives_a_feasible_design(regenerated):
+    """Eq. 32's fixed gains cannot meet case 3 (said why); other fixed entries, or moved poles, can."""
     rep, new = regenerated
     d = rep["designs"][3]
     assert d["accepted"]
     seeds = d["seeds_fixed_gains"]
     assert not seeds["feasible"] and "compensator" in seeds["reason"]
-    assert any("nearest feasible" in n for n in d["notes"])
+    assert any("the seeds' fixed gains" in n and "compensator" in n for n in d["notes"])
+    moved = (d["pole_scale"], d["angle_scale"]) != (1.0, 1.0)
+    assert moved == any("nearest feasible" in n for n in d["notes"])
+    assert tuple(d["design"]["fixed"].values()) != (0.5, 0.1, 1.0, 1.0, 1.0, 1.0)
     assert d["design"]["compensator_radius"] < 0.95
     assert d["design"]["robust_radius"] < 1.0
 
