@@ -58,3 +58,25 @@ def test_a_design_whose_own_job_reaches_the_hard_limit_is_refused(spec_and_fixed
     bad = _evaluate(tight, fixed, spec.poles)
     assert not bad.feasible and "simulated job reaches" in bad.reason
     assert _evaluate(replace(spec, y_limit=peak * spec.y_ref / 0.93, check_step_peak=False), fixed, spec.poles).feasible
+
+
+def test_a_range_end_out_of_reach_keeps_the_job_s_set_point_when_relaxed(spec_and_fixed):
+    """The softest corner of the range: the drive cannot give the set point there (the learned model's reach).
+
+    Strict: the scenario regulates at 85 % of the reach (a small error). Relaxed: the job's own set point
+    stands, the drive sits at its upper limit, out of reach (the error is the missing force) and not saturated.
+    """
+    from arsc_rt.control.tuning import _evaluate, _steady_output
+
+    spec, fixed = spec_and_fixed
+    reg = spec.structure.regulated[0]
+    reach = float(_steady_output(spec, spec.plant_at(spec.lam_range[0]), spec.u_max)[reg]) / spec.y_ref
+    assert reach < 0.95  # the corner is out of reach on this job
+    strict = _evaluate(spec, fixed, spec.poles)
+    relaxed = _evaluate(replace(spec, ends_near_reach=False), fixed, spec.poles)
+    assert strict.per_scenario["3"]["rms"] < 0.5 * (1.0 - reach)
+    assert relaxed.per_scenario["3"]["rms"] == pytest.approx(1.0 - reach, rel=0.2)
+    assert relaxed.per_scenario["3"]["sat"] == 0.0
+    # The other scenarios are the same runs.
+    for k in ("0", "1", "4"):
+        assert relaxed.per_scenario[k] == strict.per_scenario[k]
