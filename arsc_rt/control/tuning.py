@@ -721,7 +721,11 @@ def robust_design(
     # in the softest corner of the range, where the set point is out of reach (noise there saturates
     # a fast loop now and then), and a simulated 2× depth step under 90 % of the hard limit. Where no
     # design meets them, the best design that meets every other check, said so.
+    # Each is relaxed alone, never both: a design that meets neither is refused (with both off, a
+    # loop too fast for a set point close to the hard limit passes).
     relaxations = []
+    if spec.check_step_peak and math.isfinite(spec.y_limit):
+        relaxations.append(({"check_step_peak": False}, "a simulated 2× depth step under 90 % of the hard limit"))
     if spec.ends_near_reach:
         relaxations.append(
             (
@@ -729,10 +733,6 @@ def robust_design(
                 "regulation at 85 % of the drive's reach where the set point is out of reach at a range end",
             )
         )
-    if spec.check_step_peak and math.isfinite(spec.y_limit):
-        relaxations.append(({"check_step_peak": False}, "a simulated 2× depth step under 90 % of the hard limit"))
-    if len(relaxations) == 2:
-        relaxations.append(({**relaxations[0][0], **relaxations[1][0]}, f"{relaxations[0][1]}; {relaxations[1][1]}"))
     for change, what in relaxations if not best.feasible else []:
         alt_notes: list[str] = []
         alt, alt_used, n = _over_moves(replace(spec, **change), requested, moves, n_random, n_sim, alt_notes)
