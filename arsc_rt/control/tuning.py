@@ -724,8 +724,6 @@ def robust_design(
     # Each is relaxed alone, never both: a design that meets neither is refused (with both off, a
     # loop too fast for a set point close to the hard limit passes).
     relaxations = []
-    if spec.check_step_peak and math.isfinite(spec.y_limit):
-        relaxations.append(({"check_step_peak": False}, "a simulated 2× depth step under 90 % of the hard limit"))
     if spec.ends_near_reach:
         relaxations.append(
             (
@@ -733,6 +731,8 @@ def robust_design(
                 "regulation at 85 % of the drive's reach where the set point is out of reach at a range end",
             )
         )
+    if spec.check_step_peak and math.isfinite(spec.y_limit):
+        relaxations.append(({"check_step_peak": False}, "a simulated 2× depth step under 90 % of the hard limit"))
     for change, what in relaxations if not best.feasible else []:
         alt_notes: list[str] = []
         alt, alt_used, n = _over_moves(replace(spec, **change), requested, moves, n_random, n_sim, alt_notes)
