@@ -188,6 +188,8 @@ class DesignResult:
     evaluated: int
     notes: list[str]
     angle_scale: float = 1.0
+    #: The check relaxed for this design ("" = it meets every check).
+    relaxed: str = ""
 
     @property
     def feasible(self) -> bool:
@@ -733,6 +735,7 @@ def robust_design(
         )
     if spec.check_step_peak and math.isfinite(spec.y_limit):
         relaxations.append(({"check_step_peak": False}, "a simulated 2× depth step under 90 % of the hard limit"))
+    relaxed = ""
     for change, what in relaxations if not best.feasible else []:
         alt_notes: list[str] = []
         alt, alt_used, n = _over_moves(replace(spec, **change), requested, moves, n_random, n_sim, alt_notes)
@@ -745,7 +748,7 @@ def robust_design(
                     f"(hard limit {spec.y_limit / spec.y_ref:.2f}×)"
                 )
             notes = [note, *alt_notes]
-            best, used = alt, alt_used
+            best, used, relaxed = alt, alt_used, what
             break
     notes = [n for n in head + notes if n]
     return DesignResult(
@@ -756,4 +759,5 @@ def robust_design(
         evaluated=evaluated,
         notes=notes,
         angle_scale=float(used[1]),
+        relaxed=relaxed,
     )
