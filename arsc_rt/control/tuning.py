@@ -19,7 +19,8 @@ A candidate set of fixed entries is **feasible** when, over the declared process
    parameter is off by that much (random sign patterns);
 4. a simulation of the learned model with the drive's saturation, noise at the learned level
    and the process gain moving over its range shows no limit cycle (saturated ≤ 2 % of the
-   regulated time) and a bounded noise gain.
+   regulated time) and a bounded noise gain (the drive's noise motion ≤ 5 %
+   of its range, or ≤ 5× the force noise relative to the set point on a noisier plant).
 
 Among feasible candidates the one with the smallest simulated tracking cost wins.
 Everything is deterministic (seeded).
@@ -130,6 +131,10 @@ class DesignSpec:
     y_limit: float = math.inf
     #: Refuse a design whose simulated 2× depth step reaches 90 % of ``y_limit``.
     check_step_peak: bool = True
+    #: With a range end held where the drive cannot reach the set point, regulate at 85 % of the
+    #: drive's reach (a test of the regulation near the limit). False: keep the job's set point
+    #: there, as the job does (the drive sits at its limit, out of reach, not saturated).
+    ends_near_reach: bool = True
 
     def row_directions(self) -> list[np.ndarray | None]:
         """Per output, the direction that λ moves (the regulated row's is ``direction``)."""
@@ -183,6 +188,8 @@ class DesignResult:
     evaluated: int
     notes: list[str]
     angle_scale: float = 1.0
+    #: The check relaxed for this design ("" = it meets every check).
+    relaxed: str = ""
 
     @property
     def feasible(self) -> bool:
@@ -309,6 +316,7 @@ def simulate_design(
     entry_ramp_s: float,
     noise_seed: int,
     clamp: float | None = None,
+    near_reach: bool = True,
 ) -> dict[str, float]:
     """The learned model in closed loop with the on-line ARSC of this design.
 
@@ -319,6 +327,11 @@ def simulate_design(
     starts as the job does, with the reference ramped over ``entry_ramp_s``. With ``clamp`` a
     supervisor caps the command there (a feed limit below the set point's need) and the controller
     takes the cap as its upper input limit, as the runtime's feed governor does.
+
+    Where the drive cannot reach the set point, the loop regulates at 85 % of its reach (to
+    exercise the regulation there) or, without ``near_reach``, keeps the job's set point, as
+    the job does: the drive then sits at its upper limit with the force below the set point,
+    which is out of reach and not counted as saturated.
     """
     from .arsc import AdaptiveServo
     from .errors import GainRejectedError
@@ -365,7 +378,7 @@ def simulate_design(
         float(_steady_output(spec, spec.plant_at(float(lam)), spec.u_max)[reg])
         for lam in (lam_path.min(), lam_path.max())
     )
-    ref = min(spec.y_ref, 0.85 * reach) if reach > 0 else spec.y_ref
+    ref = min(spec.y_ref, 0.85 * reach) if reach > 0 and near_reach else spec.y_ref
     ramp_steps = entry_ramp_s / spec.period_s
     y0 = float(y[reg])
     T = len(lam_path)
@@ -421,6 +434,17 @@ def _scenarios(spec: DesignSpec, T: int = 150) -> list[np.ndarray]:
     return [tri * min(hi, 1.0), step, np.full(T, hi), np.full(T, lo)]
 
 
+#: Saturated share of the regulated time that is a limit cycle: in the job and with the range
+#: ends held, and in the 2× depth step scenario (whose transient saturates for a while).
+SAT_BOUND = 0.02
+STEP_SAT_BOUND = 0.15
+#: The bounded noise gain: the drive's period-to-period noise motion, as a share of its range,
+#: per unit of the measured force noise relative to the set point (5 % of the range per 1 %).
+#: Below 1 % noise the motion bound is 5 % of the range.
+NOISE_GAIN_MAX = 5.0
+NOISE_MOTION_FLOOR = 0.05
+
+
 def _sim_checks(
     spec: DesignSpec,
     cand: Candidate,
@@ -434,7 +458,14 @@ def _sim_checks(
     per: dict[str, dict[str, float]] = dict(previous or {})
     paths = _scenarios(spec)
     for i in (k for k in scenarios if k < len(paths)):
-        per[str(i)] = simulate_design(spec, cand, paths[i], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17 * i)
+        per[str(i)] = simulate_design(
+            spec,
+            cand,
+            paths[i],
+            entry_ramp_s=entry_ramp_s,
+            noise_seed=spec.seed + 17 * i,
+            near_reach=spec.ends_near_reach or i not in (2, 3),
+        )
     if "4" not in per and 4 in scenarios:
         # A supervisor feed limit at 60 % of what the set point needs at the job's start: the
         # set point is out of reach there, and the loop must sit at the limit, not cycle.
@@ -487,7 +518,7 @@ def _sim_checks(
             f"regulated time when a supervisor caps the feed below the set point's need"
         )
         return
-    if w["sat"] > 0.02 or w["step_sat"] > 0.15:
+    if w["sat"] > SAT_BOUND or w["step_sat"] > STEP_SAT_BOUND:
         cand.feasible = False
         cand.reason = (
             f"limit cycle under saturation: the drive is saturated {max(w['sat'], w['step_sat']):.0%} of "
@@ -501,9 +532,13 @@ def _sim_checks(
             f"learned model, beyond 90 % of the hard limit ({spec.y_limit / spec.y_ref:.2f}×)"
         )
         return
-    if w["u_noise"] > 0.05:
+    noise_rel = spec.noise_sd / abs(spec.y_ref) if spec.y_ref else 0.0
+    if w["u_noise"] > max(NOISE_MOTION_FLOOR, NOISE_GAIN_MAX * noise_rel):
         cand.feasible = False
-        cand.reason = f"noise gain too high: the measurement noise moves the drive by {w['u_noise']:.1%} of its range"
+        cand.reason = (
+            f"noise gain too high: force noise of {noise_rel:.1%} of the set point moves the drive by "
+            f"{w['u_noise']:.1%} of its range (bound {max(NOISE_MOTION_FLOOR, NOISE_GAIN_MAX * noise_rel):.1%})"
+        )
         return
     cand.feasible = True
     cand.reason = "ok"
@@ -684,22 +719,37 @@ def robust_design(
     if not seeds.feasible:
         head.append(f"the seeds' fixed gains (000 eq. 32) at the requested poles: {seeds.reason}")
     best, used, evaluated = _over_moves(spec, requested, moves, n_random, n_sim, notes)
-    if not best.feasible and spec.check_step_peak and math.isfinite(spec.y_limit):
-        # No design keeps a simulated 2× depth step under the hard limit: the best design that meets
-        # every other check, said so (a job without such a step runs well; one with it may stop).
-        relaxed = replace(spec, check_step_peak=False)
+    # Two checks go beyond what the loop needs to run: the regulation at 85 % of the drive's reach
+    # in the softest corner of the range, where the set point is out of reach (noise there saturates
+    # a fast loop now and then), and a simulated 2× depth step under 90 % of the hard limit. Where no
+    # design meets them, the best design that meets every other check, said so.
+    # Each is relaxed alone, never both: a design that meets neither is refused (with both off, a
+    # loop too fast for a set point close to the hard limit passes).
+    relaxations = []
+    if spec.ends_near_reach:
+        relaxations.append(
+            (
+                {"ends_near_reach": False},
+                "regulation at 85 % of the drive's reach where the set point is out of reach at a range end",
+            )
+        )
+    if spec.check_step_peak and math.isfinite(spec.y_limit):
+        relaxations.append(({"check_step_peak": False}, "a simulated 2× depth step under 90 % of the hard limit"))
+    relaxed = ""
+    for change, what in relaxations if not best.feasible else []:
         alt_notes: list[str] = []
-        alt, alt_used, n = _over_moves(relaxed, requested, moves, n_random, n_sim, alt_notes)
+        alt, alt_used, n = _over_moves(replace(spec, **change), requested, moves, n_random, n_sim, alt_notes)
         evaluated += n
         if alt.feasible:
-            peak = alt.sim.get("step_peak", math.nan)
-            notes = [
-                f"no design keeps a simulated 2× depth step under 90 % of the hard limit ({best.reason}); this "
-                f"one meets every other check, its 2× step reaches {peak:.2f}× the set point "
-                f"(hard limit {spec.y_limit / spec.y_ref:.2f}×)",
-                *alt_notes,
-            ]
-            best, used = alt, alt_used
+            note = f"no design meets {what} ({best.reason}); this one meets every other check"
+            if "check_step_peak" in change:
+                note += (
+                    f", its 2× step reaches {alt.sim.get('step_peak', math.nan):.2f}× the set point "
+                    f"(hard limit {spec.y_limit / spec.y_ref:.2f}×)"
+                )
+            notes = [note, *alt_notes]
+            best, used, relaxed = alt, alt_used, what
+            break
     notes = [n for n in head + notes if n]
     return DesignResult(
         best=best,
@@ -709,4 +759,5 @@ def robust_design(
         evaluated=evaluated,
         notes=notes,
         angle_scale=float(used[1]),
+        relaxed=relaxed,
     )
