@@ -725,24 +725,27 @@ def robust_design(
     # design meets them, the best design that meets every other check, said so.
     # Each is relaxed alone, never both: a design that meets neither is refused (with both off, a
     # loop too fast for a set point close to the hard limit passes).
-    relaxations = []
+    relaxations: list[tuple[DesignSpec, str, bool]] = []
     if spec.ends_near_reach:
         relaxations.append(
             (
-                {"ends_near_reach": False},
+                replace(spec, ends_near_reach=False),
                 "regulation at 85 % of the drive's reach where the set point is out of reach at a range end",
+                False,
             )
         )
     if spec.check_step_peak and math.isfinite(spec.y_limit):
-        relaxations.append(({"check_step_peak": False}, "a simulated 2× depth step under 90 % of the hard limit"))
+        relaxations.append(
+            (replace(spec, check_step_peak=False), "a simulated 2× depth step under 90 % of the hard limit", True)
+        )
     relaxed = ""
-    for change, what in relaxations if not best.feasible else []:
+    for relaxed_spec, what, step_peak in relaxations if not best.feasible else []:
         alt_notes: list[str] = []
-        alt, alt_used, n = _over_moves(replace(spec, **change), requested, moves, n_random, n_sim, alt_notes)
+        alt, alt_used, n = _over_moves(relaxed_spec, requested, moves, n_random, n_sim, alt_notes)
         evaluated += n
         if alt.feasible:
             note = f"no design meets {what} ({best.reason}); this one meets every other check"
-            if "check_step_peak" in change:
+            if step_peak:
                 note += (
                     f", its 2× step reaches {alt.sim.get('step_peak', math.nan):.2f}× the set point "
                     f"(hard limit {spec.y_limit / spec.y_ref:.2f}×)"
