@@ -196,8 +196,11 @@ class RunRecord:
 
 
 def write_json_atomic(path: Path, data: Mapping[str, Any], *, indent: int | None = 2) -> None:
-    """Write ``data`` as JSON to ``path``: temporary file, fsync, rename (never half a file)."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    """Write ``data`` as JSON to ``path``: temporary file, fsync, rename (never half a file).
+
+    The temporary file is this process's own, so two writers of one file never share it.
+    """
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "w", encoding="utf-8") as fh:
             json.dump(data, fh, indent=indent, sort_keys=True, default=_json_default)
@@ -205,7 +208,7 @@ def write_json_atomic(path: Path, data: Mapping[str, Any], *, indent: int | None
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except OSError:
+    except BaseException:
         try:
             tmp.unlink()
         except OSError:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from arsc_rt.errors import ConfigError
+from arsc_rt.service.record import write_json_atomic
 
 #: The statistic of the teach-in cut, as named in the store.
 STATISTIC = "median of the per-period peak force over the engaged periods"
@@ -60,39 +60,12 @@ def load_learned(path: str | Path) -> dict[int, dict[str, Any]]:
     return out
 
 
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def store_reference(path: str | Path, tool: int, record: dict[str, Any]) -> None:
     """Store (or replace) one tool's reference, the file rewritten atomically (see the module)."""
     p = Path(path)
     current = load_learned(p)
     current[int(tool)] = dict(record)
-    text = json.dumps({"tools": {str(k): current[k] for k in sorted(current)}}, indent=2, sort_keys=True) + "\n"
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
-    _fsync_dir(p.parent)
+    write_json_atomic(p, {"tools": {str(k): current[k] for k in sorted(current)}})
 
 
 class TeachIn:

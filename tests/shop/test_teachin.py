@@ -16,6 +16,7 @@ import pytest
 
 from arsc_rt.config import load_job
 from arsc_rt.errors import ConfigError
+from arsc_rt.service import record
 from arsc_rt.shop import teachin
 from tests.shop.helpers import run, tool_table, write_job
 
@@ -160,7 +161,7 @@ def test_the_store_is_rewritten_atomically(tmp_path: Path, monkeypatch) -> None:
     def boom(src: Any, dst: Any) -> None:
         raise OSError("disk gone")
 
-    monkeypatch.setattr(teachin.os, "replace", boom)
+    monkeypatch.setattr(record.os, "replace", boom)  # the store is written by the record's atomic writer
     with pytest.raises(OSError):
         teachin.store_reference(store, 2, {"reference_n": 90.0})
     assert store.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["t.learned.json"]
