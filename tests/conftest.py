@@ -61,16 +61,21 @@ SLOW = (
 )
 
 
-def _is_slow(nodeid: str) -> bool:
+def _listed(nodeid: str, entries: tuple[str, ...]) -> bool:
+    """Whether a test is in ``entries``: a folder ("tests/x/"), a file, or "file::test" (all its parameters)."""
     path, _, name = nodeid.partition("::")
     test = name.split("[", 1)[0]
-    for entry in SLOW:
+    for entry in entries:
         if entry.endswith("/") and path.startswith(entry):
             return True
-        file, _, slow_test = entry.partition("::")
-        if path == file and (not slow_test or slow_test == test):
+        file, _, listed_test = entry.partition("::")
+        if path == file and (not listed_test or listed_test == test):
             return True
     return False
+
+
+def _is_slow(nodeid: str) -> bool:
+    return _listed(nodeid, SLOW)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -143,11 +148,7 @@ REALTIME = (
 
 
 def _in_realtime(nodeid: str) -> bool:
-    path, _, rest = nodeid.partition("::")
-    name = rest.split("[", 1)[0]
-    return any(
-        path.startswith(entry) if entry.endswith("/") else entry in (path, f"{path}::{name}") for entry in REALTIME
-    )
+    return _listed(nodeid, REALTIME)
 
 
 def _xdist_group(item: pytest.Item) -> str | None:
