@@ -266,32 +266,21 @@ def test_a_third_party_backend_runs_a_job_through_its_entry_point(tiny_package: 
     assert "tool_change" in log and "new=7" in log.replace('"new": 7', "new=7")
 
 
+def _check_error_lines(site: Path, cwd: Path, *args: str) -> tuple[list[str], str]:
+    """``arsc-rt check ARGS`` with the tiny backend installed: it must exit 2; its stderr lines."""
+    p = subprocess.run([*ARSC_RT, "check", *args], capture_output=True, text=True, timeout=120, cwd=cwd, env=_env(site))
+    assert p.returncode == 2, p.stderr[-2000:]
+    return [ln for ln in p.stderr.splitlines() if ln.strip()], p.stderr
+
+
 def test_the_third_party_section_is_validated_by_its_own_model(tiny_package: Path, tmp_path: Path) -> None:
-    p = subprocess.run(
-        [*ARSC_RT, "check", *_job("--set", "backend.tiny.time_constant_s=-1")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-        env=_env(tiny_package),
-    )
-    assert p.returncode == 2
-    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    lines, _ = _check_error_lines(tiny_package, tmp_path, *_job("--set", "backend.tiny.time_constant_s=-1"))
     assert len(lines) == 1 and "backend.tiny.time_constant_s" in lines[0] and "-1" in lines[0]
 
 
 def test_a_registered_backend_whose_module_is_missing_is_one_line_naming_it(tiny_package: Path, tmp_path: Path) -> None:
-    p = subprocess.run(
-        [*ARSC_RT, "check", str(REFERENCE), "--set", "backend.name=broken"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-        env=_env(tiny_package),
-    )
-    assert p.returncode == 2
-    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "'broken'" in lines[0] and "Traceback" not in p.stderr
+    lines, stderr = _check_error_lines(tiny_package, tmp_path, str(REFERENCE), "--set", "backend.name=broken")
+    assert len(lines) == 1 and "'broken'" in lines[0] and "Traceback" not in stderr
 
 
 def _children(pid: int) -> list[int]:
