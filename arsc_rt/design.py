@@ -256,7 +256,6 @@ def auto_design(cfg: JobConfig, poles: list[complex] | None = None) -> dict[str,
         "lambda_range": [round(v, 6) for v in spec.lam_range],
         "requested_poles": [_c(p) for p in res.requested_poles],
         "designed_poles": [_c(p) for p in best.poles],
-        "relaxed": res.relaxed,
         "pole_scale": res.pole_scale,
         "angle_scale": res.angle_scale,
         "design": cand(best),
@@ -389,7 +388,7 @@ def tune(raw: dict[str, Any], *, cases: list[int] | None = None) -> tuple[dict[s
 
     The structure (n, m, d) is the learning's choice by hold-out error. Where it has no design
     that passes for some case, the next structures by hold-out error are tried (at most
-    :data:`STRUCTURE_FALLBACKS`), and the first whose designs meet every check, none relaxed,
+    :data:`STRUCTURE_FALLBACKS`), and the first whose designs meet every check
     is kept, said so in the learning report. Returns the new job mapping and a report (the learning report
     and one design per case).
     """
@@ -407,7 +406,7 @@ def tune(raw: dict[str, Any], *, cases: list[int] | None = None) -> tuple[dict[s
             trial = run_learning(cfg, candidates=(alt,))
             alt_out, alt_designs = _commission(raw, trial, cfg, cases)
             # Another structure (a worse hold-out error) is taken only with designs that meet every check.
-            if all(d["accepted"] and not d["relaxed"] for d in alt_designs.values()):
+            if all(d["accepted"] for d in alt_designs.values()):
                 trial.validation = learned.validation
                 trial.choice_reason = (
                     f"n={alt[0]}, m={alt[1]}, d={alt[2]}, next by hold-out error "

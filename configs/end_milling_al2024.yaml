@@ -17,11 +17,11 @@
 #    2× depth step under 90 % of the hard limit; soft entry chosen from the simulated entry peak);
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes; the nearest feasible design
 #    moves the poles of case 1: radii × 1.5, angles × 1 (no robust design at the requested poles: limit cycle under
-#    saturation: the drive is saturated 28% of the regulated time in a simulation of the learned model); case 3:
-#    radii × 1.2, angles × 0.7 (no robust design at the requested poles: limit cycle under saturation: the drive is
-#    saturated 100% of the regulated time in a simulation of the learned model); case 4: radii × 1.2, angles × 0.7
-#    (no robust design at the requested poles: limit cycle under saturation: the drive is saturated 8% of the
-#    regulated time in a simulation of the learned model).
+#    saturation: the drive is saturated 2% of the regulated time in a simulation of the learned model); case 3: radii
+#    × 1, angles × 0.7 (no robust design at the requested poles: limit cycle under saturation: the drive is saturated
+#    100% of the regulated time in a simulation of the learned model); case 4: radii × 1, angles × 0.7 (no robust
+#    design at the requested poles: limit cycle under saturation: the drive is saturated 2% of the regulated time in
+#    a simulation of the learned model).
 # Learning: 0.2 mm: R² 0.9992/1.0000, whiteness 0.396 (5 % bound 0.148); 1.0 mm: R² 0.9993/0.9999, whiteness 0.33 (5
 #    % bound 0.148)
 job: {name: end_milling_al2024, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300, path_length_mm: 1000}
@@ -102,45 +102,45 @@ control:
     3:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.24, deg: 48.16, times: 3}
+      - {r: 0.2, deg: 48.16, times: 3}
       set:
         control.structure.G0:
-        - [g01, 1.984565]
-        - [0.0, -0.410855]
+        - [g01, -1.561061]
+        - [0.0, -0.474814]
         control.structure.G1:
-        - [g11, -1.94506]
+        - [g11, -1.729548]
         - [0.0, g13]
         control.structure.G2:
-        - [-1.70724]
+        - [-0.743464]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-1.453181, 1.578771]
+        - [-1.121713, 0.460198]
         control.structure.Kn:
         - [k]
         setpoint.entry_ramp_s: 4.0
     4:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.36, deg: 36.26, times: 3}
+      - {r: 0.3, deg: 36.26, times: 3}
       set:
         control.structure.G0:
-        - [g01, 0.371764]
-        - [0.0, -0.383844]
+        - [g01, 0.064274]
+        - [0.0, -0.614615]
         control.structure.G1:
-        - [g11, 2.719052]
+        - [g11, 0.987918]
         - [0.0, g13]
         control.structure.G2:
-        - [0.037984]
+        - [1.106732]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [0.065333, 1.518181]
+        - [0.67802, 2.503786]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 4.0
+        setpoint.entry_ramp_s: 8.0
   structure:
     G0: *id001
     G1: *id002

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -188,8 +188,6 @@ class DesignResult:
     evaluated: int
     notes: list[str]
     angle_scale: float = 1.0
-    #: The check relaxed for this design ("" = it meets every check).
-    relaxed: str = ""
 
     @property
     def feasible(self) -> bool:
@@ -304,6 +302,8 @@ def _failed_run() -> dict[str, float]:
         "sat": 1.0,
         "u_noise": math.inf,
         "floor": 1.0,
+        "top": 0.0,
+        "latched": 1.0,
         "rms_all": math.inf,
     }
 
@@ -317,6 +317,7 @@ def simulate_design(
     noise_seed: int,
     clamp: float | None = None,
     near_reach: bool = True,
+    oracle: bool = False,
 ) -> dict[str, float]:
     """The learned model in closed loop with the on-line ARSC of this design.
 
@@ -332,6 +333,11 @@ def simulate_design(
     exercise the regulation there) or, without ``near_reach``, keeps the job's set point, as
     the job does: the drive then sits at its upper limit with the force below the set point,
     which is out of reach and not counted as saturated.
+
+    With ``oracle`` the same design runs with the gains placed every period for the plant of
+    that period (no estimation lag): what this structure and these poles do with the exact
+    model, the yardstick of transients no controller could avoid (the force of a depth step
+    arrives before any feed change can act).
     """
     from .arsc import AdaptiveServo
     from .errors import GainRejectedError
@@ -385,19 +391,29 @@ def simulate_design(
     err = np.empty(T)
     sat = np.zeros(T, dtype=bool)
     floor = np.zeros(T, dtype=bool)
+    latched = np.zeros(T, dtype=bool)
     u_seq = np.empty(T)
     peak = 0.0
     ua = u0
     span = spec.u_max - spec.u_min
+    warm = np.array(servo.gains)
     for t in range(T):
         r = ref if t >= ramp_steps else y0 + (ref - y0) * t / max(ramp_steps, 1e-9)
         servo.input_applied([ua])
+        if oracle:
+            res = place_poles_theta(servo.closed_loop, spec.plant_at(float(lam_path[t])), servo.desired, warm)
+            if spec.policy.judge(res).accepted and servo.controller.set_gains(res.gains):
+                warm = np.array(res.gains)
         u = float(servo.control_step(y, [r]).u[0])
-        servo.update_gains()
+        if not oracle:
+            servo.update_gains()
         # At the upper limit with the force still below the set point the set point is simply out
         # of the drive's reach; every other saturated period counts.
         sat[t] = u <= spec.u_min + 1e-9 * span or (u >= spec.u_max - 1e-9 * span and y[reg] >= 0.98 * r)
         floor[t] = u <= spec.u_min + 1e-9 * span
+        # At the upper limit with the force beyond the set point by more than the noise: the loop
+        # pushes the wrong way (latched), whatever the noise does.
+        latched[t] = u >= spec.u_max - 1e-9 * span and y[reg] > r + 3.0 * spec.noise_sd
         u_seq[t] = u
         regr.push(y, [ua])
         ua = u
@@ -421,6 +437,8 @@ def simulate_design(
         "sat": float(np.mean(sat[settle:])),
         "sat_all": float(np.mean(sat)),
         "floor": float(np.mean(floor[settle:])),
+        "top": float(np.mean(sat[settle:] & ~floor[settle:])),
+        "latched": float(np.mean(latched[settle:])),
         "u_noise": float(np.std(du) / math.sqrt(2) / span) if du.size else 0.0,
         "rejected": float(servo.n_rejected),
     }
@@ -435,14 +453,37 @@ def _scenarios(spec: DesignSpec, T: int = 150) -> list[np.ndarray]:
 
 
 #: Saturated share of the regulated time that is a limit cycle: in the job and with the range
-#: ends held, and in the 2× depth step scenario (whose transient saturates for a while).
+#: ends held. In the 2× depth step scenario, the saturated share beyond what the same design with
+#: the exact model saturates (the transient of a step saturates the drive for a while, with any
+#: controller: the force doubles before a feed change can act).
 SAT_BOUND = 0.02
 STEP_SAT_BOUND = 0.15
+#: A 2× depth step's overshoot may exceed the exact-model run's (same design, same noise) by this
+#: factor when it goes beyond 90 % of the hard limit: the step's force arrives within a control
+#: period, before any feed change, so how far it goes is the plant's, not the design's; what the
+#: design adds is its estimation lag.
+STEP_PEAK_EXCESS = 1.25
 #: The bounded noise gain: the drive's period-to-period noise motion, as a share of its range,
 #: per unit of the measured force noise relative to the set point (5 % of the range per 1 %).
 #: Below 1 % noise the motion bound is 5 % of the range.
 NOISE_GAIN_MAX = 5.0
 NOISE_MOTION_FLOOR = 0.05
+
+
+def _end_cycle_sat(run: dict[str, float], exact: dict[str, float] | None) -> float:
+    """The saturated share of a held range end that is the design's own, not the noise's.
+
+    The ends regulate at 85 % of the drive's reach, so the drive touches its upper limit now
+    and then on noise alone, with any controller. A limit cycle under saturation swings between
+    the limits: every period at the lower limit counts, and so does every period latched at the
+    upper limit with the force above the set point beyond the noise; the other periods at the
+    upper limit (the force within the noise of the set point) count beyond what the same design
+    with the exact model and the same noise spends there.
+    """
+    if exact is None:
+        return run["sat"]
+    noise_top = run["top"] - run["latched"]
+    return run["floor"] + run["latched"] + max(0.0, noise_top - (exact["top"] - exact["latched"]))
 
 
 def _sim_checks(
@@ -482,8 +523,19 @@ def _sim_checks(
             noise_seed=spec.seed + 71,
             clamp=min(0.6 * need, spec.u_max),
         )
+    for i in (2, 3):
+        if per[str(i)]["sat"] > SAT_BOUND and f"{i}o" not in per:
+            per[f"{i}o"] = simulate_design(
+                spec,
+                cand,
+                paths[i],
+                entry_ramp_s=entry_ramp_s,
+                noise_seed=spec.seed + 17 * i,
+                near_reach=spec.ends_near_reach,
+                oracle=True,
+            )
     job, step = per["0"], per["1"]
-    ends = [per["2"], per["3"]]
+    ends = [_end_cycle_sat(per[str(i)], per.get(f"{i}o")) for i in (2, 3)]
     cand.sim = {
         "rms": job["rms"],
         "max": job["max"],
@@ -492,8 +544,8 @@ def _sim_checks(
         "rms_after_entry": job.get("rms_all", math.inf),
         "step_rms": step["rms"],
         "step_peak": step["peak"],
-        "range_rms": max(e["rms"] for e in ends),
-        "sat": max([job["sat"]] + [e["sat"] for e in ends]),
+        "range_rms": max(per[str(i)]["rms"] for i in (2, 3)),
+        "sat": max([job["sat"], *ends]),
         "step_sat": step["sat"],
         "clamped_floor": per["4"]["floor"] if "4" in per else 0.0,
         "rejected": sum(m.get("rejected", 0.0) for m in per.values()),
@@ -518,18 +570,38 @@ def _sim_checks(
             f"regulated time when a supervisor caps the feed below the set point's need"
         )
         return
-    if w["sat"] > SAT_BOUND or w["step_sat"] > STEP_SAT_BOUND:
+    if w["sat"] > SAT_BOUND:
         cand.feasible = False
         cand.reason = (
-            f"limit cycle under saturation: the drive is saturated {max(w['sat'], w['step_sat']):.0%} of "
+            f"limit cycle under saturation: the drive is saturated {w['sat']:.0%} of "
             f"the regulated time in a simulation of the learned model"
         )
         return
-    if spec.check_step_peak and w["step_peak"] * spec.y_ref > 0.9 * spec.y_limit:
+    step_high = spec.check_step_peak and w["step_peak"] * spec.y_ref > 0.9 * spec.y_limit
+    if (step_high or w["step_sat"] > STEP_SAT_BOUND) and "1o" not in per:
+        # Beyond the absolute bars: what the same design does with the exact model on that step.
+        per["1o"] = simulate_design(
+            spec, cand, paths[1], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17, oracle=True
+        )
+    if "1o" in per:
+        w["oracle_step_peak"] = per["1o"]["peak"]
+        w["oracle_step_sat"] = per["1o"]["sat"]
+    if w["step_sat"] > STEP_SAT_BOUND + w.get("oracle_step_sat", 0.0):
+        cand.feasible = False
+        cand.reason = (
+            f"limit cycle under saturation: the drive is saturated {w['step_sat']:.0%} of the regulated time "
+            f"in a simulated 2× depth step, {w.get('oracle_step_sat', 0.0):.0%} with the exact model "
+            f"(bound: {STEP_SAT_BOUND:.0%} more)"
+        )
+        return
+    allowed = 1.0 + STEP_PEAK_EXCESS * max(w.get("oracle_step_peak", 1.0) - 1.0, 0.0)
+    if step_high and w["step_peak"] > allowed:
         cand.feasible = False
         cand.reason = (
             f"a 2× depth step overshoots to {w['step_peak']:.2f}× the set point in a simulation of the "
-            f"learned model, beyond 90 % of the hard limit ({spec.y_limit / spec.y_ref:.2f}×)"
+            f"learned model, beyond 90 % of the hard limit ({spec.y_limit / spec.y_ref:.2f}×) and "
+            f"{w['step_peak'] - 1.0:.2f}/{w.get('oracle_step_peak', 1.0) - 1.0:.2f} of the exact model's "
+            f"overshoot (bound ×{STEP_PEAK_EXCESS:g})"
         )
         return
     noise_rel = spec.noise_sd / abs(spec.y_ref) if spec.y_ref else 0.0
@@ -719,40 +791,6 @@ def robust_design(
     if not seeds.feasible:
         head.append(f"the seeds' fixed gains (000 eq. 32) at the requested poles: {seeds.reason}")
     best, used, evaluated = _over_moves(spec, requested, moves, n_random, n_sim, notes)
-    # Two checks go beyond what the loop needs to run: the regulation at 85 % of the drive's reach
-    # in the softest corner of the range, where the set point is out of reach (noise there saturates
-    # a fast loop now and then), and a simulated 2× depth step under 90 % of the hard limit. Where no
-    # design meets them, the best design that meets every other check, said so.
-    # Each is relaxed alone, never both: a design that meets neither is refused (with both off, a
-    # loop too fast for a set point close to the hard limit passes).
-    relaxations: list[tuple[DesignSpec, str, bool]] = []
-    if spec.ends_near_reach:
-        relaxations.append(
-            (
-                replace(spec, ends_near_reach=False),
-                "regulation at 85 % of the drive's reach where the set point is out of reach at a range end",
-                False,
-            )
-        )
-    if spec.check_step_peak and math.isfinite(spec.y_limit):
-        relaxations.append(
-            (replace(spec, check_step_peak=False), "a simulated 2× depth step under 90 % of the hard limit", True)
-        )
-    relaxed = ""
-    for relaxed_spec, what, step_peak in relaxations if not best.feasible else []:
-        alt_notes: list[str] = []
-        alt, alt_used, n = _over_moves(relaxed_spec, requested, moves, n_random, n_sim, alt_notes)
-        evaluated += n
-        if alt.feasible:
-            note = f"no design meets {what} ({best.reason}); this one meets every other check"
-            if step_peak:
-                note += (
-                    f", its 2× step reaches {alt.sim.get('step_peak', math.nan):.2f}× the set point "
-                    f"(hard limit {spec.y_limit / spec.y_ref:.2f}×)"
-                )
-            notes = [note, *alt_notes]
-            best, used, relaxed = alt, alt_used, what
-            break
     notes = [n for n in head + notes if n]
     return DesignResult(
         best=best,
@@ -762,5 +800,4 @@ def robust_design(
         evaluated=evaluated,
         notes=notes,
         angle_scale=float(used[1]),
-        relaxed=relaxed,
     )

@@ -30,7 +30,15 @@ def test_every_row_moves_with_the_process_gain(spec_and_fixed):
     np.testing.assert_allclose(spec.theta_at(0.0), spec.plant_at(0.0), atol=1e-5)
 
 
-def test_a_design_whose_depth_step_reaches_the_hard_limit_is_refused(spec_and_fixed):
+def test_a_depth_step_is_judged_against_the_same_design_with_the_exact_model(spec_and_fixed, monkeypatch):
+    """The force of a 2× step arrives before any feed change: its peak is the plant's, not the design's.
+
+    With a hard limit just above the design's simulated step peak, the design still passes: the same
+    design with the exact model (gains placed for the plant of every period) overshoots nearly as far.
+    A yardstick that grants no excess over that run refuses it, with the reason; so does the absolute
+    bar alone (the exact-model run is only the yardstick beyond it).
+    """
+    from arsc_rt.control import tuning
     from arsc_rt.control.tuning import _evaluate
 
     spec, fixed = spec_and_fixed
@@ -39,12 +47,65 @@ def test_a_design_whose_depth_step_reaches_the_hard_limit_is_refused(spec_and_fi
     assert math.isfinite(ok.step_radius) and ok.step_radius > 0.0
     peak = ok.sim["step_peak"]
     assert 1.0 < peak * spec.y_ref < 0.9 * spec.y_limit
-    # The same design with a hard limit just above its simulated 2x-step transient: refused, with the reason.
+    assert "1o" not in ok.per_scenario  # under the absolute bar: no exact-model run needed
     tight = replace(spec, y_limit=peak * spec.y_ref / 0.95)
+    judged = _evaluate(tight, fixed, spec.poles)
+    assert judged.feasible, judged.reason
+    exact = judged.sim["oracle_step_peak"]
+    assert 1.0 < exact < peak <= 1.0 + tuning.STEP_PEAK_EXCESS * (exact - 1.0)
+    monkeypatch.setattr(tuning, "STEP_PEAK_EXCESS", 0.5 * (peak - 1.0) / (exact - 1.0))
     bad = _evaluate(tight, fixed, spec.poles)
-    assert not bad.feasible and "2× depth step" in bad.reason and "hard limit" in bad.reason
-    # Without that check it would pass: the refusal is the step transient alone.
+    assert not bad.feasible and "2× depth step" in bad.reason and "exact model" in bad.reason
+    # Without the step-peak check it would pass: the refusal is the step transient alone.
     assert _evaluate(replace(tight, check_step_peak=False), fixed, spec.poles).feasible
+
+
+def test_an_estimator_that_cannot_follow_a_depth_step_is_refused(spec_and_fixed):
+    """Saturation in the 2× step beyond the exact-model run's (same design, same noise) is the design's."""
+    from arsc_rt.control.tuning import STEP_SAT_BOUND, _evaluate
+
+    spec, fixed = spec_and_fixed
+    ok = _evaluate(spec, fixed, spec.poles)
+    assert ok.sim["step_sat"] <= STEP_SAT_BOUND
+    for k0 in (1e-2, 1e-4):  # a covariance too small to move: the gains stay those of the old depth
+        stiff = replace(spec, k0=spec.k0 * k0, forgetting=(1.0, 1.0))
+        bad = _evaluate(stiff, fixed, spec.poles)
+        assert not bad.feasible and "2× depth step" in bad.reason and "exact model" in bad.reason
+        assert bad.sim["step_sat"] > STEP_SAT_BOUND + bad.sim["oracle_step_sat"]
+
+
+def test_noise_at_the_drive_s_reach_is_not_a_limit_cycle_but_a_latch_is():
+    """At a held range end: floor hits and periods latched at the top count; noise at the top beyond the exact run's."""
+    from arsc_rt.control.tuning import _end_cycle_sat
+
+    run = {"sat": 0.05, "floor": 0.0, "top": 0.05, "latched": 0.0}
+    assert _end_cycle_sat(run, None) == 0.05  # no exact-model run: every saturated period counts
+    assert _end_cycle_sat(run, {"sat": 0.03, "floor": 0.0, "top": 0.03, "latched": 0.0}) == pytest.approx(0.02)
+    assert _end_cycle_sat(run, {"sat": 0.08, "floor": 0.0, "top": 0.08, "latched": 0.0}) == 0.0
+    latched = {"sat": 1.0, "floor": 0.0, "top": 1.0, "latched": 1.0}
+    assert _end_cycle_sat(latched, latched) == 1.0  # stuck at the top with the force above: counted, even if
+    swing = {"sat": 0.1, "floor": 0.04, "top": 0.06, "latched": 0.0}  # the exact model does the same
+    assert _end_cycle_sat(swing, swing) == pytest.approx(0.04)
+
+
+def test_a_design_latched_at_the_drive_s_top_at_a_range_end_is_refused():
+    """A fast case-3 design whose loop sits at the upper limit with the force above the set point.
+
+    The exact-model run latches too, so only the latch rule refuses it; the job scenario looks fine.
+    """
+    from arsc_rt.control.tuning import _evaluate, pad_poles
+
+    from arsc_rt.design import design_spec
+
+    cfg, _ = load_job(CUTTING, ["control.pole_case=3"])
+    spec = design_spec(cfg)
+    p = 0.2 * np.exp(1j * np.radians(68.8))
+    poles = tuple(pad_poles([p, p.conjugate()] * 3, len(spec.poles)))
+    c = _evaluate(spec, (-1.234704, -0.669516, 2.841816, 1.445134, 2.259223, -0.168542), poles)
+    assert not c.feasible and "limit cycle" in c.reason
+    end = c.per_scenario["3"]
+    assert end["latched"] > 0.5 and end["floor"] == 0.0 and c.per_scenario["3o"]["latched"] > 0.5
+    assert c.per_scenario["0"]["sat"] == 0.0
 
 
 def test_a_design_whose_own_job_reaches_the_hard_limit_is_refused(spec_and_fixed):
@@ -60,10 +121,10 @@ def test_a_design_whose_own_job_reaches_the_hard_limit_is_refused(spec_and_fixed
     assert _evaluate(replace(spec, y_limit=peak * spec.y_ref / 0.93, check_step_peak=False), fixed, spec.poles).feasible
 
 
-def test_a_range_end_out_of_reach_keeps_the_job_s_set_point_when_relaxed(spec_and_fixed):
+def test_a_range_end_out_of_reach_keeps_the_job_s_set_point_without_near_reach(spec_and_fixed):
     """The softest corner of the range: the drive cannot give the set point there (the learned model's reach).
 
-    Strict: the scenario regulates at 85 % of the reach (a small error). Relaxed: the job's own set point
+    By default the scenario regulates at 85 % of the reach (a small error). Without: the job's own set point
     stands, the drive sits at its upper limit, out of reach (the error is the missing force) and not saturated.
     """
     from arsc_rt.control.tuning import _evaluate, _steady_output
