@@ -34,7 +34,8 @@ HEADER = """\
 #  - control.structure and control.pole_cases[N].set: the automatic robust design of each pole
 #    case (fixed gains searched for a stable compensator, a robust margin over the declared
 #    process-gain range, no limit cycle under saturation, a bounded noise gain and a simulated
-#    2× depth step under 90 % of the hard limit; soft entry chosen from the simulated entry peak);
+#    2× depth step under 90 % of the hard limit or near what the same design does with the exact
+#    model; soft entry chosen from the simulated entry peak);
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes{moved}.
 # Learning: {learn_summary}
 """

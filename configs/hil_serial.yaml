@@ -14,7 +14,7 @@
 # Sections setpoint, measurement, actuator, limits, model, estimator, control, safety, run, commission: copied from configs/end_milling_al2024.yaml by `make presets`.
 job: {name: end_milling_al2024_hil_serial, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300,
   path_length_mm: 1000}
-setpoint: {kind: constant, value: 150.0, entry_ramp_s: 4.0}
+setpoint: {kind: constant, value: 150.0, entry_ramp_s: 8.0}
 measurement:
   outputs:
   - {kind: force_peak, channel: force_n, scale: 150.0}
@@ -49,24 +49,24 @@ control:
     1:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.315, times: 6}
+      - {r: 0.21, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, 0.371764]
-        - [0.0, -0.383844]
+        - [g01, 0.064274]
+        - [0.0, -0.614615]
         control.structure.G1: &id002
-        - [g11, 2.719052]
+        - [g11, 0.987918]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [0.037984]
+        - [1.106732]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [0.065333, 1.518181]
+        - [0.67802, 2.503786]
         control.structure.Kn: &id006
         - [k]
-        setpoint.entry_ramp_s: 4.0
+        setpoint.entry_ramp_s: 8.0
     2:
       poles:
       - {r: 0.0, times: 3}
@@ -94,42 +94,42 @@ control:
       - {r: 0.2, deg: 48.16, times: 3}
       set:
         control.structure.G0:
-        - [g01, -1.561061]
-        - [0.0, -0.474814]
+        - [g01, 3.133192]
+        - [0.0, -0.270014]
         control.structure.G1:
-        - [g11, -1.729548]
+        - [g11, -2.856496]
         - [0.0, g13]
         control.structure.G2:
-        - [-0.743464]
+        - [-2.019095]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-1.121713, 0.460198]
+        - [-1.400994, 0.645933]
         control.structure.Kn:
         - [k]
         setpoint.entry_ramp_s: 4.0
     4:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.3, deg: 36.26, times: 3}
+      - {r: 0.3, deg: 51.8, times: 3}
       set:
         control.structure.G0:
-        - [g01, 0.064274]
-        - [0.0, -0.614615]
+        - [g01, 1.770024]
+        - [0.0, -0.197516]
         control.structure.G1:
-        - [g11, 0.987918]
+        - [g11, -3.029117]
         - [0.0, g13]
         control.structure.G2:
-        - [1.106732]
+        - [-2.187024]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [0.67802, 2.503786]
+        - [-1.142932, 2.189816]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 8.0
+        setpoint.entry_ramp_s: 2.0
   structure:
     G0: *id001
     G1: *id002

@@ -397,6 +397,7 @@ def simulate_design(
     ua = u0
     span = spec.u_max - spec.u_min
     warm = np.array(servo.gains)
+    was_top = False
     for t in range(T):
         r = ref if t >= ramp_steps else y0 + (ref - y0) * t / max(ramp_steps, 1e-9)
         servo.input_applied([ua])
@@ -411,9 +412,12 @@ def simulate_design(
         # of the drive's reach; every other saturated period counts.
         sat[t] = u <= spec.u_min + 1e-9 * span or (u >= spec.u_max - 1e-9 * span and y[reg] >= 0.98 * r)
         floor[t] = u <= spec.u_min + 1e-9 * span
-        # At the upper limit with the force beyond the set point by more than the noise: the loop
-        # pushes the wrong way (latched), whatever the noise does.
-        latched[t] = u >= spec.u_max - 1e-9 * span and y[reg] > r + 3.0 * spec.noise_sd
+        # Held at the upper limit, a second period running, with the force beyond the set point by
+        # more than the noise: the loop pushes the wrong way (latched). A healthy loop that touches
+        # the limit on a noise peak steps back off it the next period.
+        top = u >= spec.u_max - 1e-9 * span
+        latched[t] = top and was_top and y[reg] > r + 3.0 * spec.noise_sd
+        was_top = top
         u_seq[t] = u
         regr.push(y, [ua])
         ua = u
@@ -470,20 +474,16 @@ NOISE_GAIN_MAX = 5.0
 NOISE_MOTION_FLOOR = 0.05
 
 
-def _end_cycle_sat(run: dict[str, float], exact: dict[str, float] | None) -> float:
-    """The saturated share of a held range end that is the design's own, not the noise's.
+def _end_cycle_sat(run: dict[str, float]) -> float:
+    """The saturated share of a held range end that is a limit cycle, not noise at the drive's reach.
 
     The ends regulate at 85 % of the drive's reach, so the drive touches its upper limit now
-    and then on noise alone, with any controller. A limit cycle under saturation swings between
-    the limits: every period at the lower limit counts, and so does every period latched at the
-    upper limit with the force above the set point beyond the noise; the other periods at the
-    upper limit (the force within the noise of the set point) count beyond what the same design
-    with the exact model and the same noise spends there.
+    and then on noise alone. A limit cycle under saturation swings between the limits, or holds
+    a limit while the force is past the set point: every saturated period counts in a run that
+    reaches the lower limit, and so does every period latched at the upper limit; touches of the
+    upper limit with the loop stepping back off it do not.
     """
-    if exact is None:
-        return run["sat"]
-    noise_top = run["top"] - run["latched"]
-    return run["floor"] + run["latched"] + max(0.0, noise_top - (exact["top"] - exact["latched"]))
+    return run["sat"] if run["floor"] > 0.0 else run["latched"]
 
 
 def _sim_checks(
@@ -523,19 +523,8 @@ def _sim_checks(
             noise_seed=spec.seed + 71,
             clamp=min(0.6 * need, spec.u_max),
         )
-    for i in (2, 3):
-        if per[str(i)]["sat"] > SAT_BOUND and f"{i}o" not in per:
-            per[f"{i}o"] = simulate_design(
-                spec,
-                cand,
-                paths[i],
-                entry_ramp_s=entry_ramp_s,
-                noise_seed=spec.seed + 17 * i,
-                near_reach=spec.ends_near_reach,
-                oracle=True,
-            )
     job, step = per["0"], per["1"]
-    ends = [_end_cycle_sat(per[str(i)], per.get(f"{i}o")) for i in (2, 3)]
+    ends = [_end_cycle_sat(per[str(i)]) for i in (2, 3)]
     cand.sim = {
         "rms": job["rms"],
         "max": job["max"],

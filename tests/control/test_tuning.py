@@ -74,24 +74,19 @@ def test_an_estimator_that_cannot_follow_a_depth_step_is_refused(spec_and_fixed)
         assert bad.sim["step_sat"] > STEP_SAT_BOUND + bad.sim["oracle_step_sat"]
 
 
-def test_noise_at_the_drive_s_reach_is_not_a_limit_cycle_but_a_latch_is():
-    """At a held range end: floor hits and periods latched at the top count; noise at the top beyond the exact run's."""
+def test_noise_at_the_drive_s_reach_is_not_a_limit_cycle_but_a_latch_or_a_swing_is():
+    """At a held range end: touches of the top count not; periods latched there or a swing to the floor do."""
     from arsc_rt.control.tuning import _end_cycle_sat
 
-    run = {"sat": 0.05, "floor": 0.0, "top": 0.05, "latched": 0.0}
-    assert _end_cycle_sat(run, None) == 0.05  # no exact-model run: every saturated period counts
-    assert _end_cycle_sat(run, {"sat": 0.03, "floor": 0.0, "top": 0.03, "latched": 0.0}) == pytest.approx(0.02)
-    assert _end_cycle_sat(run, {"sat": 0.08, "floor": 0.0, "top": 0.08, "latched": 0.0}) == 0.0
-    latched = {"sat": 1.0, "floor": 0.0, "top": 1.0, "latched": 1.0}
-    assert _end_cycle_sat(latched, latched) == 1.0  # stuck at the top with the force above: counted, even if
-    swing = {"sat": 0.1, "floor": 0.04, "top": 0.06, "latched": 0.0}  # the exact model does the same
-    assert _end_cycle_sat(swing, swing) == pytest.approx(0.04)
+    assert _end_cycle_sat({"sat": 0.05, "floor": 0.0, "top": 0.05, "latched": 0.0}) == 0.0
+    assert _end_cycle_sat({"sat": 1.0, "floor": 0.0, "top": 1.0, "latched": 0.97}) == 0.97
+    assert _end_cycle_sat({"sat": 0.1, "floor": 0.04, "top": 0.06, "latched": 0.0}) == 0.1
 
 
 def test_a_design_latched_at_the_drive_s_top_at_a_range_end_is_refused():
     """A fast case-3 design whose loop sits at the upper limit with the force above the set point.
 
-    The exact-model run latches too, so only the latch rule refuses it; the job scenario looks fine.
+    The job scenario looks fine; the held soft end of the range shows the latch.
     """
     from arsc_rt.control.tuning import _evaluate, pad_poles
 
@@ -104,7 +99,7 @@ def test_a_design_latched_at_the_drive_s_top_at_a_range_end_is_refused():
     c = _evaluate(spec, (-1.234704, -0.669516, 2.841816, 1.445134, 2.259223, -0.168542), poles)
     assert not c.feasible and "limit cycle" in c.reason
     end = c.per_scenario["3"]
-    assert end["latched"] > 0.5 and end["floor"] == 0.0 and c.per_scenario["3o"]["latched"] > 0.5
+    assert end["latched"] > 0.5 and end["floor"] == 0.0
     assert c.per_scenario["0"]["sat"] == 0.0
 
 
