@@ -17,12 +17,16 @@
 #    2× depth step under 90 % of the hard limit or near what the same design does with the exact
 #    model; soft entry chosen from the simulated entry peak);
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes; the nearest feasible design
-#    moves the poles of case 3: radii × 1, angles × 0.7 (no robust design at the requested poles: limit cycle under
-#    saturation: the drive is saturated 100% of the regulated time in a simulation of the learned model).
+#    moves the poles of case 1: radii × 1.5, angles × 1 (no robust design at the requested poles: limit cycle under
+#    saturation: the drive swings from one limit to the other within the loop's response time, 10% of the regulated
+#    time in a simulation of the learned model (a 2× depth step)); case 3: radii × 1, angles × 0.7 (no robust design
+#    at the requested poles: latched under saturation: the drive is held at a limit with the force on the wrong side
+#    of the set point, longer than the loop responds, 100% of the regulated time in a simulation of the learned model
+#    (the soft end of the range held)).
 # Learning: 0.2 mm: R² 0.9992/1.0000, whiteness 0.396 (5 % bound 0.148); 1.0 mm: R² 0.9993/0.9999, whiteness 0.33 (5
 #    % bound 0.148)
 job: {name: end_milling_al2024, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300, path_length_mm: 1000}
-setpoint: {kind: constant, value: 150.0, entry_ramp_s: 8.0}
+setpoint: {kind: constant, value: 150.0, entry_ramp_s: 4.0}
 measurement:
   outputs:
   - {kind: force_peak, channel: force_n, scale: 150.0}
@@ -57,24 +61,24 @@ control:
     1:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.21, times: 6}
+      - {r: 0.315, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, 0.064274]
-        - [0.0, -0.614615]
+        - [g01, 1.199642]
+        - [0.0, 0.537206]
         control.structure.G1: &id002
-        - [g11, 0.987918]
+        - [g11, 0.4643]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [1.106732]
+        - [-0.673073]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [0.67802, 2.503786]
+        - [-2.675163, 3.916611]
         control.structure.Kn: &id006
         - [k]
-        setpoint.entry_ramp_s: 8.0
+        setpoint.entry_ramp_s: 4.0
     2:
       poles:
       - {r: 0.0, times: 3}

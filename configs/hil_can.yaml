@@ -14,7 +14,7 @@
 # Sections setpoint, measurement, actuator, limits, model, estimator, control, safety, run, commission: copied from configs/end_milling_al2024.yaml by `make presets`.
 job: {name: end_milling_al2024_hil_can, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300,
   path_length_mm: 1000}
-setpoint: {kind: constant, value: 150.0, entry_ramp_s: 8.0}
+setpoint: {kind: constant, value: 150.0, entry_ramp_s: 4.0}
 measurement:
   outputs:
   - {kind: force_peak, channel: force_n, scale: 150.0}
@@ -49,24 +49,24 @@ control:
     1:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.21, times: 6}
+      - {r: 0.315, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, 0.064274]
-        - [0.0, -0.614615]
+        - [g01, 1.199642]
+        - [0.0, 0.537206]
         control.structure.G1: &id002
-        - [g11, 0.987918]
+        - [g11, 0.4643]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [1.106732]
+        - [-0.673073]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [0.67802, 2.503786]
+        - [-2.675163, 3.916611]
         control.structure.Kn: &id006
         - [k]
-        setpoint.entry_ramp_s: 8.0
+        setpoint.entry_ramp_s: 4.0
     2:
       poles:
       - {r: 0.0, times: 3}

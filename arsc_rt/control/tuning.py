@@ -304,6 +304,7 @@ def _failed_run() -> dict[str, float]:
         "floor": 1.0,
         "top": 0.0,
         "latched": 1.0,
+        "swing": 1.0,
         "rms_all": math.inf,
     }
 
@@ -391,13 +392,16 @@ def simulate_design(
     err = np.empty(T)
     sat = np.zeros(T, dtype=bool)
     floor = np.zeros(T, dtype=bool)
-    latched = np.zeros(T, dtype=bool)
+    wrong = np.zeros(T, dtype=bool)
+    swing = np.zeros(T, dtype=bool)
+    last_at: dict[int, int | None] = {1: None, -1: None}
+    # The loop's own settling time, plus the periods before a new command reaches the force.
+    hold = _settling_periods(cand.poles) + st.d + st.comp_delay
     u_seq = np.empty(T)
     peak = 0.0
     ua = u0
     span = spec.u_max - spec.u_min
     warm = np.array(servo.gains)
-    was_top = False
     for t in range(T):
         r = ref if t >= ramp_steps else y0 + (ref - y0) * t / max(ramp_steps, 1e-9)
         servo.input_applied([ua])
@@ -412,12 +416,15 @@ def simulate_design(
         # of the drive's reach; every other saturated period counts.
         sat[t] = u <= spec.u_min + 1e-9 * span or (u >= spec.u_max - 1e-9 * span and y[reg] >= 0.98 * r)
         floor[t] = u <= spec.u_min + 1e-9 * span
-        # Held at the upper limit, a second period running, with the force beyond the set point by
-        # more than the noise: the loop pushes the wrong way (latched). A healthy loop that touches
-        # the limit on a noise peak steps back off it the next period.
-        top = u >= spec.u_max - 1e-9 * span
-        latched[t] = top and was_top and y[reg] > r + 3.0 * spec.noise_sd
-        was_top = top
+        # At a limit with the force on the wrong side of the set point by more than the noise (at
+        # the upper limit above it, at the lower limit below it): the loop pushes the wrong way.
+        at_top, at_floor = u >= spec.u_max - 1e-9 * span, u <= spec.u_min + 1e-9 * span
+        wrong[t] = (at_top and y[reg] > r + 3.0 * spec.noise_sd) or (at_floor and y[reg] < r - 3.0 * spec.noise_sd)
+        # From one limit to the other within the loop's response time: a swing between the limits.
+        if at_top or at_floor:
+            side = 1 if at_top else -1
+            swing[t] = last_at[-side] is not None and t - last_at[-side] <= hold
+            last_at[side] = t
         u_seq[t] = u
         regr.push(y, [ua])
         ua = u
@@ -442,10 +449,31 @@ def simulate_design(
         "sat_all": float(np.mean(sat)),
         "floor": float(np.mean(floor[settle:])),
         "top": float(np.mean(sat[settle:] & ~floor[settle:])),
-        "latched": float(np.mean(latched[settle:])),
+        "latched": float(np.mean(_held(wrong, hold)[settle:])),
+        "swing": float(np.mean(swing[settle:])),
         "u_noise": float(np.std(du) / math.sqrt(2) / span) if du.size else 0.0,
         "rejected": float(servo.n_rejected),
     }
+
+
+def _settling_periods(poles: Sequence[complex]) -> int:
+    """Periods the requested loop takes to settle to 2 % (its slowest pole)."""
+    rho = max((abs(p) for p in poles), default=0.0)
+    return 1 if rho <= 0.0 else max(1, math.ceil(math.log(0.02) / math.log(min(rho, 0.999))))
+
+
+def _held(flags: np.ndarray, periods: int) -> np.ndarray:
+    """The flagged periods that belong to a run of more than ``periods`` consecutive flags."""
+    out = np.zeros_like(flags)
+    start = None
+    for t, f in enumerate([*flags.tolist(), False]):
+        if f and start is None:
+            start = t
+        elif not f and start is not None:
+            if t - start > periods:
+                out[start:t] = True
+            start = None
+    return out
 
 
 def _scenarios(spec: DesignSpec, T: int = 150) -> list[np.ndarray]:
@@ -474,16 +502,24 @@ NOISE_GAIN_MAX = 5.0
 NOISE_MOTION_FLOOR = 0.05
 
 
+_SCENARIO_NAMES = {
+    "0": "the job",
+    "1": "a 2× depth step",
+    "2": "the stiff end of the range held",
+    "3": "the soft end of the range held",
+    "4": "the job behind a feed limit",
+}
+
+
 def _end_cycle_sat(run: dict[str, float]) -> float:
     """The saturated share of a held range end that is a limit cycle, not noise at the drive's reach.
 
     The ends regulate at 85 % of the drive's reach, so the drive touches its upper limit now
-    and then on noise alone. A limit cycle under saturation swings between the limits, or holds
-    a limit while the force is past the set point: every saturated period counts in a run that
-    reaches the lower limit, and so does every period latched at the upper limit; touches of the
-    upper limit with the loop stepping back off it do not.
+    and then on noise alone, the loop stepping back off it the next periods. A limit cycle under
+    saturation swings between the limits: in a run that reaches the lower limit every saturated
+    period counts (latched periods count in every scenario, see ``_sim_checks``).
     """
-    return run["sat"] if run["floor"] > 0.0 else run["latched"]
+    return run["sat"] if run["floor"] > 0.0 else 0.0
 
 
 def _sim_checks(
@@ -536,6 +572,8 @@ def _sim_checks(
         "range_rms": max(per[str(i)]["rms"] for i in (2, 3)),
         "sat": max([job["sat"], *ends]),
         "step_sat": step["sat"],
+        "latched": max(per[k]["latched"] for k in ("0", "1", "2", "3", "4") if k in per),
+        "swing": max(per[k]["swing"] for k in ("0", "1", "2", "3", "4") if k in per),
         "clamped_floor": per["4"]["floor"] if "4" in per else 0.0,
         "rejected": sum(m.get("rejected", 0.0) for m in per.values()),
     }
@@ -557,6 +595,24 @@ def _sim_checks(
         cand.reason = (
             f"limit cycle behind a feed limit: the drive hits its lower limit {w['clamped_floor']:.0%} of the "
             f"regulated time when a supervisor caps the feed below the set point's need"
+        )
+        return
+    if w["swing"] > SAT_BOUND:
+        cand.feasible = False
+        worst = max((k for k in ("0", "1", "2", "3", "4") if k in per), key=lambda k: per[k]["swing"])
+        cand.reason = (
+            f"limit cycle under saturation: the drive swings from one limit to the other within the loop's "
+            f"response time, {w['swing']:.0%} of the regulated time in a simulation of the learned model "
+            f"({_SCENARIO_NAMES[worst]})"
+        )
+        return
+    if w["latched"] > SAT_BOUND:
+        cand.feasible = False
+        worst = max((k for k in ("0", "1", "2", "3", "4") if k in per), key=lambda k: per[k]["latched"])
+        cand.reason = (
+            f"latched under saturation: the drive is held at a limit with the force on the wrong side of the "
+            f"set point, longer than the loop responds, {w['latched']:.0%} of the regulated time in a simulation "
+            f"of the learned model ({_SCENARIO_NAMES[worst]})"
         )
         return
     if w["sat"] > SAT_BOUND:

@@ -60,27 +60,40 @@ def test_a_depth_step_is_judged_against_the_same_design_with_the_exact_model(spe
     assert _evaluate(replace(tight, check_step_peak=False), fixed, spec.poles).feasible
 
 
-def test_an_estimator_that_cannot_follow_a_depth_step_is_refused(spec_and_fixed):
-    """Saturation in the 2× step beyond the exact-model run's (same design, same noise) is the design's."""
-    from arsc_rt.control.tuning import STEP_SAT_BOUND, _evaluate
+def test_saturation_in_a_depth_step_beyond_the_exact_model_s_is_refused(spec_and_fixed, monkeypatch):
+    """The 2× step's saturated share is judged against the same design with the exact model (same noise)."""
+    from arsc_rt.control import tuning
+    from arsc_rt.control.tuning import _evaluate
 
     spec, fixed = spec_and_fixed
     ok = _evaluate(spec, fixed, spec.poles)
-    assert ok.sim["step_sat"] <= STEP_SAT_BOUND
-    for k0 in (1e-2, 1e-4):  # a covariance too small to move: the gains stay those of the old depth
-        stiff = replace(spec, k0=spec.k0 * k0, forgetting=(1.0, 1.0))
-        bad = _evaluate(stiff, fixed, spec.poles)
-        assert not bad.feasible and "2× depth step" in bad.reason and "exact model" in bad.reason
-        assert bad.sim["step_sat"] > STEP_SAT_BOUND + bad.sim["oracle_step_sat"]
+    sat = ok.sim["step_sat"]
+    assert 0.0 < sat <= tuning.STEP_SAT_BOUND and ok.sim["swing"] == 0.0 and ok.sim["latched"] == 0.0
+    monkeypatch.setattr(tuning, "STEP_SAT_BOUND", 0.5 * sat)
+    bad = _evaluate(spec, fixed, spec.poles)
+    exact = bad.per_scenario["1o"]["sat"]  # the exact-model run, made for this judgment
+    assert exact < 0.5 * sat
+    assert not bad.feasible and "2× depth step" in bad.reason and "exact model" in bad.reason
+    assert f"{exact:.0%} with the exact model" in bad.reason
 
 
-def test_noise_at_the_drive_s_reach_is_not_a_limit_cycle_but_a_latch_or_a_swing_is():
-    """At a held range end: touches of the top count not; periods latched there or a swing to the floor do."""
+def test_noise_at_the_drive_s_reach_is_not_a_limit_cycle_but_a_swing_is():
+    """At a held range end: touches of the top count not; a run that also reaches the floor counts whole."""
     from arsc_rt.control.tuning import _end_cycle_sat
 
     assert _end_cycle_sat({"sat": 0.05, "floor": 0.0, "top": 0.05, "latched": 0.0}) == 0.0
-    assert _end_cycle_sat({"sat": 1.0, "floor": 0.0, "top": 1.0, "latched": 0.97}) == 0.97
     assert _end_cycle_sat({"sat": 0.1, "floor": 0.04, "top": 0.06, "latched": 0.0}) == 0.1
+
+
+def test_a_latch_is_a_run_of_wrong_way_periods_longer_than_the_loop_settles():
+    from arsc_rt.control.tuning import _held, _settling_periods
+
+    assert _settling_periods([0j, 0.315 + 0j]) == 4  # 0.315**4 < 0.02 < 0.315**3
+    assert _settling_periods([0.5 * np.exp(1j), 0.5 * np.exp(-1j)]) == 6
+    flags = np.array([1, 1, 1, 0, 1, 1, 1, 1, 1, 0, 1], dtype=bool)
+    np.testing.assert_array_equal(_held(flags, 4), [0, 0, 0, 0, 1, 1, 1, 1, 1, 0, 0])
+    assert not _held(flags, 5).any()
+    assert _held(np.ones(7, dtype=bool), 4).all()
 
 
 def test_a_design_latched_at_the_drive_s_top_at_a_range_end_is_refused():
@@ -89,7 +102,6 @@ def test_a_design_latched_at_the_drive_s_top_at_a_range_end_is_refused():
     The job scenario looks fine; the held soft end of the range shows the latch.
     """
     from arsc_rt.control.tuning import _evaluate, pad_poles
-
     from arsc_rt.design import design_spec
 
     cfg, _ = load_job(CUTTING, ["control.pole_case=3"])
@@ -97,7 +109,7 @@ def test_a_design_latched_at_the_drive_s_top_at_a_range_end_is_refused():
     p = 0.2 * np.exp(1j * np.radians(68.8))
     poles = tuple(pad_poles([p, p.conjugate()] * 3, len(spec.poles)))
     c = _evaluate(spec, (-1.234704, -0.669516, 2.841816, 1.445134, 2.259223, -0.168542), poles)
-    assert not c.feasible and "limit cycle" in c.reason
+    assert not c.feasible and "latched" in c.reason and "soft end" in c.reason
     end = c.per_scenario["3"]
     assert end["latched"] > 0.5 and end["floor"] == 0.0
     assert c.per_scenario["0"]["sat"] == 0.0
@@ -136,3 +148,18 @@ def test_a_range_end_out_of_reach_keeps_the_job_s_set_point_without_near_reach(s
     # The other scenarios are the same runs.
     for k in ("0", "1", "4"):
         assert relaxed.per_scenario[k] == strict.per_scenario[k]
+
+
+def test_a_design_that_swings_between_the_limits_after_a_depth_step_is_refused(spec_and_fixed):
+    """A fast case-1 design: after the depth steps back down the drive bangs 0 V / full scale, even with
+    the exact model, so no comparison with that run can excuse it; the job scenario alone looks fine."""
+    from arsc_rt.control.tuning import _evaluate, _scenarios, pad_poles, simulate_design
+
+    spec, _ = spec_and_fixed
+    poles = tuple(pad_poles([0.21] * 6, len(spec.poles)))
+    fixed = (0.064274, -0.614615, 0.987918, 1.106732, 0.67802, 2.503786)
+    c = _evaluate(spec, fixed, poles)
+    assert not c.feasible and "swings from one limit to the other" in c.reason and "2× depth step" in c.reason
+    assert c.per_scenario["0"]["swing"] == 0.0 and c.per_scenario["0"]["sat"] <= 0.02
+    exact = simulate_design(spec, c, _scenarios(spec)[1], entry_ramp_s=4.0, noise_seed=spec.seed + 17, oracle=True)
+    assert exact["swing"] > 0.02
