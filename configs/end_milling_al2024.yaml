@@ -18,7 +18,7 @@
 #    model; soft entry chosen from the simulated entry peak);
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes; the nearest feasible design
 #    moves the poles of case 1: radii × 1.5, angles × 1 (no robust design at the requested poles: limit cycle under
-#    saturation: the drive swings from one limit to the other within the loop's response time, 10% of the regulated
+#    saturation: the drive swings from one limit to the other within the loop's response time, 7% of the regulated
 #    time in a simulation of the learned model (a 2× depth step)); case 3: radii × 1, angles × 0.7 (no robust design
 #    at the requested poles: latched under saturation: the drive is held at a limit with the force on the wrong side
 #    of the set point, longer than the loop responds, 100% of the regulated time in a simulation of the learned model
@@ -64,18 +64,18 @@ control:
       - {r: 0.315, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, 1.199642]
-        - [0.0, 0.537206]
+        - [g01, 0.371764]
+        - [0.0, -0.383844]
         control.structure.G1: &id002
-        - [g11, 0.4643]
+        - [g11, 2.719052]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [-0.673073]
+        - [0.037984]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [-2.675163, 3.916611]
+        - [0.065333, 1.518181]
         control.structure.Kn: &id006
         - [k]
         setpoint.entry_ramp_s: 4.0

@@ -52,18 +52,18 @@ control:
       - {r: 0.315, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, 1.199642]
-        - [0.0, 0.537206]
+        - [g01, 0.371764]
+        - [0.0, -0.383844]
         control.structure.G1: &id002
-        - [g11, 0.4643]
+        - [g11, 2.719052]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [-0.673073]
+        - [0.037984]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [-2.675163, 3.916611]
+        - [0.065333, 1.518181]
         control.structure.Kn: &id006
         - [k]
         setpoint.entry_ramp_s: 4.0

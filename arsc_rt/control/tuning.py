@@ -395,8 +395,12 @@ def simulate_design(
     wrong = np.zeros(T, dtype=bool)
     swing = np.zeros(T, dtype=bool)
     last_at: dict[int, int | None] = {1: None, -1: None}
-    # The loop's own settling time, plus the periods before a new command reaches the force.
-    hold = _settling_periods(cand.poles) + st.d + st.comp_delay
+    # How long the loop may take to respond to a saturating transient: its own settling time, the
+    # periods before a new command reaches the force and the plant's own response to it.
+    hold = _settling_periods(cand.poles) + st.d + st.comp_delay + _plant_periods(spec)
+    # A step of the process gain: λ moving by more than a tenth of the declared range in one period.
+    jump = 0.1 * (spec.lam_range[1] - spec.lam_range[0])
+    last_step = -hold - 1
     u_seq = np.empty(T)
     peak = 0.0
     ua = u0
@@ -420,10 +424,13 @@ def simulate_design(
         # the upper limit above it, at the lower limit below it): the loop pushes the wrong way.
         at_top, at_floor = u >= spec.u_max - 1e-9 * span, u <= spec.u_min + 1e-9 * span
         wrong[t] = (at_top and y[reg] > r + 3.0 * spec.noise_sd) or (at_floor and y[reg] < r - 3.0 * spec.noise_sd)
-        # From one limit to the other within the loop's response time: a swing between the limits.
+        # From one limit to the other within the loop's response time: a swing between the limits,
+        # unless it is the transient of a step of the process gain (in its first response time).
+        if t > 0 and abs(float(lam_path[t]) - float(lam_path[t - 1])) > jump:
+            last_step = t
         if at_top or at_floor:
             side = 1 if at_top else -1
-            swing[t] = last_at[-side] is not None and t - last_at[-side] <= hold
+            swing[t] = last_at[-side] is not None and t - last_at[-side] <= hold and t - last_step > hold
             last_at[side] = t
         u_seq[t] = u
         regr.push(y, [ua])
@@ -460,6 +467,20 @@ def _settling_periods(poles: Sequence[complex]) -> int:
     """Periods the requested loop takes to settle to 2 % (its slowest pole)."""
     rho = max((abs(p) for p in poles), default=0.0)
     return 1 if rho <= 0.0 else max(1, math.ceil(math.log(0.02) / math.log(min(rho, 0.999))))
+
+
+def _plant_periods(spec: DesignSpec) -> int:
+    """Periods the learned plant takes to settle to 2 % on its own (its slowest pole over the range)."""
+    st = spec.structure
+    a, n = st.n_outputs, st.n
+    rho = 0.0
+    for lam in (spec.lam_range[0], 0.0, spec.lam_range[1]):
+        th = spec.plant_at(lam)
+        comp = np.zeros((a * n, a * n))
+        comp[:a, :] = th[:, : a * n]
+        comp[a:, :-a] = np.eye(a * (n - 1))
+        rho = max(rho, float(np.abs(np.linalg.eigvals(comp)).max()))
+    return _settling_periods([complex(rho)])
 
 
 def _held(flags: np.ndarray, periods: int) -> np.ndarray:

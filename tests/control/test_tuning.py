@@ -60,21 +60,28 @@ def test_a_depth_step_is_judged_against_the_same_design_with_the_exact_model(spe
     assert _evaluate(replace(tight, check_step_peak=False), fixed, spec.poles).feasible
 
 
-def test_saturation_in_a_depth_step_beyond_the_exact_model_s_is_refused(spec_and_fixed, monkeypatch):
-    """The 2× step's saturated share is judged against the same design with the exact model (same noise)."""
+def test_saturation_in_a_depth_step_is_judged_against_the_exact_model_s(spec_and_fixed, monkeypatch):
+    """The 2× step's saturated share counts beyond the same design's with the exact model (same noise)."""
     from arsc_rt.control import tuning
-    from arsc_rt.control.tuning import _evaluate
+    from arsc_rt.control.tuning import _evaluate, _scenarios, simulate_design
 
     spec, fixed = spec_and_fixed
     ok = _evaluate(spec, fixed, spec.poles)
     sat = ok.sim["step_sat"]
     assert 0.0 < sat <= tuning.STEP_SAT_BOUND and ok.sim["swing"] == 0.0 and ok.sim["latched"] == 0.0
-    monkeypatch.setattr(tuning, "STEP_SAT_BOUND", 0.5 * sat)
+    exact = simulate_design(spec, ok, _scenarios(spec)[1], entry_ramp_s=4.0, noise_seed=spec.seed + 17, oracle=True)
+    excess = sat - exact["sat"]
+    assert 0.0 < excess < sat / 1.5
+    # A bound below the design's own share: the exact model's share excuses part of it ...
+    monkeypatch.setattr(tuning, "STEP_SAT_BOUND", 1.5 * excess)
+    excused = _evaluate(spec, fixed, spec.poles)
+    assert excused.feasible, excused.reason
+    assert excused.sim["oracle_step_sat"] == exact["sat"]
+    # ... the excess beyond it does not.
+    monkeypatch.setattr(tuning, "STEP_SAT_BOUND", 0.5 * excess)
     bad = _evaluate(spec, fixed, spec.poles)
-    exact = bad.per_scenario["1o"]["sat"]  # the exact-model run, made for this judgment
-    assert exact < 0.5 * sat
-    assert not bad.feasible and "2× depth step" in bad.reason and "exact model" in bad.reason
-    assert f"{exact:.0%} with the exact model" in bad.reason
+    assert not bad.feasible and "2× depth step" in bad.reason
+    assert f"{exact['sat']:.0%} with the exact model" in bad.reason
 
 
 def test_noise_at_the_drive_s_reach_is_not_a_limit_cycle_but_a_swing_is():
