@@ -31,6 +31,8 @@ HEADER = """\
 #    direction, the covariance along it as settled on the learning cuts, reset before round-off
 #    outside it has grown;
 #  - commission.noise_n / learned_thetas: the learning cut's force residual and per-cut fits;
+#    commission.simulation_model (if any): the cuts' fits of the structure with the best hold-out
+#    error, the plant of the design's simulation checks;
 #  - control.structure and control.pole_cases[N].set: the automatic robust design of each pole
 #    case (fixed gains searched for a stable compensator, a robust margin over the declared
 #    process-gain range, no limit cycle under saturation, a bounded noise gain and a simulated
@@ -123,6 +125,8 @@ def auto_job(
             raise ConfigError(f"{model_fragment}: got no model section; expected a fragment from `arsc-rt learn --out`")
         com = frag.get("commission") or {}
         raw = merge_learned(raw, frag["model"], com.get("noise_n"), com.get("learned_thetas"))
+        if com.get("simulation_model") is not None:
+            raw["commission"] = {**(raw.get("commission") or {}), "simulation_model": com["simulation_model"]}
         if isinstance(frag.get("estimator"), dict):
             raw["estimator"] = {**(raw.get("estimator") or {}), **frag["estimator"]}
     data = apply_case_settings(raw, list(overrides or []))

@@ -142,6 +142,35 @@ def _lam_double(cfg: JobConfig) -> float:
     return 1.0
 
 
+def _simulation_model(cfg: JobConfig) -> tuple[Any, tuple[np.ndarray, np.ndarray]] | None:
+    """``commission.simulation_model`` as (structure, (θ at λ = 0, θ at λ = 1)), checked."""
+    from arsc_rt.control import ModelStructure
+    from arsc_rt.errors import ConfigError
+
+    sm = cfg.commission.simulation_model
+    if sm is None:
+        return None
+    base = build.model_structure(cfg)
+    st = ModelStructure(
+        n_outputs=base.n_outputs,
+        n_inputs=base.n_inputs,
+        n=sm.n,
+        m=sm.m,
+        d=sm.d,
+        comp_delay=base.comp_delay,
+        regulated=base.regulated,
+    )
+    thetas = tuple(np.array(t, dtype=float) for t in sm.thetas)
+    want = (st.n_outputs, st.n_params)
+    for t in thetas:
+        if t.shape != want:
+            raise ConfigError(
+                f"commission.simulation_model.thetas: got a {t.shape[0]}×{t.shape[-1]} model; expected "
+                f"{want[0]}×{want[1]} for n={sm.n}, m={sm.m}, d={sm.d}"
+            )
+    return st, (thetas[0], thetas[1])
+
+
 def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSpec":
     from arsc_rt.control.tuning import DesignSpec, pad_poles
 
@@ -168,6 +197,7 @@ def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSp
     noise_n = cfg.commission.noise_n if cfg.commission.noise_n is not None else 0.01 * abs(sp)
     tmp = ClosedLoop(structure, im, _template_structure())
     lo, hi = build.u_limits_nd(cfg)
+    sim = _simulation_model(cfg)
     return DesignSpec(
         structure=structure,
         internal_model=im,
@@ -191,7 +221,47 @@ def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSp
         forgetting=_forgetting(cfg, structure.n_outputs),
         k0=cfg.estimator.k0,
         reset_period=cfg.estimator.reset_period,
+        sim_structure=None if sim is None else sim[0],
+        sim_thetas=None if sim is None else sim[1],
     )
+
+
+def simulation_model(learned: Any) -> dict[str, Any] | None:
+    """The most faithful model of the learning cuts, for the design's simulation checks.
+
+    The design structure is the smallest within a tolerance of the best hold-out error (a
+    controller model must earn its parameters); the simulation plant is the structure with the
+    best hold-out error itself, fitted on the same cuts (the first and the deepest depth, like the
+    design's plant family), so that the checks also see the dynamics the design model leaves out.
+    The ``commission.simulation_model`` block; None when that is the design structure, or with a
+    single cut.
+    """
+    from arsc_rt.control import ModelStructure, fit_records
+
+    st = learned.structure
+    if len(learned.cuts) < 2 or not learned.validation:
+        return None
+    best = min(learned.validation, key=lambda k: learned.validation[k])
+    if best == (st.n, st.m, st.d):
+        return None
+    sim = ModelStructure(
+        n_outputs=st.n_outputs,
+        n_inputs=st.n_inputs,
+        n=best[0],
+        m=best[1],
+        d=best[2],
+        comp_delay=st.comp_delay,
+        regulated=st.regulated,
+    )
+    depths = [c.depth_mm for c in learned.cuts]
+    deep = max(range(len(depths)), key=lambda i: abs(depths[i] - depths[0]))
+    thetas = [fit_records(sim, [(learned.cuts[i].y, learned.cuts[i].u)]).theta for i in (0, deep)]
+    return {
+        "n": best[0],
+        "m": best[1],
+        "d": best[2],
+        "thetas": [[[float(f"{v:.6g}") for v in row] for row in th] for th in thetas],
+    }
 
 
 def _template_structure():
@@ -356,6 +426,12 @@ def _commission(
     noise_n = float(learned.fits[0].rms_error[reg] * cfg.measurement.outputs[reg].scale)
     out = merge_learned(raw, learned.model_block(cfg), noise_n, learned.commission_block()["learned_thetas"])
     out["estimator"] = {**(out.get("estimator") or {}), **learned.estimator}
+    com = dict(out.get("commission") or {})
+    com.pop("simulation_model", None)
+    sim = simulation_model(learned)
+    if sim is not None:
+        com["simulation_model"] = sim
+    out["commission"] = com
     control = out["control"]
     designs: dict[Any, Any] = {}
     todo = sorted(control.get("pole_cases") or {}) or [None]
@@ -404,10 +480,10 @@ def tune(raw: dict[str, Any], *, cases: list[int] | None = None) -> tuple[dict[s
         others = sorted((k for k in learned.validation if k != chosen), key=lambda k: learned.validation[k])
         for alt in others[:STRUCTURE_FALLBACKS]:
             trial = run_learning(cfg, candidates=(alt,))
+            trial.validation = learned.validation  # every structure's hold-out error, as learned
             alt_out, alt_designs = _commission(raw, trial, cfg, cases)
             # Another structure (a worse hold-out error) is taken only with designs that meet every check.
             if all(d["accepted"] for d in alt_designs.values()):
-                trial.validation = learned.validation
                 trial.choice_reason = (
                     f"n={alt[0]}, m={alt[1]}, d={alt[2]}, next by hold-out error "
                     f"({learned.validation[alt]:.4g}): the hold-out choice had no robust design "

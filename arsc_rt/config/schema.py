@@ -444,6 +444,16 @@ class RunSection(Strict):
     max_time_s: PositiveFloat = 600.0
 
 
+class SimulationModel(Strict):
+    """A learned model of another structure than ``model`` (n, m, d), fitted to the first and the
+    deepest learning cut: the plant of the automatic design's simulation checks."""
+
+    n: Annotated[int, Field(ge=1, le=8)]
+    m: Annotated[int, Field(ge=0, le=8)]
+    d: Annotated[int, Field(ge=1, le=8)]
+    thetas: list[list[list[float]]] = Field(min_length=2, max_length=2)
+
+
 class CommissionSection(Strict):
     """The learning cut and the automatic robust design (``arsc-rt learn``, ``design --auto``, ``tune``)."""
 
@@ -469,6 +479,10 @@ class CommissionSection(Strict):
     #: The full models fitted to the first and the deepest learning cut (written by ``arsc-rt
     #: learn``): the plant family the design's simulation checks run on. None = the model itself.
     learned_thetas: list[list[list[float]]] | None = None
+    #: The learning cuts' model with the best hold-out error, when that is another structure than
+    #: ``model`` (written by ``arsc-rt tune``): the design's simulation checks run on it, so that they
+    #: see what the design model leaves out. None = ``learned_thetas``.
+    simulation_model: SimulationModel | None = None
 
 
 class JobConfig(Strict):

@@ -135,6 +135,12 @@ class DesignSpec:
     #: drive's reach (a test of the regulation near the limit). False: keep the job's set point
     #: there, as the job does (the drive sits at its limit, out of reach, not saturated).
     ends_near_reach: bool = True
+    #: The plant the simulation checks run on, when it is another structure than the design's: the
+    #: most faithful learned model (the best hold-out error), fitted at λ = 0 and λ = 1 like
+    #: ``plant_thetas``. The controller keeps the design structure; the simulation then also
+    #: shows what the design model leaves out. None = ``plant_thetas`` (or the design model).
+    sim_structure: ModelStructure | None = None
+    sim_thetas: tuple[np.ndarray, np.ndarray] | None = None
 
     def row_directions(self) -> list[np.ndarray | None]:
         """Per output, the direction that λ moves (the regulated row's is ``direction``)."""
@@ -151,6 +157,17 @@ class DesignSpec:
             return self.theta_at(lam)
         a, b = self.plant_thetas
         return np.asarray(a, dtype=float) + lam * (np.asarray(b, dtype=float) - np.asarray(a, dtype=float))
+
+    def sim_plant(self) -> ModelStructure:
+        """The structure of the simulation checks' plant (see ``sim_structure``)."""
+        return self.sim_structure if self.sim_thetas is not None and self.sim_structure is not None else self.structure
+
+    def sim_at(self, lam: float) -> np.ndarray:
+        """The simulation checks' plant at λ, in :meth:`sim_plant`'s structure."""
+        if self.sim_thetas is None or self.sim_structure is None:
+            return self.plant_at(lam)
+        a, b = (np.asarray(v, dtype=float) for v in self.sim_thetas)
+        return a + lam * (b - a)
 
     def theta_at(self, lam: float) -> np.ndarray:
         th = np.array(self.theta0, dtype=float)
@@ -284,9 +301,9 @@ def _interp_gains(cand: Candidate, lam: float) -> np.ndarray:
     return (1 - w) * G[j] + w * G[j + 1]
 
 
-def _steady_output(spec: DesignSpec, th: np.ndarray, u: float) -> np.ndarray:
-    """Steady state of the ARMA model for a constant input."""
-    st = spec.structure
+def _steady_output(spec: DesignSpec, th: np.ndarray, u: float, st: ModelStructure | None = None) -> np.ndarray:
+    """Steady state of the ARMA model (of structure ``st``, default the design's) for a constant input."""
+    st = st or spec.structure
     a = st.n_outputs
     A = sum(th[:, k * a : (k + 1) * a] for k in range(st.n))
     B = th[:, st.n * a :].sum(axis=1)
@@ -344,13 +361,14 @@ def simulate_design(
     from .errors import GainRejectedError
 
     st = spec.structure
+    pst = spec.sim_plant()
     reg = st.regulated[0]
-    th = spec.plant_at(float(lam_path[0]))
+    th = spec.sim_at(float(lam_path[0]))
     # The loop takes over as the force builds up at entry: from the entry feed, or from the
     # feed that gives a third of the set point if the entry feed would give more.
-    y = _steady_output(spec, th, spec.u_entry)
+    y = _steady_output(spec, th, spec.u_entry, pst)
     u0 = spec.u_entry * min(1.0, spec.y_ref / (3.0 * y[reg])) if y[reg] > 0 else spec.u_entry
-    y = _steady_output(spec, th, u0)
+    y = _steady_output(spec, th, u0, pst)
     dirs: list[Any] = [None if d is None else [d] for d in spec.row_directions()]
     try:
         servo = AdaptiveServo(
@@ -370,8 +388,8 @@ def simulate_design(
         )
     except GainRejectedError:
         return _failed_run()
-    regr = Regressor(st)
-    for _ in range(st.history_ticks + 1):
+    regr = Regressor(pst)
+    for _ in range(max(st.history_ticks, pst.history_ticks) + 1):
         regr.push(y, [u0])
         servo.regressor.push(y, [u0])
     servo.bumpless_start(y, [u0])
@@ -382,7 +400,7 @@ def simulate_design(
     rng = np.random.default_rng(noise_seed)
     # Where the drive cannot reach the set point, the scenario regulates at 85 % of its reach.
     reach = min(
-        float(_steady_output(spec, spec.plant_at(float(lam)), spec.u_max)[reg])
+        float(_steady_output(spec, spec.sim_at(float(lam)), spec.u_max, pst)[reg])
         for lam in (lam_path.min(), lam_path.max())
     )
     ref = min(spec.y_ref, 0.85 * reach) if reach > 0 and near_reach else spec.y_ref
@@ -435,7 +453,7 @@ def simulate_design(
         u_seq[t] = u
         regr.push(y, [ua])
         ua = u
-        th = spec.plant_at(float(lam_path[min(t + 1, T - 1)]))
+        th = spec.sim_at(float(lam_path[min(t + 1, T - 1)]))
         y = th @ regr.phi()
         y[reg] += spec.noise_sd * float(rng.standard_normal())
         if not np.all(np.isfinite(y)) or abs(y[reg]) > 1e3:
@@ -471,11 +489,11 @@ def _settling_periods(poles: Sequence[complex]) -> int:
 
 def _plant_periods(spec: DesignSpec) -> int:
     """Periods the learned plant takes to settle to 2 % on its own (its slowest pole over the range)."""
-    st = spec.structure
+    st = spec.sim_plant()
     a, n = st.n_outputs, st.n
     rho = 0.0
     for lam in (spec.lam_range[0], 0.0, spec.lam_range[1]):
-        th = spec.plant_at(lam)
+        th = spec.sim_at(lam)
         comp = np.zeros((a * n, a * n))
         comp[:a, :] = th[:, : a * n]
         comp[a:, :-a] = np.eye(a * (n - 1))
@@ -570,7 +588,12 @@ def _sim_checks(
         need = (
             spec.u_entry
             * spec.y_ref
-            / max(float(_steady_output(spec, spec.plant_at(0.0), spec.u_entry)[spec.structure.regulated[0]]), 1e-9)
+            / max(
+                float(
+                    _steady_output(spec, spec.sim_at(0.0), spec.u_entry, spec.sim_plant())[spec.structure.regulated[0]]
+                ),
+                1e-9,
+            )
         )
         per["4"] = simulate_design(
             spec,

@@ -12,14 +12,18 @@ from arsc_rt.config import load_job
 from tests.conftest import CUTTING
 
 
-@pytest.fixture(scope="module")
-def spec_and_fixed():
+def _case(case: int):
     from arsc_rt.design import design_spec
 
-    cfg, _ = load_job(CUTTING, ["control.pole_case=1"])
+    cfg, _ = load_job(CUTTING, [f"control.pole_case={case}"])
     s = cfg.control.structure
     fixed = (s.G0[0][1], s.G0[1][1], s.G1[0][1], s.G2[0][0], s.Ke[0][0], s.Ke[0][1])
     return design_spec(cfg), tuple(float(v) for v in fixed)
+
+
+@pytest.fixture(scope="module")
+def spec_and_fixed():
+    return _case(1)
 
 
 def test_every_row_moves_with_the_process_gain(spec_and_fixed):
@@ -60,12 +64,12 @@ def test_a_depth_step_is_judged_against_the_same_design_with_the_exact_model(spe
     assert _evaluate(replace(tight, check_step_peak=False), fixed, spec.poles).feasible
 
 
-def test_saturation_in_a_depth_step_is_judged_against_the_exact_model_s(spec_and_fixed, monkeypatch):
+def test_saturation_in_a_depth_step_is_judged_against_the_exact_model_s(monkeypatch):
     """The 2× step's saturated share counts beyond the same design's with the exact model (same noise)."""
     from arsc_rt.control import tuning
     from arsc_rt.control.tuning import _evaluate, _scenarios, simulate_design
 
-    spec, fixed = spec_and_fixed
+    spec, fixed = _case(3)
     ok = _evaluate(spec, fixed, spec.poles)
     sat = ok.sim["step_sat"]
     assert 0.0 < sat <= tuning.STEP_SAT_BOUND and ok.sim["swing"] == 0.0 and ok.sim["latched"] == 0.0
@@ -170,3 +174,27 @@ def test_a_design_that_swings_between_the_limits_after_a_depth_step_is_refused(s
     assert c.per_scenario["0"]["swing"] == 0.0 and c.per_scenario["0"]["sat"] <= 0.02
     exact = simulate_design(spec, c, _scenarios(spec)[1], entry_ramp_s=4.0, noise_seed=spec.seed + 17, oracle=True)
     assert exact["swing"] > 0.02
+
+
+def test_the_simulation_checks_run_on_the_learning_s_most_faithful_model(spec_and_fixed):
+    """The design model is the smallest structure near the best hold-out error; the simulated plant is the best."""
+    from arsc_rt.design import design_spec
+    from arsc_rt.errors import ConfigError
+
+    spec, _ = spec_and_fixed
+    cfg, _ = load_job(CUTTING, ["control.pole_case=1"])
+    sm = cfg.commission.simulation_model
+    assert sm is not None and (sm.n, sm.m, sm.d) != (cfg.model.n, cfg.model.m, cfg.model.d)
+    sim = spec.sim_plant()
+    assert (sim.n, sim.m, sim.d) == (sm.n, sm.m, sm.d) and sim.n_params > spec.structure.n_params
+    np.testing.assert_allclose(spec.sim_at(0.0), sm.thetas[0])
+    np.testing.assert_allclose(spec.sim_at(1.0), sm.thetas[1])
+    np.testing.assert_allclose(spec.sim_at(0.5), 0.5 * (np.array(sm.thetas[0]) + np.array(sm.thetas[1])))
+    # Without it the checks run on the design model's own family.
+    bare = replace(spec, sim_structure=None, sim_thetas=None)
+    assert bare.sim_plant() == spec.structure
+    np.testing.assert_allclose(bare.sim_at(1.0), spec.plant_at(1.0))
+    # A block that does not fit its structure is a config error naming the key.
+    bad, _ = load_job(CUTTING, ["control.pole_case=1", f"commission.simulation_model.n={sm.n + 1}"])
+    with pytest.raises(ConfigError, match="commission.simulation_model.thetas"):
+        design_spec(bad)
