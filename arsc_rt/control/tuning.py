@@ -17,10 +17,17 @@ A candidate set of fixed entries is **feasible** when, over the declared process
 3. the loop stays stable when the true process gain is off by the declared parameter
    uncertainty (:func:`~arsc_rt.control.checks.robust_radius` < 1), and when every other
    parameter is off by that much (random sign patterns);
-4. a simulation of the learned model with the drive's saturation, noise at the learned level
-   and the process gain moving over its range shows no limit cycle (saturated ≤ 2 % of the
-   regulated time) and a bounded noise gain (the drive's noise motion ≤ 5 %
-   of its range, or ≤ 5× the force noise relative to the set point on a noisier plant).
+4. a simulation with the drive's saturation, noise at the learned level and the process gain
+   moving over its range (the plant: the learning's most faithful model, ``sim_structure``, or
+   the learned family) shows no limit cycle and a bounded noise gain (the drive's noise motion
+   ≤ 5 % of its range, or ≤ 5× the force noise relative to the set point on a noisier plant).
+   A limit cycle is, in any scenario, the drive swinging from one limit to the other within the
+   loop's response time, or held at a limit with the force on the wrong side of the set point for
+   longer than that (a latch); in the job and at the held range ends, more than 2 % of the
+   regulated time at a limit (touches of the upper limit where a range end is regulated near the
+   drive's reach excepted); in a 2× depth step, saturated more than 15 % of the regulated time
+   beyond what the same design is with the exact model. The step's peak must stay under 90 % of the hard limit or within 1.25× the
+   exact-model run's overshoot: the force of a step arrives before any feed change can act.
 
 Among feasible candidates the one with the smallest simulated tracking cost wins.
 Everything is deterministic (seeded).
@@ -340,7 +347,8 @@ def simulate_design(
     """The learned model in closed loop with the on-line ARSC of this design.
 
     The plant is the learned model at ``lam_path[t]`` (the process gain moving over its
-    range), with the drive's limits and force noise at the learned level. The controller is
+    range; :meth:`DesignSpec.sim_at`, of the structure :meth:`DesignSpec.sim_plant`), with the
+    drive's limits and force noise at the learned level. The controller is
     the very :class:`~arsc_rt.control.AdaptiveServo` the runtime uses: RLS along the adaptation
     direction, gains re-placed every period and judged by the acceptance policy. The run
     starts as the job does, with the reference ramped over ``entry_ramp_s``. With ``clamp`` a
