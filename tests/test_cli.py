@@ -72,7 +72,8 @@ def test_compare_prints_one_table(cli):
     assert proc.stderr == ""  # the table alone: the runs' events are not logged
     lines = proc.stdout.splitlines()
     assert lines[1].split()[:3] == ["controller", "err", "max"]
-    assert sum(1 for line in lines if "FINALIZED" in line or "FAULT" in line) == 6
+    # One row per controller, each ending in its final state (the notes below may name a FAULT too).
+    assert sum(1 for line in lines if line.endswith("FINALIZED") or line.endswith(")") and " FAULT (" in line) == 6
     assert any(line.startswith("ARSC, commissioned by learn") for line in lines)
 
 
