@@ -226,23 +226,30 @@ def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSp
     )
 
 
+#: The learning's tolerance on the hold-out error (``select_structure``): a structure within it of
+#: the best fits as faithfully.
+HOLDOUT_TOLERANCE = 0.05
+
+
 def simulation_model(learned: Any) -> dict[str, Any] | None:
     """The most faithful model of the learning cuts, for the design's simulation checks.
 
-    The design structure is the smallest within a tolerance of the best hold-out error (a
-    controller model must earn its parameters); the simulation plant is the structure with the
-    best hold-out error itself, fitted on the same cuts (the first and the deepest depth, like the
-    design's plant family), so that the checks also see the dynamics the design model leaves out.
-    The ``commission.simulation_model`` block; None when that is the design structure, or with a
-    single cut.
+    The hold-out choice is the smallest structure within :data:`HOLDOUT_TOLERANCE` of the best
+    hold-out error: its fits are as faithful as the best one's, and the design's own plant family
+    (``learned_thetas``) serves. A fallback structure (``tune``, where the hold-out choice has no
+    design) fits worse; then the simulation plant is the structure with the best hold-out error,
+    fitted on the same cuts (the first and the deepest depth, like the design's plant family), so
+    that the checks see the dynamics the design model leaves out. The ``commission.simulation_model``
+    block; None when the design structure is within the tolerance, or with a single cut.
     """
     from arsc_rt.control import ModelStructure, fit_records
 
     st = learned.structure
-    if len(learned.cuts) < 2 or not learned.validation:
+    own = learned.validation.get((st.n, st.m, st.d)) if learned.validation else None
+    if len(learned.cuts) < 2 or own is None:
         return None
     best = min(learned.validation, key=lambda k: learned.validation[k])
-    if best == (st.n, st.m, st.d):
+    if own <= (1.0 + HOLDOUT_TOLERANCE) * learned.validation[best]:
         return None
     sim = ModelStructure(
         n_outputs=st.n_outputs,

@@ -20,7 +20,7 @@
 #    model; soft entry chosen from the simulated entry peak);
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes; the nearest feasible design
 #    moves the poles of case 1: radii × 1.5, angles × 1 (no robust design at the requested poles: limit cycle under
-#    saturation: the drive swings from one limit to the other within the loop's response time, 13% of the regulated
+#    saturation: the drive swings from one limit to the other within the loop's response time, 7% of the regulated
 #    time in a simulation of the learned model (a 2× depth step)); case 3: radii × 1, angles × 0.7 (no robust design
 #    at the requested poles: latched under saturation: the drive is held at a limit with the force on the wrong side
 #    of the set point, longer than the loop responds, 100% of the regulated time in a simulation of the learned model
@@ -66,18 +66,18 @@ control:
       - {r: 0.315, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, -0.097499]
-        - [0.0, -0.281804]
+        - [g01, 0.371764]
+        - [0.0, -0.383844]
         control.structure.G1: &id002
-        - [g11, 3.772913]
+        - [g11, 2.719052]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [0.235195]
+        - [0.037984]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [0.162029, 0.958849]
+        - [0.065333, 1.518181]
         control.structure.Kn: &id006
         - [k]
         setpoint.entry_ramp_s: 4.0
@@ -181,12 +181,3 @@ commission:
     - [-0.278672, 0.507417, 0.249653, 0.193612]
   - - [0.335341, 0.542511, 0.0637265, 0.118201]
     - [-0.256522, 0.359264, 0.240068, 0.170224]
-  simulation_model:
-    n: 2
-    m: 1
-    d: 1
-    thetas:
-    - - [0.0404863, 0.166491, 0.191456, 0.0247671, 0.0129657, 0.0172364]
-      - [-0.0516612, 0.479656, -0.108999, -0.0128845, 0.249466, 0.197809]
-    - - [0.0305238, 0.743915, 0.152476, 0.0985743, 0.0642525, 0.0891264]
-      - [-0.0551366, 0.218294, -0.10379, -0.0583815, 0.239873, 0.191566]

@@ -176,25 +176,69 @@ def test_a_design_that_swings_between_the_limits_after_a_depth_step_is_refused(s
     assert exact["swing"] > 0.02
 
 
-def test_the_simulation_checks_run_on_the_learning_s_most_faithful_model(spec_and_fixed):
-    """The design model is the smallest structure near the best hold-out error; the simulated plant is the best."""
+def test_the_simulation_checks_run_on_the_given_plant_structure(spec_and_fixed):
+    """The design model embedded in a bigger structure (zero second lag) is the same plant: the same runs."""
+    from arsc_rt.control import ModelStructure
+    from arsc_rt.control.tuning import _evaluate
+
+    spec, fixed = spec_and_fixed
+    st = spec.structure
+    big = ModelStructure(
+        n_outputs=st.n_outputs,
+        n_inputs=st.n_inputs,
+        n=st.n + 1,
+        m=st.m,
+        d=st.d,
+        comp_delay=st.comp_delay,
+        regulated=st.regulated,
+    )
+    a = st.n_outputs
+
+    def embed(th):
+        return np.hstack([th[:, : a * st.n], np.zeros((a, a)), th[:, a * st.n :]])
+
+    sim = replace(spec, sim_structure=big, sim_thetas=(embed(spec.plant_at(0.0)), embed(spec.plant_at(1.0))))
+    assert sim.sim_plant() is big and spec.sim_plant() is st
+    np.testing.assert_allclose(sim.sim_at(0.5), embed(spec.plant_at(0.5)))
+    same, base = _evaluate(sim, fixed, spec.poles), _evaluate(spec, fixed, spec.poles)
+    for k in ("0", "1", "2", "3", "4"):
+        for key, v in base.per_scenario[k].items():
+            assert same.per_scenario[k][key] == pytest.approx(v, rel=1e-6, abs=1e-9), (k, key)
+    # A plant with more lag than the design model is another plant: the simulated runs differ.
+    slow = embed(spec.plant_at(0.0)), embed(spec.plant_at(1.0))
+    for th in slow:
+        th[:, a : 2 * a] = 0.1 * th[:, :a]
+    other = _evaluate(replace(spec, sim_structure=big, sim_thetas=slow), fixed, spec.poles)
+    assert other.per_scenario["0"]["rms"] != pytest.approx(base.per_scenario["0"]["rms"], rel=1e-3)
+
+
+def test_the_simulation_plant_is_the_best_hold_out_fit_only_for_a_worse_fitting_structure():
+    """The hold-out choice fits within the tolerance of the best: its own family serves. A fallback does not."""
+    from types import SimpleNamespace
+
+    from arsc_rt.control import ModelStructure
+    from arsc_rt.design import HOLDOUT_TOLERANCE, simulation_model
+
+    rng = np.random.default_rng(4)
+    cuts = [
+        SimpleNamespace(depth_mm=d, y=rng.standard_normal((120, 2)), u=rng.standard_normal((120, 1)))
+        for d in (0.2, 1.0)
+    ]
+    st = ModelStructure(n_outputs=2, n_inputs=1, n=1, m=1, d=1, comp_delay=1, regulated=(0,))
+    val = {(1, 1, 1): 0.10, (2, 1, 1): 0.10 / (1.0 + HOLDOUT_TOLERANCE) + 1e-6, (2, 0, 1): 0.3}
+    assert simulation_model(SimpleNamespace(structure=st, validation=val, cuts=cuts)) is None
+    fallback = ModelStructure(n_outputs=2, n_inputs=1, n=2, m=0, d=1, comp_delay=1, regulated=(0,))
+    sm = simulation_model(SimpleNamespace(structure=fallback, validation=val, cuts=cuts))
+    assert (sm["n"], sm["m"], sm["d"]) == (2, 1, 1)
+    assert np.shape(sm["thetas"]) == (2, 2, 6)
+    assert simulation_model(SimpleNamespace(structure=fallback, validation=val, cuts=cuts[:1])) is None
+
+
+def test_a_simulation_model_that_does_not_fit_its_structure_is_a_config_error():
     from arsc_rt.design import design_spec
     from arsc_rt.errors import ConfigError
 
-    spec, _ = spec_and_fixed
-    cfg, _ = load_job(CUTTING, ["control.pole_case=1"])
-    sm = cfg.commission.simulation_model
-    assert sm is not None and (sm.n, sm.m, sm.d) != (cfg.model.n, cfg.model.m, cfg.model.d)
-    sim = spec.sim_plant()
-    assert (sim.n, sim.m, sim.d) == (sm.n, sm.m, sm.d) and sim.n_params > spec.structure.n_params
-    np.testing.assert_allclose(spec.sim_at(0.0), sm.thetas[0])
-    np.testing.assert_allclose(spec.sim_at(1.0), sm.thetas[1])
-    np.testing.assert_allclose(spec.sim_at(0.5), 0.5 * (np.array(sm.thetas[0]) + np.array(sm.thetas[1])))
-    # Without it the checks run on the design model's own family.
-    bare = replace(spec, sim_structure=None, sim_thetas=None)
-    assert bare.sim_plant() == spec.structure
-    np.testing.assert_allclose(bare.sim_at(1.0), spec.plant_at(1.0))
-    # A block that does not fit its structure is a config error naming the key.
-    bad, _ = load_job(CUTTING, ["control.pole_case=1", f"commission.simulation_model.n={sm.n + 1}"])
+    block = '{"n": 2, "m": 1, "d": 1, "thetas": [[[0.1, 0.2, 0.3, 0.4]], [[0.1, 0.2, 0.3, 0.4]]]}'
+    bad, _ = load_job(CUTTING, ["control.pole_case=1", f"commission.simulation_model={block}"])
     with pytest.raises(ConfigError, match="commission.simulation_model.thetas"):
         design_spec(bad)
