@@ -4,7 +4,8 @@ For every member: ``arsc-rt tune`` (learning cuts on that plant, automatic robus
 pole case 1), then the job with ARSC and with the frozen-time oracle (same structure and
 poles, the true model). Prints one table; the acceptance columns are FINALIZED, the drive
 saturated ≤ 5 % of closed-loop time (unless the oracle saturates too) and rms ≤ 2× the
-oracle's. Run: ``.venv/bin/python bench/bench_family.py [--quick]``.
+oracle's. Run: ``.venv/bin/python bench/bench_family.py [--quick] [--seeds 1 2 5] [--only WORD…]
+[--extra | --others]``.
 """
 
 from __future__ import annotations
@@ -71,6 +72,27 @@ EXTRA: list[tuple[str, list[str]]] = [
 ]
 
 
+#: Other members of the family, each at one noise seed (not a seed of the table), run with
+#: ``--others``: what a reviewer would try next.
+OTHERS: list[tuple[str, list[str], int]] = [
+    ("coefficient 2x", ["sim.cutting.coefficient=0.5"], 3),
+    ("coefficient 1.5x, noise 2 %", ["sim.cutting.coefficient=0.375", "sim.noise_pct=2"], 4),
+    ("time constants 1.5x", ["sim.servo.time_constant_s=0.375", "sim.cutting.time_constant_s=0.3"], 3),
+    ("spindle 450 rpm, noise 4 %", ["job.spindle_rpm=450", "sim.noise_pct=4"], 7),
+    ("set point 200 N", ["setpoint.value=200"], 4),
+    ("set point 120 N, coefficient 0.75x", ["setpoint.value=120", "sim.cutting.coefficient=0.1875"], 3),
+    ("Tv 2x only", ["sim.servo.time_constant_s=0.5"], 6),
+    (
+        "depth 0.5/1.0 mm steps",
+        [
+            "sim.depth_profile=[[0,0.5],[400,0.5],[400.5,1.0],[800,1.0],[800.5,0.5],[1000,0.5]]",
+            "commission.depths_mm=[0.5,1.0]",
+        ],
+        3,
+    ),
+]
+
+
 def row(label: str, overrides: list[str], seed: int = 1) -> dict:
     from arsc_rt.commission import commission_and_run
 
@@ -120,24 +142,27 @@ def main() -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
     p.add_argument("--only", nargs="+", default=None, help="members whose label contains one of these words")
     p.add_argument("--extra", action="store_true", help="the members off the table instead")
+    p.add_argument("--others", action="store_true", help="other members, each at its own seed (--seeds ignored)")
     args = p.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL))
     members = EXTRA if args.extra else MEMBERS[:8] if args.quick else MEMBERS
+    runs = [(label, ov, seed) for label, ov in members for seed in args.seeds]
+    if args.others:
+        runs = list(OTHERS)
     if args.only:
-        members = [m for m in members if any(w in m[0] for w in args.only)]
+        runs = [r for r in runs if any(w in r[0] for w in args.only)]
     head = "max %  rms % entry%  sat%  state"
     print(f"{'member (pole case 1)':<44} sd | {'ARSC commissioned by learn':^33} | {'frozen-time oracle':^33} | ratio")
     print(f"{'':<44}    | {head} | {head} |  rms")
     passed = 0
     total = 0
     tuned = 0
-    for label, ov in members:
-        for seed in args.seeds:
-            r = row(label, ov, seed)
-            total += 1
-            passed += r["ok"]
-            tuned += r["design"]["accepted"]
-            print(fmt(r), flush=True)
+    for label, ov, seed in runs:
+        r = row(label, ov, seed)
+        total += 1
+        passed += r["ok"]
+        tuned += r["design"]["accepted"]
+        print(fmt(r), flush=True)
     print(f"{passed}/{total} members meet FINALIZED, saturation <= 5 % (or oracle saturates too), rms <= 2x oracle")
     print(f"{tuned}/{total} designs accepted (`arsc-rt tune` exits 0)")
     return 0
