@@ -136,6 +136,7 @@ def auto_job(
     conf = rep["config"]
     out["control"]["structure"] = conf["control.structure"]
     out.setdefault("setpoint", {})["entry_ramp_s"] = conf["setpoint.entry_ramp_s"]
+    out["control"].setdefault("acceptance", {})["max_condition"] = conf["control.acceptance.max_condition"]
     out["control"]["poles"] = conf["poles"]
     out["control"].pop("pole_case", None)
     out["control"].pop("pole_cases", None)

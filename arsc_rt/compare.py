@@ -57,6 +57,8 @@ def commissioned(cfg: JobConfig) -> JobConfig:
     from arsc_rt.design import tune
 
     raw = cfg.model_dump(mode="json")
+    # The design writes its own on-line condition bound; the preset's belongs to its own design.
+    raw["control"]["acceptance"].pop("max_condition", None)
     case = cfg.control.pole_case if cfg.control.poles is None else None
     if case is not None:
         # Only the selected case's poles; its design settings are made anew.

@@ -300,7 +300,7 @@ def auto_design(cfg: JobConfig, poles: list[complex] | None = None) -> dict[str,
     ``report["config"]`` holds the settings to write into the job: the gain structure with
     its fixed entries, the poles (padded with the fixed modes at z = 0) and the soft entry.
     """
-    from arsc_rt.control.tuning import FIXED_NAMES, gain_structure_for, robust_design
+    from arsc_rt.control.tuning import FIXED_NAMES, gain_structure_for, online_policy, robust_design
 
     spec = design_spec(cfg, poles)
     res = robust_design(spec)
@@ -317,6 +317,7 @@ def auto_design(cfg: JobConfig, poles: list[complex] | None = None) -> dict[str,
             # None where the candidate failed an earlier check (JSON has no infinity).
             "depth_step_radius": round(float(c.step_radius), 6) if np.isfinite(c.step_radius) else None,
             "max_abs_gain": round(float(c.max_gain), 6),
+            "max_condition": float(f"{c.max_condition:.4g}") if np.isfinite(c.max_condition) else None,
             "simulated": {k: round(float(v), 6) for k, v in c.sim.items()},
             "entry_ramp_s": c.entry_ramp_s,
         }
@@ -325,6 +326,8 @@ def auto_design(cfg: JobConfig, poles: list[complex] | None = None) -> dict[str,
         "control.structure": gain_structure_for([round(v, 6) for v in best.fixed]),
         "poles": _pole_specs(best.poles),
         "setpoint.entry_ramp_s": float(best.entry_ramp_s),
+        # The on-line bound on a solve's condition: beyond what the design saw over the range.
+        "control.acceptance.max_condition": float(online_policy(spec, best).max_condition),
     }
     return {
         "job": cfg.job.name,
@@ -451,10 +454,12 @@ def _commission(
         conf = rep["config"]
         settings = {f"control.structure.{k}": v for k, v in conf["control.structure"].items()}
         settings["setpoint.entry_ramp_s"] = conf["setpoint.entry_ramp_s"]
+        settings["control.acceptance.max_condition"] = conf["control.acceptance.max_condition"]
         if case is not None:
             control["pole_cases"][case] = {"poles": conf["poles"], "set": settings}
         else:
             control["poles"] = conf["poles"]
+            control.setdefault("acceptance", {})["max_condition"] = conf["control.acceptance.max_condition"]
     first = control.get("pole_case") if control.get("poles") is None else None
     base = designs.get(first) or next(iter(designs.values()))
     control["structure"] = base["config"]["control.structure"]

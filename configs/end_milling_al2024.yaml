@@ -21,10 +21,12 @@
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes; the nearest feasible design
 #    moves the poles of case 1: radii × 1.5, angles × 1 (no robust design at the requested poles: limit cycle under
 #    saturation: the drive swings from one limit to the other within the loop's response time, 7% of the regulated
-#    time in a simulation of the learned model (a 2× depth step)); case 3: radii × 1, angles × 0.7 (no robust design
-#    at the requested poles: latched under saturation: the drive is held at a limit with the force on the wrong side
-#    of the set point, longer than the loop responds, 100% of the regulated time in a simulation of the learned model
-#    (the soft end of the range held)).
+#    time in a simulation of the learned model (a 2× depth step)); case 3: radii × 1.2, angles × 0.7 (no robust
+#    design at the requested poles: latched under saturation: the drive is held at a limit with the force on the
+#    wrong side of the set point, longer than the loop responds, 100% of the regulated time in a simulation of the
+#    learned model (the soft end of the range held)); case 4: radii × 1.2, angles × 0.7 (no robust design at the
+#    requested poles: limit cycle under saturation: the drive is saturated 2% of the regulated time in a simulation
+#    of the learned model).
 # Learning: 0.2 mm: R² 0.9992/1.0000, whiteness 0.396 (5 % bound 0.148); 1.0 mm: R² 0.9993/0.9999, whiteness 0.33 (5
 #    % bound 0.148)
 job: {name: end_milling_al2024, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300, path_length_mm: 1000}
@@ -81,6 +83,7 @@ control:
         control.structure.Kn: &id006
         - [k]
         setpoint.entry_ramp_s: 4.0
+        control.acceptance.max_condition: 16600.0
     2:
       poles:
       - {r: 0.0, times: 3}
@@ -102,48 +105,51 @@ control:
         control.structure.Kn:
         - [k]
         setpoint.entry_ramp_s: 2.0
+        control.acceptance.max_condition: 3120.0
     3:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.2, deg: 48.16, times: 3}
+      - {r: 0.24, deg: 48.16, times: 3}
       set:
         control.structure.G0:
-        - [g01, 3.133192]
-        - [0.0, -0.270014]
+        - [g01, 1.984565]
+        - [0.0, -0.410855]
         control.structure.G1:
-        - [g11, -2.856496]
+        - [g11, -1.94506]
         - [0.0, g13]
         control.structure.G2:
-        - [-2.019095]
+        - [-1.70724]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-1.400994, 0.645933]
+        - [-1.453181, 1.578771]
         control.structure.Kn:
         - [k]
         setpoint.entry_ramp_s: 4.0
+        control.acceptance.max_condition: 1850.0
     4:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.3, deg: 51.8, times: 3}
+      - {r: 0.36, deg: 36.26, times: 3}
       set:
         control.structure.G0:
-        - [g01, 1.770024]
-        - [0.0, -0.197516]
+        - [g01, 0.371764]
+        - [0.0, -0.383844]
         control.structure.G1:
-        - [g11, -3.029117]
+        - [g11, 2.719052]
         - [0.0, g13]
         control.structure.G2:
-        - [-2.187024]
+        - [0.037984]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-1.142932, 2.189816]
+        - [0.065333, 1.518181]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 2.0
+        setpoint.entry_ramp_s: 4.0
+        control.acceptance.max_condition: 25400.0
   structure:
     G0: *id001
     G1: *id002

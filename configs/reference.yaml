@@ -408,6 +408,11 @@ commission:                  # The learning cut and the automatic robust design 
   learned_thetas: null       # The models fitted to the first and the deepest learning cut (written
                              # by `learn`): the plant family the design's simulations run on.
                              # default: null
+  simulation_model: null     # The learning cuts' model with the best hold-out error, when the design
+                             # uses another structure (written by `tune`): the plant of the design's
+                             # simulation checks, so they see what the design model leaves out.
+                             # As a mapping: {n: 2, m: 1, d: 1, thetas: [θ at the first cut,
+                             # θ at the deepest cut]}. default: null
 
 # ------------------------------------------------------------------------------ shop
 # Shop-floor supervision (optional; see configs/tools/table.yaml and configs/tools_job.yaml):

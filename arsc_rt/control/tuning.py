@@ -24,10 +24,16 @@ A candidate set of fixed entries is **feasible** when, over the declared process
    A limit cycle is, in any scenario, the drive swinging from one limit to the other within the
    loop's response time, or held at a limit with the force on the wrong side of the set point for
    longer than that (a latch); in the job and at the held range ends, more than 2 % of the
-   regulated time at a limit (touches of the upper limit where a range end is regulated near the
-   drive's reach excepted); in a 2× depth step, saturated more than 15 % of the regulated time
-   beyond what the same design is with the exact model. The step's peak must stay under 90 % of the hard limit or within 1.25× the
-   exact-model run's overshoot: the force of a step arrives before any feed change can act.
+   regulated time at a limit; in a 2× depth step, saturated more than 15 % of the regulated time.
+   The step's peak must stay under 90 % of the hard limit. The gain solves' condition on line is
+   bounded at a few times the largest over the declared range (a near-singular point of the gain
+   map kicks the input).
+
+Two checks have a looser second form, used only where no design meets the first (see
+:func:`robust_design`): touches of the upper limit at a range end regulated near the drive's
+reach (noise at the reach) not counted; then also the 2× step judged against the same design with
+the exact model (saturation up to 15 % beyond it, overshoot within 1.25× its own): the force of a
+step arrives before any feed change can act. The design's note says which form it meets.
 
 Among feasible candidates the one with the smallest simulated tracking cost wins.
 Everything is deterministic (seeded).
@@ -37,7 +43,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -142,6 +148,14 @@ class DesignSpec:
     #: drive's reach (a test of the regulation near the limit). False: keep the job's set point
     #: there, as the job does (the drive sits at its limit, out of reach, not saturated).
     ends_near_reach: bool = True
+    #: Count the drive's touches of its upper limit at a held range end regulated near its reach
+    #: (noise at the reach, the loop stepping back off the limit) as saturation. The design keeps
+    #: them off where it can (a calmer loop); only where no design does are they not counted.
+    count_reach_touches: bool = True
+    #: Judge a 2× depth step that saturates or overshoots past the absolute bars against the same
+    #: design with the exact model (the step's force arrives before any feed change can act). The
+    #: design meets the absolute bars where it can; only where no design does is the yardstick used.
+    exact_yardstick: bool = False
     #: The plant the simulation checks run on, when it is another structure than the design's: the
     #: most faithful learned model (the best hold-out error), fitted at λ = 0 and λ = 1 like
     #: ``plant_thetas``. The controller keeps the design structure; the simulation then also
@@ -195,6 +209,8 @@ class Candidate:
     other_radius: float = math.inf
     max_gain: float = math.inf
     step_radius: float = math.inf
+    #: The largest Jacobian condition of the placements over the declared range (the design grid).
+    max_condition: float = math.inf
     cost: float = math.inf
     sim: dict[str, float] = field(default_factory=dict)
     gains: list[np.ndarray] = field(default_factory=list)
@@ -237,7 +253,7 @@ def _linear_checks(spec: DesignSpec, cand: Candidate) -> None:
     lams = _lam_grid(spec)
     warm = None
     gains: list[np.ndarray] = []
-    comp = rob = other = big = 0.0
+    comp = rob = other = big = cond = 0.0
     rng = np.random.default_rng(spec.seed)
     u = spec.parameter_uncertainty
     for lam in lams:
@@ -251,6 +267,7 @@ def _linear_checks(spec: DesignSpec, cand: Candidate) -> None:
         warm = k
         gains.append(k)
         big = max(big, float(np.abs(k).max()))
+        cond = max(cond, float(res.condition))
         comp = max(comp, compensator_radius(cl, k))
         rob = max(rob, robust_radius(cl, th, k, gain_range=u))
         for _ in range(2):
@@ -258,6 +275,7 @@ def _linear_checks(spec: DesignSpec, cand: Candidate) -> None:
             A = cl.assemble_theta(th * (1.0 + u * signs), k)
             other = max(other, float(np.abs(np.linalg.eigvals(A)).max()))
     cand.gains, cand.lams = gains, lams
+    cand.max_condition = cond
     cand.compensator_radius, cand.robust_radius, cand.other_radius, cand.max_gain = comp, rob, other, big
     if comp > spec.max_compensator_radius:
         cand.reason = (
@@ -456,7 +474,8 @@ def simulate_design(
             last_step = t
         if at_top or at_floor:
             side = 1 if at_top else -1
-            swing[t] = last_at[-side] is not None and t - last_at[-side] <= hold and t - last_step > hold
+            other = last_at[-side]
+            swing[t] = other is not None and t - other <= hold and t - last_step > hold
             last_at[side] = t
         u_seq[t] = u
         regr.push(y, [ua])
@@ -569,6 +588,22 @@ def _end_cycle_sat(run: dict[str, float]) -> float:
     return run["sat"] if run["floor"] > 0.0 else 0.0
 
 
+#: The on-line bound on a gain solve's Jacobian condition, over the largest the design saw across the
+#: declared range: a placement beyond it is near a singular point of the gain map (the gains of two
+#: nearby estimates differ by far more than the estimates do, and the input kicks), and the last
+#: good gains are kept there.
+CONDITION_MARGIN = 4.0
+
+
+def online_policy(spec: DesignSpec, cand: Candidate) -> AcceptancePolicy:
+    """The acceptance policy the design's loop runs with: the job's, with its condition bound at
+    :data:`CONDITION_MARGIN` × the largest condition over the declared range (if that is tighter)."""
+    if not math.isfinite(cand.max_condition) or cand.max_condition <= 0.0:
+        return spec.policy
+    bound = float(f"{CONDITION_MARGIN * cand.max_condition:.3g}")
+    return replace(spec.policy, max_condition=min(spec.policy.max_condition, bound))
+
+
 def _sim_checks(
     spec: DesignSpec,
     cand: Candidate,
@@ -579,6 +614,7 @@ def _sim_checks(
     """Scenario 0 is the job (entry at the learned start, the process gain ramping up and back),
     1 a doubling of the process gain, 2 and 3 the ends of the declared range held, 4 the job
     behind a supervisor feed limit that keeps the set point out of reach."""
+    spec = replace(spec, policy=online_policy(spec, cand))
     per: dict[str, dict[str, float]] = dict(previous or {})
     paths = _scenarios(spec)
     for i in (k for k in scenarios if k < len(paths)):
@@ -612,7 +648,7 @@ def _sim_checks(
             clamp=min(0.6 * need, spec.u_max),
         )
     job, step = per["0"], per["1"]
-    ends = [_end_cycle_sat(per[str(i)]) for i in (2, 3)]
+    ends = [_end_cycle_sat(per[str(i)]) if not spec.count_reach_touches else per[str(i)]["sat"] for i in (2, 3)]
     cand.sim = {
         "rms": job["rms"],
         "max": job["max"],
@@ -675,7 +711,7 @@ def _sim_checks(
         )
         return
     step_high = spec.check_step_peak and w["step_peak"] * spec.y_ref > 0.9 * spec.y_limit
-    if (step_high or w["step_sat"] > STEP_SAT_BOUND) and "1o" not in per:
+    if spec.exact_yardstick and (step_high or w["step_sat"] > STEP_SAT_BOUND) and "1o" not in per:
         # Beyond the absolute bars: what the same design does with the exact model on that step.
         per["1o"] = simulate_design(
             spec, cand, paths[1], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17, oracle=True
@@ -687,8 +723,12 @@ def _sim_checks(
         cand.feasible = False
         cand.reason = (
             f"limit cycle under saturation: the drive is saturated {w['step_sat']:.0%} of the regulated time "
-            f"in a simulated 2× depth step, {w.get('oracle_step_sat', 0.0):.0%} with the exact model "
-            f"(bound: {STEP_SAT_BOUND:.0%} more)"
+            f"in a simulated 2× depth step"
+        )
+        cand.reason += (
+            f", {w['oracle_step_sat']:.0%} with the exact model (bound: {STEP_SAT_BOUND:.0%} more)"
+            if "oracle_step_sat" in w
+            else f" (bound {STEP_SAT_BOUND:.0%})"
         )
         return
     allowed = 1.0 + STEP_PEAK_EXCESS * max(w.get("oracle_step_peak", 1.0) - 1.0, 0.0)
@@ -696,10 +736,13 @@ def _sim_checks(
         cand.feasible = False
         cand.reason = (
             f"a 2× depth step overshoots to {w['step_peak']:.2f}× the set point in a simulation of the "
-            f"learned model, beyond 90 % of the hard limit ({spec.y_limit / spec.y_ref:.2f}×) and "
-            f"{w['step_peak'] - 1.0:.2f}/{w.get('oracle_step_peak', 1.0) - 1.0:.2f} of the exact model's "
-            f"overshoot (bound ×{STEP_PEAK_EXCESS:g})"
+            f"learned model, beyond 90 % of the hard limit ({spec.y_limit / spec.y_ref:.2f}×)"
         )
+        if "oracle_step_peak" in w:
+            cand.reason += (
+                f" and {w['step_peak'] - 1.0:.2f}/{w['oracle_step_peak'] - 1.0:.2f} of the exact model's "
+                f"overshoot (bound ×{STEP_PEAK_EXCESS:g})"
+            )
         return
     noise_rel = spec.noise_sd / abs(spec.y_ref) if spec.y_ref else 0.0
     if w["u_noise"] > max(NOISE_MOTION_FLOOR, NOISE_GAIN_MAX * noise_rel):
@@ -753,6 +796,7 @@ def _choose_ramp(spec: DesignSpec, cand: Candidate, ramps: Sequence[float] = (0.
                 cand.fixed,
                 cand.poles,
                 compensator_radius=cand.compensator_radius,
+                max_condition=cand.max_condition,
                 robust_radius=cand.robust_radius,
                 other_radius=cand.other_radius,
                 max_gain=cand.max_gain,
@@ -888,6 +932,36 @@ def robust_design(
     if not seeds.feasible:
         head.append(f"the seeds' fixed gains (000 eq. 32) at the requested poles: {seeds.reason}")
     best, used, evaluated = _over_moves(spec, requested, moves, n_random, n_sim, notes)
+    # Two checks have a second, looser form, used only where no design meets the first one (the
+    # design meets the stricter form where it can: the calmer loop): a 2× depth step judged against
+    # the same design with the exact model, and the drive's touches of its top at a range end
+    # regulated near its reach (noise at the reach) not counted, alone and then with the step's.
+    # A loop that swings between the limits or latches is refused in every form.
+    step_note = (
+        "no design meets the absolute bars of a simulated 2× depth step ({why}); this one meets every "
+        "check with the step judged against the same design with the exact model"
+    )
+    touch_note = (
+        "no design keeps the drive off its upper limit at a range end regulated near its reach ({why}); "
+        "this one meets every check with those touches (noise at the reach) not counted"
+    )
+    tiers = (
+        (replace(spec, exact_yardstick=True), step_note),
+        (replace(spec, count_reach_touches=False), touch_note),
+        (
+            replace(spec, count_reach_touches=False, exact_yardstick=True),
+            touch_note + ", and the step judged against the same design with the exact model",
+        ),
+    )
+    for tier_spec, what in tiers if spec.count_reach_touches and not spec.exact_yardstick else ():
+        if best.feasible:
+            break
+        alt_notes: list[str] = []
+        alt, alt_used, n = _over_moves(tier_spec, requested, moves, n_random, n_sim, alt_notes)
+        evaluated += n
+        if alt.feasible:
+            notes = [what.format(why=best.reason), *alt_notes]
+            best, used = alt, alt_used
     notes = [n for n in head + notes if n]
     return DesignResult(
         best=best,

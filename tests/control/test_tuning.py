@@ -40,7 +40,8 @@ def test_a_depth_step_is_judged_against_the_same_design_with_the_exact_model(spe
     With a hard limit just above the design's simulated step peak, the design still passes: the same
     design with the exact model (gains placed for the plant of every period) overshoots nearly as far.
     A yardstick that grants no excess over that run refuses it, with the reason; so does the absolute
-    bar alone (the exact-model run is only the yardstick beyond it).
+    bar alone (the design's first form of the check: the exact-model run is only the yardstick of the
+    looser second form, beyond the absolute bar).
     """
     from arsc_rt.control import tuning
     from arsc_rt.control.tuning import _evaluate
@@ -52,7 +53,10 @@ def test_a_depth_step_is_judged_against_the_same_design_with_the_exact_model(spe
     peak = ok.sim["step_peak"]
     assert 1.0 < peak * spec.y_ref < 0.9 * spec.y_limit
     assert "1o" not in ok.per_scenario  # under the absolute bar: no exact-model run needed
-    tight = replace(spec, y_limit=peak * spec.y_ref / 0.95)
+    strict = replace(spec, y_limit=peak * spec.y_ref / 0.95)
+    refused = _evaluate(strict, fixed, spec.poles)
+    assert not refused.feasible and "2× depth step" in refused.reason and "1o" not in refused.per_scenario
+    tight = replace(strict, exact_yardstick=True)
     judged = _evaluate(tight, fixed, spec.poles)
     assert judged.feasible, judged.reason
     exact = judged.sim["oracle_step_peak"]
@@ -67,13 +71,15 @@ def test_a_depth_step_is_judged_against_the_same_design_with_the_exact_model(spe
 def test_saturation_in_a_depth_step_is_judged_against_the_exact_model_s(monkeypatch):
     """The 2× step's saturated share counts beyond the same design's with the exact model (same noise)."""
     from arsc_rt.control import tuning
-    from arsc_rt.control.tuning import _evaluate, _scenarios, simulate_design
+    from arsc_rt.control.tuning import _evaluate, _scenarios, online_policy, simulate_design
 
-    spec, fixed = _case(3)
+    spec, fixed = _case(4)
+    spec = replace(spec, exact_yardstick=True)
     ok = _evaluate(spec, fixed, spec.poles)
     sat = ok.sim["step_sat"]
     assert 0.0 < sat <= tuning.STEP_SAT_BOUND and ok.sim["swing"] == 0.0 and ok.sim["latched"] == 0.0
-    exact = simulate_design(spec, ok, _scenarios(spec)[1], entry_ramp_s=4.0, noise_seed=spec.seed + 17, oracle=True)
+    online = replace(spec, policy=online_policy(spec, ok))
+    exact = simulate_design(online, ok, _scenarios(spec)[1], entry_ramp_s=4.0, noise_seed=spec.seed + 17, oracle=True)
     excess = sat - exact["sat"]
     assert 0.0 < excess < sat / 1.5
     # A bound below the design's own share: the exact model's share excuses part of it ...
@@ -242,3 +248,20 @@ def test_a_simulation_model_that_does_not_fit_its_structure_is_a_config_error():
     bad, _ = load_job(CUTTING, ["control.pole_case=1", f"commission.simulation_model={block}"])
     with pytest.raises(ConfigError, match="commission.simulation_model.thetas"):
         design_spec(bad)
+
+
+def test_the_online_condition_bound_is_a_few_times_the_design_s_largest(spec_and_fixed):
+    """The design bounds the on-line solves' condition at CONDITION_MARGIN × the largest over the declared
+    range (never looser than the job's own bound), and its simulation runs with that bound."""
+    from arsc_rt.control import tuning
+    from arsc_rt.control.tuning import _evaluate, online_policy
+
+    spec, fixed = spec_and_fixed
+    c = _evaluate(spec, fixed, spec.poles, simulate=False)
+    assert c.reason == "ok" and 1.0 < c.max_condition < spec.policy.max_condition
+    bounded = online_policy(spec, c).max_condition
+    assert bounded == pytest.approx(tuning.CONDITION_MARGIN * c.max_condition, rel=1e-3)
+    loose = replace(c, max_condition=spec.policy.max_condition)
+    assert online_policy(spec, loose).max_condition == spec.policy.max_condition
+    failed = replace(c, max_condition=math.inf)  # a candidate whose placements failed
+    assert online_policy(spec, failed) is spec.policy

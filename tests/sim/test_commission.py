@@ -190,6 +190,64 @@ def test_family_member_commissioned_from_a_fresh_learning_cut(label, overrides, 
     assert all(math.isfinite(v) for v in (a["error_max_pct"], a["entry_peak_pct"]))
 
 
+@pytest.mark.parametrize("seed", [1, 5])
+def test_the_design_keeps_the_drive_off_its_top_at_the_reach_where_it_can(seed):
+    """A soft material (0.5× coefficient): the set point is out of the drive's reach at the soft end of
+    the range. Designs exist that keep the drive off its upper limit there, so the touches count and
+    the calmer of them runs: not counting them lets a faster loop through, whose real entry
+    overshoots by a quarter and more."""
+    from arsc_rt.commission import commission_and_run
+
+    res = commission_and_run(SOURCE, ["sim.cutting.coefficient=0.125", f"sim.seed={seed}"], case=1)
+    d, a = res["design"], res["arsc"]
+    assert d["accepted"], d["reason"]
+    assert not any("not counted" in n for n in d["notes"]), d["notes"]
+    assert a["final_state"] == "FINALIZED"
+    assert a["entry_peak_pct"] <= 115.0, a["entry_peak_pct"]
+
+
+def test_where_no_design_keeps_the_drive_off_its_top_the_touches_are_not_counted_and_said_so():
+    """250 N against a 300 N hard limit: at the soft end of the range the drive's reach is below the set point,
+    and every fast enough design touches the top there on noise. The design is accepted, with a note."""
+    from arsc_rt.commission import commission_and_run
+
+    res = commission_and_run(SOURCE, ["setpoint.value=250", "sim.seed=2"], case=1)
+    d, a, o = res["design"], res["arsc"], res["oracle"]
+    assert d["accepted"], d["reason"]
+    assert any("not counted" in n for n in d["notes"]), d["notes"]
+    assert a["final_state"] == "FINALIZED"
+    assert a["saturated_fraction"] <= 0.05 or o["saturated_fraction"] > 0.05
+    assert a["error_rms_pct"] <= 2.0 * o["error_rms_pct"]
+
+
+MEMBER_200N = [
+    "setpoint.value=200",
+    "sim.depth_profile=[[0,0.1],[500,1.5],[1000,0.1]]",
+    "commission.depths_mm=[0.1,1.5]",
+]
+
+
+def test_a_near_singular_point_of_the_gain_map_does_not_kick_the_input(monkeypatch):
+    """200 N over 0.1 → 1.5 mm, seed 1: the design's gain map has a near-singular point inside the range
+    (depth ≈ 1.2 mm), where the gains of two nearby estimates differ by far more than the estimates do.
+    Unbounded, the solves there flip the gains and bang the drive 10 V / 0 V into the hard limit, for ARSC
+    and the oracle alike; with the design's on-line condition bound the last good gains stay there."""
+    from arsc_rt.commission import commission_and_run
+    from arsc_rt.control import tuning
+
+    res = commission_and_run(SOURCE, [*MEMBER_200N, "sim.seed=1"], case=1)
+    d = res["design"]
+    bound = d["config"]["control.acceptance.max_condition"]
+    assert bound == pytest.approx(tuning.CONDITION_MARGIN * d["design"]["max_condition"], rel=2e-3)
+    for law in ("arsc", "oracle"):
+        assert res[law]["final_state"] == "FINALIZED", (law, res[law].get("fault"))
+    monkeypatch.setattr(tuning, "CONDITION_MARGIN", math.inf)
+    unbounded = commission_and_run(SOURCE, [*MEMBER_200N, "sim.seed=1"], case=1)
+    assert unbounded["design"]["config"]["control.acceptance.max_condition"] == 1e8  # the job's own bound
+    assert unbounded["arsc"]["final_state"] == "FAULT"
+    assert (unbounded["arsc"].get("fault") or {}).get("reason") == "hard_force_limit"
+
+
 # ----------------------------------------------------------------- learned model vs the truth
 def test_the_learned_preset_model_is_the_bench_s_control_rate_model():
     """The one place the simulator's model is read: the learned θ0 and direction against it."""
