@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -144,22 +145,12 @@ def _lam_double(cfg: JobConfig) -> float:
 
 def _simulation_model(cfg: JobConfig) -> tuple[Any, tuple[np.ndarray, np.ndarray]] | None:
     """``commission.simulation_model`` as (structure, (θ at λ = 0, θ at λ = 1)), checked."""
-    from arsc_rt.control import ModelStructure
     from arsc_rt.errors import ConfigError
 
     sm = cfg.commission.simulation_model
     if sm is None:
         return None
-    base = build.model_structure(cfg)
-    st = ModelStructure(
-        n_outputs=base.n_outputs,
-        n_inputs=base.n_inputs,
-        n=sm.n,
-        m=sm.m,
-        d=sm.d,
-        comp_delay=base.comp_delay,
-        regulated=base.regulated,
-    )
+    st = dataclasses.replace(build.model_structure(cfg), n=sm.n, m=sm.m, d=sm.d)
     thetas = tuple(np.array(t, dtype=float) for t in sm.thetas)
     want = (st.n_outputs, st.n_params)
     for t in thetas:
@@ -242,7 +233,7 @@ def simulation_model(learned: Any) -> dict[str, Any] | None:
     that the checks see the dynamics the design model leaves out. The ``commission.simulation_model``
     block; None when the design structure is within the tolerance, or with a single cut.
     """
-    from arsc_rt.control import ModelStructure, fit_records
+    from arsc_rt.control import fit_records
 
     st = learned.structure
     own = learned.validation.get((st.n, st.m, st.d)) if learned.validation else None
@@ -251,15 +242,7 @@ def simulation_model(learned: Any) -> dict[str, Any] | None:
     best = min(learned.validation, key=lambda k: learned.validation[k])
     if own <= (1.0 + HOLDOUT_TOLERANCE) * learned.validation[best]:
         return None
-    sim = ModelStructure(
-        n_outputs=st.n_outputs,
-        n_inputs=st.n_inputs,
-        n=best[0],
-        m=best[1],
-        d=best[2],
-        comp_delay=st.comp_delay,
-        regulated=st.regulated,
-    )
+    sim = dataclasses.replace(st, n=best[0], m=best[1], d=best[2])
     depths = [c.depth_mm for c in learned.cuts]
     deep = max(range(len(depths)), key=lambda i: abs(depths[i] - depths[0]))
     thetas = [fit_records(sim, [(learned.cuts[i].y, learned.cuts[i].u)]).theta for i in (0, deep)]

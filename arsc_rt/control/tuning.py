@@ -685,24 +685,24 @@ def _sim_checks(
             f"regulated time when a supervisor caps the feed below the set point's need"
         )
         return
-    if w["swing"] > SAT_BOUND:
-        cand.feasible = False
-        worst = max((k for k in ("0", "1", "2", "3", "4") if k in per), key=lambda k: per[k]["swing"])
-        cand.reason = (
-            f"limit cycle under saturation: the drive swings from one limit to the other within the loop's "
-            f"response time, {w['swing']:.0%} of the regulated time in a simulation of the learned model "
-            f"({_SCENARIO_NAMES[worst]})"
-        )
-        return
-    if w["latched"] > SAT_BOUND:
-        cand.feasible = False
-        worst = max((k for k in ("0", "1", "2", "3", "4") if k in per), key=lambda k: per[k]["latched"])
-        cand.reason = (
-            f"latched under saturation: the drive is held at a limit with the force on the wrong side of the "
-            f"set point, longer than the loop responds, {w['latched']:.0%} of the regulated time in a simulation "
-            f"of the learned model ({_SCENARIO_NAMES[worst]})"
-        )
-        return
+    for key, what in (
+        (
+            "swing",
+            "limit cycle under saturation: the drive swings from one limit to the other within the loop's "
+            "response time, {share:.0%} of the regulated time in a simulation of the learned model",
+        ),
+        (
+            "latched",
+            "latched under saturation: the drive is held at a limit with the force on the wrong side of the "
+            "set point, longer than the loop responds, {share:.0%} of the regulated time in a simulation "
+            "of the learned model",
+        ),
+    ):
+        if w[key] > SAT_BOUND:
+            worst = max((k for k in ("0", "1", "2", "3", "4") if k in per), key=lambda k: per[k][key])
+            cand.feasible = False
+            cand.reason = f"{what.format(share=w[key])} ({_SCENARIO_NAMES[worst]})"
+            return
     if w["sat"] > SAT_BOUND:
         cand.feasible = False
         cand.reason = (

@@ -26,6 +26,7 @@ feed or the drive input, scaled together).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -345,15 +346,7 @@ def run_learning(
     base = build.model_structure(cfg)
     records = [(c.y, c.u) for c in cuts]
     choice = select_structure(base, records, candidates)
-    st = ModelStructure(
-        n_outputs=base.n_outputs,
-        n_inputs=base.n_inputs,
-        n=choice.n,
-        m=choice.m,
-        d=choice.d,
-        comp_delay=base.comp_delay,
-        regulated=base.regulated,
-    )
+    st = dataclasses.replace(base, n=choice.n, m=choice.m, d=choice.d)
     fits = [fit_records(st, [r]) for r in records]
     reg = base.regulated[0]
     theta0 = fits[0].theta.copy()
