@@ -568,13 +568,14 @@ NOISE_GAIN_MAX = 5.0
 NOISE_MOTION_FLOOR = 0.05
 
 
-_SCENARIO_NAMES = {
-    "0": "the job",
-    "1": "a 2× depth step",
-    "2": "the stiff end of the range held",
-    "3": "the soft end of the range held",
-    "4": "the job behind a feed limit",
-}
+#: The simulated scenarios by number (see :func:`_sim_checks`), for the reasons.
+_SCENARIO_NAMES = (
+    "the job",
+    "a 2× depth step",
+    "the stiff end of the range held",
+    "the soft end of the range held",
+    "the job behind a feed limit",
+)
 
 
 def _end_cycle_sat(run: dict[str, float]) -> float:
@@ -701,7 +702,7 @@ def _sim_checks(
         if w[key] > SAT_BOUND:
             worst = max((k for k in ("0", "1", "2", "3", "4") if k in per), key=lambda k: per[k][key])
             cand.feasible = False
-            cand.reason = f"{what.format(share=w[key])} ({_SCENARIO_NAMES[worst]})"
+            cand.reason = f"{what.format(share=w[key])} ({_SCENARIO_NAMES[int(worst)]})"
             return
     if w["sat"] > SAT_BOUND:
         cand.feasible = False

@@ -167,7 +167,11 @@ def test_can_hil_virtual_bus_regulates_within_the_bound(tmp_path: Path) -> None:
         daemon_threads=";".join(summary["realtime_applied"] + summary["realtime_unavailable"]) or "-",
     )
     assert run.daq.error is None, run.daq.error
-    assert summary["final_state"] == "FINALIZED" and summary["finished_reason"] == "duration"
+    assert summary["final_state"] == "FINALIZED" and summary["finished_reason"] == "duration", (
+        summary["final_state"],
+        summary["finished_reason"],
+        summary.get("fault"),
+    )
     assert summary["backend"] == "can"
     # The duration is wall time; the tick count falls short of it by the ticks a loaded host passed over.
     assert HIL_DURATION_S - 1.0 <= summary["machining_time_s"] <= HIL_DURATION_S + 0.2
