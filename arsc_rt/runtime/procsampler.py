@@ -790,6 +790,8 @@ class _Child:
             results.append(scheduling.pin_cpu(cfg.sampler_cpu))
         if cfg.mlockall:
             results.append(scheduling.mlockall())
+        if cfg.gc_freeze:
+            results.append(scheduling.freeze_heap())
         self.send(RtReport([why for ok, why in results if ok], [why for ok, why in results if not ok]))
 
     def _drain(self) -> None:

@@ -98,6 +98,7 @@ class RealtimeRunner:
         self.on_reload = on_reload
         self.rt_problems: list[str] = []
         self.rt_applied: list[str] = []
+        self._heap_frozen = False
         self._queue: queue.SimpleQueue[Boundary | None] = queue.SimpleQueue()
         #: Monotonic time the estimator took the boundary it is working on (0.0: idle).
         self._estimator_since = 0.0
@@ -203,6 +204,9 @@ class RealtimeRunner:
         try:
             return self._run()
         finally:
+            if self._heap_frozen:
+                scheduling.thaw_heap()
+                self._heap_frozen = False
             if self.process is not None:
                 self.process.close()
 
@@ -227,6 +231,10 @@ class RealtimeRunner:
         if cfg.timing.realtime.mlockall:
             ok, why = scheduling.mlockall()
             (self.rt_applied if ok else self.rt_problems).append(f"process: {why}")
+        if cfg.timing.realtime.gc_freeze:
+            # Last before the threads start: everything set up so far is out of the collector's walk.
+            self._heap_frozen, why = scheduling.freeze_heap()
+            self.rt_applied.append(f"process: {why}")
         threads = [
             threading.Thread(
                 target=self._guarded("estimator", self._estimator_thread), name="arsc-estimator", daemon=True

@@ -1,4 +1,4 @@
-"""Real-time scheduling settings, all optional: SCHED_FIFO per thread, mlockall, GIL switch interval.
+"""Real-time scheduling settings, all optional: SCHED_FIFO per thread, mlockall, GIL switch interval, gc freeze.
 
 Nothing here is required. Where a setting is not permitted (no CAP_SYS_NICE, no cgroup
 RT budget, not Linux) the caller gets ``False`` and the reason, and the runtime logs one
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import os
 import sys
 
@@ -70,3 +71,20 @@ def set_switch_interval(seconds: float) -> float:
     old = sys.getswitchinterval()
     sys.setswitchinterval(seconds)
     return old
+
+
+def freeze_heap() -> tuple[bool, str]:
+    """Collect once, then move every object alive now to the collector's permanent generation.
+
+    A full collection holds the GIL for as long as it walks the heap (10-15 ms for the daemon's
+    set-up heap of about 50 000 objects on a small machine: four sample periods). After the
+    freeze it walks only what was allocated since. :func:`thaw_heap` undoes it.
+    """
+    gc.collect()
+    gc.freeze()
+    return True, f"gc: {gc.get_freeze_count()} set-up objects frozen"
+
+
+def thaw_heap() -> None:
+    """Return the frozen objects to the oldest generation (at the end of a run)."""
+    gc.unfreeze()

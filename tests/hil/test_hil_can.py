@@ -39,6 +39,16 @@ from tests.hil.test_hil_serial import (
 
 pytestmark = pytest.mark.timeout(120)
 
+#: ``backend.can.timeout_s`` of these runs (the job's own is 0.05 s). A virtual bus puts the
+#: emulator in the daemon's process, so anything that stops the process (the host not running
+#: it, a long hold of the GIL) silences the "DAQ" too; when the process resumes, the daemon's
+#: reader can wake before the emulator has sent the frame of the gap and take the silence for a
+#: lost DAQ. A DAQ on its own clock keeps sending meanwhile, so the frames of the gap are queued.
+#: 0.25 s is the floor of the runtime's own stall budgets (``MIN_STALL_S``): below it, the
+#: host's scheduling noise alone would trip them. The CAN timeout fault itself is tested with
+#: the job's 0.05 s (``test_can_daq_gone_mid_run_holds_feed_on_that_sample``).
+IN_PROCESS_TIMEOUT_S = 0.25
+
 
 class BenchCanDaqSim(CanDaqSim):
     """:class:`CanDaqSim` whose thread runs under SCHED_FIFO above the daemon's sampler.
@@ -82,8 +92,11 @@ def run_can_job(
     faults: LinkFaults | None = None,
     during: Callable[[Any, str, threading.Event], None] | None = None,
     daq_class: type[BenchCanDaqSim] = BenchCanDaqSim,
+    can_timeout_s: float | None = IN_PROCESS_TIMEOUT_S,
 ) -> CanRun:
     """Run the job of ``configs/hil_can.yaml`` against the emulator on a fresh virtual channel.
+
+    ``can_timeout_s`` replaces the job's ``backend.can.timeout_s`` (None keeps the job's own).
 
     ``during(job, channel, done)``, if given, runs in a thread next to the daemon (to break
     the bus mid-run); it must return once ``done`` is set.
@@ -93,7 +106,8 @@ def run_can_job(
     from arsc_rt.runtime.realtime import RealtimeRunner
 
     channel = unique_channel()
-    cfg, raw = load_job(HIL_CAN, [f"backend.can.channel={channel}", *overrides])
+    timeout = [] if can_timeout_s is None else [f"backend.can.timeout_s={can_timeout_s}"]
+    cfg, raw = load_job(HIL_CAN, [f"backend.can.channel={channel}", *timeout, *overrides])
     daq = daq_class(cfg, channel, faults=faults, duration_s=duration_s + 30.0)
     done = threading.Event()
     helper = None

@@ -184,7 +184,12 @@ def test_can_daq_gone_mid_run_holds_feed_on_that_sample(tmp_path: Path) -> None:
         watch.watch(job, done)
 
     run = run_can_job(
-        tmp_path / "run", HIL_DURATION_S, faults=LinkFaults(close_after_s=3.0), during=during, daq_class=LeavingDaq
+        tmp_path / "run",
+        HIL_DURATION_S,
+        faults=LinkFaults(close_after_s=3.0),
+        during=during,
+        daq_class=LeavingDaq,
+        can_timeout_s=None,  # the job's own timeout is what this test measures
     )
     assert run.daq.stop_reason == "closed"
     summary, rows = assert_complete_record(run.out_dir)

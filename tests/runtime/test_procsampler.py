@@ -170,6 +170,28 @@ def test_process_and_thread_modes_give_identical_steps(process_run: Run, thread_
     np.testing.assert_array_equal(proc[:n], step_table(virtual)[:n])
 
 
+def test_both_processes_freeze_their_set_up_heap_and_the_parent_thaws_it_after_the_run(
+    process_run: Run, thread_run: Run
+) -> None:
+    """A full collection during the run would hold the GIL for the whole set-up heap."""
+    import gc
+
+    for run, prefixes in ((process_run, ("process: ", "sampler process: ")), (thread_run, ("process: ",))):
+        applied = run.summary["realtime_applied"]
+        for prefix in prefixes:
+            frozen = [m for m in applied if m.startswith(f"{prefix}gc: ")]
+            assert len(frozen) == 1, applied
+            assert int(frozen[0].split()[-4]) > 1000, frozen
+    # The run's thread (pytest's here) gets its heap back: nothing stays frozen after the run.
+    assert gc.get_freeze_count() == 0
+
+
+def test_gc_freeze_off_leaves_the_heap_alone() -> None:
+    run = run_realtime(THREAD, SHORT, "timing.realtime.gc_freeze=false")
+    assert run.summary["final_state"] == "FINALIZED"
+    assert not [m for m in run.summary["realtime_applied"] if "gc: " in m], run.summary["realtime_applied"]
+
+
 def test_a_force_spike_in_the_child_faults_with_the_safe_command_on_that_sample(tmp_path: Path) -> None:
     with capture_logs() as events:
         run = run_realtime(PROCESS, SPIKE, "run.duration_s=5", out=tmp_path)
