@@ -723,6 +723,8 @@ class _Child:
         )
         if loop_recorder is not None:
             self.loop.recorder = LoopRecorder.attach("sampler", loop_recorder)
+        # Before the parent asks for the backend to go live: the collection takes a few periods.
+        self._frozen = scheduling.freeze_heap() if cfg.timing.realtime.gc_freeze else None
 
     def host_stop(self, signame: str) -> None:
         """The host sent the termination signal as a normal stop: ask the parent for an orderly stop.
@@ -790,8 +792,8 @@ class _Child:
             results.append(scheduling.pin_cpu(cfg.sampler_cpu))
         if cfg.mlockall:
             results.append(scheduling.mlockall())
-        if cfg.gc_freeze:
-            results.append(scheduling.freeze_heap())
+        if self._frozen is not None:
+            results.append(self._frozen)
         self.send(RtReport([why for ok, why in results if ok], [why for ok, why in results if not ok]))
 
     def _drain(self) -> None:

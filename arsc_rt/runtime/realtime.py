@@ -213,6 +213,11 @@ class RealtimeRunner:
     def _run(self) -> dict[str, Any]:
         job, cfg = self.job, self.job.cfg
         t_start = time.perf_counter()
+        if cfg.timing.realtime.gc_freeze:
+            # Before the backend goes live (the collection itself takes a few sample periods):
+            # the job is built, so its set-up heap leaves the collector's walk.
+            self._heap_frozen, why = scheduling.freeze_heap()
+            self.rt_applied.append(f"process: {why}")
         if self.process is not None:
             self.process.start()  # spawn; the job's sampler and backend become views of the child's
             self._flag_gain_solves(self.process)
@@ -231,10 +236,6 @@ class RealtimeRunner:
         if cfg.timing.realtime.mlockall:
             ok, why = scheduling.mlockall()
             (self.rt_applied if ok else self.rt_problems).append(f"process: {why}")
-        if cfg.timing.realtime.gc_freeze:
-            # Last before the threads start: everything set up so far is out of the collector's walk.
-            self._heap_frozen, why = scheduling.freeze_heap()
-            self.rt_applied.append(f"process: {why}")
         threads = [
             threading.Thread(
                 target=self._guarded("estimator", self._estimator_thread), name="arsc-estimator", daemon=True
