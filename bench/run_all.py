@@ -27,6 +27,7 @@ MODULES = [
     "bench_hil",
     "bench_commission",
     "bench_metrics",
+    "bench_gc",
 ]
 
 

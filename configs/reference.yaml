@@ -213,9 +213,10 @@ timing:
     switch_interval_s: 1.0e-04  # sys.setswitchinterval while the sampler is a thread (the GIL
                              # hand-over period), s, > 0. default: 1.0e-04
     sampler_cpu: -1          # CPU to pin the sampler to, -1..8191; -1 = no pinning. default: -1
-    gc_freeze: true          # gc.freeze() the set-up heap before the real-time threads start: a full
-                             # garbage collection holds the GIL, and it then walks only what the run
-                             # allocated (10-15 ms for the daemon's heap otherwise). default: true
+    gc_freeze: true          # Collect once and gc.freeze() the set-up heap before the backend goes live,
+                             # in each process: a full garbage collection holds the GIL, and it then
+                             # walks only what the run allocated (10-15 ms for the daemon's set-up
+                             # heap otherwise). default: true
 
 # ---------------------------------------------------------------------------- safety
 safety:

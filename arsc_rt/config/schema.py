@@ -261,8 +261,9 @@ class RealtimeSection(Strict):
     switch_interval_s: PositiveFloat = 1e-4
     #: CPU to pin the sampler to (-1 = no pinning); Linux numbers CPUs below 8192.
     sampler_cpu: Annotated[int, Field(ge=-1, le=8191)] = -1
-    #: gc.freeze() the set-up heap before the real-time threads start, so that a full garbage
-    #: collection during the run (which holds the GIL) walks only what the run allocated.
+    #: Collect once and gc.freeze() the set-up heap before the backend goes live (in each process),
+    #: so that a full garbage collection during the run (which holds the GIL) walks only what the
+    #: run allocated.
     gc_freeze: bool = True
 
 
