@@ -1,7 +1,10 @@
 """Wall time of commissioning one job: learning cuts → automatic robust design (≤ 10 s).
 
 Runs ``arsc-rt tune``'s pipeline in process for the seed job's pole case 1 (the default case of
-the preset), then for every pole case, and prints the wall times (best of ``--repeat``).
+the preset), then for every pole case, and prints the wall times (best of ``--repeat``). Then,
+once each, two plants of the family whose design takes longer paths: one met only by a looser
+form of the checks (``LOOSER``), one that no design meets (``REFUSED``: every form is searched,
+then the next structures by hold-out error, before ``tune`` exits 3).
 Run: ``.venv/bin/python bench/bench_commission.py``.
 """
 
@@ -19,6 +22,25 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 SOURCE = ROOT / "configs" / "sources" / "end_milling_al2024.yaml"
 BUDGET_S = 10.0
+#: Spindle 450 rpm, 4 % noise, seed 7: met with the drive's touches of its top not counted.
+LOOSER = ["job.spindle_rpm=450", "sim.noise_pct=4", "sim.seed=7"]
+#: Servo and cutting time constants 2x, seed 2: refused (noise gain 5.2 % against 5.0 %).
+REFUSED = ["sim.servo.time_constant_s=0.5", "sim.cutting.time_constant_s=0.4", "sim.seed=2"]
+
+
+def measure_paths() -> tuple[float, float]:
+    """Wall times of learn -> design for the ``LOOSER`` and the ``REFUSED`` plant (pole case 1)."""
+    from arsc_rt.config.loader import apply_overrides, read_yaml
+    from arsc_rt.design import tune
+
+    out = []
+    for overrides, accepted in ((LOOSER, True), (REFUSED, False)):
+        raw = apply_overrides(read_yaml(SOURCE), [*overrides, "control.pole_case=1"])
+        t0 = time.perf_counter()
+        _, rep = tune(raw, cases=[1])
+        out.append(time.perf_counter() - t0)
+        assert rep["designs"][1]["accepted"] is accepted, (overrides, rep["designs"][1]["reason"])
+    return out[0], out[1]
 
 
 def measure(repeat: int) -> tuple[float, float, float]:
@@ -59,6 +81,10 @@ def run(quick: bool = False) -> list[dict]:
             "ok": one <= BUDGET_S,
         },
         {"name": "learn -> design, 4 cases", "median_us": every * 1e6, "p99_us": every * 1e6},
+        *(
+            {"name": f"learn -> design, {what}", "median_us": t * 1e6, "p99_us": t * 1e6}
+            for what, t in zip(("looser form", "refused"), measure_paths(), strict=True)
+        ),
     ]
 
 
@@ -74,6 +100,9 @@ def main() -> int:
         f"   budget {BUDGET_S:.0f} s: {'PASS' if min(one_s) <= BUDGET_S else 'FAIL'}"
     )
     print(f"{'learn -> automatic design, all four pole cases':<52} {min(all_s):7.2f} s")
+    looser, refused = measure_paths()
+    print(f"{'learn -> design met by a looser form (450 rpm, 4 %)':<52} {looser:7.2f} s")
+    print(f"{'learn -> design refused (time constants 2x, seed 2)':<52} {refused:7.2f} s")
     return 0 if min(one_s) <= BUDGET_S else 1
 
 

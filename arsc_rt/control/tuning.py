@@ -42,7 +42,7 @@ Everything is deterministic (seeded).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -232,6 +232,25 @@ class DesignResult:
     @property
     def feasible(self) -> bool:
         return self.best.feasible
+
+
+@dataclass
+class _Memo:
+    """What one :func:`robust_design` call has computed, shared by the forms of its checks.
+
+    The forms differ only in how the simulations are judged (``count_reach_touches``,
+    ``exact_yardstick``), never in what is computed: the linear checks of a candidate (its fixed
+    entries and poles) and each simulated scenario (also keyed by the soft entry) are the same in
+    every form, so a looser form re-judges what the strict one simulated.
+    """
+
+    linear: dict[tuple[Any, ...], Candidate] = field(default_factory=dict)
+    runs: dict[tuple[Any, ...], dict[str, float]] = field(default_factory=dict)
+
+    def run(self, key: tuple[Any, ...], compute: Callable[[], dict[str, float]]) -> dict[str, float]:
+        if key not in self.runs:
+            self.runs[key] = compute()
+        return self.runs[key]
 
 
 def _lam_grid(spec: DesignSpec, n: int = 4) -> np.ndarray:
@@ -611,15 +630,22 @@ def _sim_checks(
     entry_ramp_s: float,
     scenarios: Sequence[int] = (0, 1, 2, 3, 4),
     previous: dict[str, dict[str, float]] | None = None,
+    memo: _Memo | None = None,
 ) -> None:
     """Scenario 0 is the job (entry at the learned start, the process gain ramping up and back),
     1 a doubling of the process gain, 2 and 3 the ends of the declared range held, 4 the job
     behind a supervisor feed limit that keeps the set point out of reach."""
     spec = replace(spec, policy=online_policy(spec, cand))
     per: dict[str, dict[str, float]] = dict(previous or {})
+    memo = memo or _Memo()
+
+    def run_key(scenario: str) -> tuple[Any, ...]:
+        return (cand.fixed, cand.poles, entry_ramp_s, scenario)
+
     paths = _scenarios(spec)
-    for i in (k for k in scenarios if k < len(paths)):
-        per[str(i)] = simulate_design(
+
+    def scenario(i: int) -> Callable[[], dict[str, float]]:
+        return lambda: simulate_design(
             spec,
             cand,
             paths[i],
@@ -627,6 +653,9 @@ def _sim_checks(
             noise_seed=spec.seed + 17 * i,
             near_reach=spec.ends_near_reach or i not in (2, 3),
         )
+
+    for i in (k for k in scenarios if k < len(paths)):
+        per[str(i)] = memo.run(run_key(str(i)), scenario(i))
     if "4" not in per and 4 in scenarios:
         # A supervisor feed limit at 60 % of what the set point needs at the job's start: the
         # set point is out of reach there, and the loop must sit at the limit, not cycle.
@@ -640,13 +669,16 @@ def _sim_checks(
                 1e-9,
             )
         )
-        per["4"] = simulate_design(
-            spec,
-            cand,
-            paths[0],
-            entry_ramp_s=entry_ramp_s,
-            noise_seed=spec.seed + 71,
-            clamp=min(0.6 * need, spec.u_max),
+        per["4"] = memo.run(
+            run_key("4"),
+            lambda: simulate_design(
+                spec,
+                cand,
+                paths[0],
+                entry_ramp_s=entry_ramp_s,
+                noise_seed=spec.seed + 71,
+                clamp=min(0.6 * need, spec.u_max),
+            ),
         )
     job, step = per["0"], per["1"]
     ends = [_end_cycle_sat(per[str(i)]) if not spec.count_reach_touches else per[str(i)]["sat"] for i in (2, 3)]
@@ -714,8 +746,11 @@ def _sim_checks(
     step_high = spec.check_step_peak and w["step_peak"] * spec.y_ref > 0.9 * spec.y_limit
     if spec.exact_yardstick and (step_high or w["step_sat"] > STEP_SAT_BOUND) and "1o" not in per:
         # Beyond the absolute bars: what the same design does with the exact model on that step.
-        per["1o"] = simulate_design(
-            spec, cand, paths[1], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17, oracle=True
+        per["1o"] = memo.run(
+            run_key("1o"),
+            lambda: simulate_design(
+                spec, cand, paths[1], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 17, oracle=True
+            ),
         )
     if "1o" in per:
         w["oracle_step_peak"] = per["1o"]["peak"]
@@ -777,16 +812,29 @@ def _evaluate(
     *,
     simulate: bool = True,
     entry_ramp_s: float = 4.0,
+    memo: _Memo | None = None,
 ) -> Candidate:
-    cand = Candidate(tuple(float(v) for v in fixed), tuple(poles))
-    _linear_checks(spec, cand)
+    key = (tuple(float(v) for v in fixed), tuple(poles))
+    known = memo.linear.get(key) if memo is not None else None
+    if known is not None:
+        cand = replace(known, sim={}, per_scenario={})
+    else:
+        cand = Candidate(*key)
+        _linear_checks(spec, cand)
+        if memo is not None:
+            memo.linear[key] = replace(cand, sim={}, per_scenario={})
     if cand.reason != "ok" or not simulate:
         return cand
-    _sim_checks(spec, cand, entry_ramp_s)
+    _sim_checks(spec, cand, entry_ramp_s, memo=memo)
     return cand
 
 
-def _choose_ramp(spec: DesignSpec, cand: Candidate, ramps: Sequence[float] = (0.0, 2.0, 4.0, 6.0, 8.0)) -> Candidate:
+def _choose_ramp(
+    spec: DesignSpec,
+    cand: Candidate,
+    ramps: Sequence[float] = (0.0, 2.0, 4.0, 6.0, 8.0),
+    memo: _Memo | None = None,
+) -> Candidate:
     """The shortest soft entry that keeps the simulated entry peak within 5 % of the set point."""
     best = cand
     for ramp in ramps:
@@ -805,7 +853,7 @@ def _choose_ramp(spec: DesignSpec, cand: Candidate, ramps: Sequence[float] = (0.
                 gains=cand.gains,
                 lams=cand.lams,
             )
-            _sim_checks(spec, trial, ramp, scenarios=(0,), previous=cand.per_scenario)
+            _sim_checks(spec, trial, ramp, scenarios=(0,), previous=cand.per_scenario, memo=memo)
         if trial.feasible and trial.sim["entry_peak"] <= 1.05:
             return trial
         if trial.feasible and trial.sim["entry_peak"] < best.sim["entry_peak"] - 0.01:
@@ -813,7 +861,9 @@ def _choose_ramp(spec: DesignSpec, cand: Candidate, ramps: Sequence[float] = (0.
     return best
 
 
-def _search(spec: DesignSpec, poles: Sequence[complex], n_random: int, n_sim: int) -> tuple[Candidate, int]:
+def _search(
+    spec: DesignSpec, poles: Sequence[complex], n_random: int, n_sim: int, memo: _Memo | None = None
+) -> tuple[Candidate, int]:
     rng = np.random.default_rng(spec.seed + 1)
     starts = [np.array(SEEDS_FIXED)]
     starts += [
@@ -821,7 +871,7 @@ def _search(spec: DesignSpec, poles: Sequence[complex], n_random: int, n_sim: in
         for _ in range(n_random)
         for lo, hi in [(_RANGES[:, 0], _RANGES[:, 1])]
     ]
-    linear = [_evaluate(spec, f, poles, simulate=False) for f in starts]
+    linear = [_evaluate(spec, f, poles, simulate=False, memo=memo) for f in starts]
     ok = [c for c in linear if c.reason == "ok"]
     evaluated = len(linear)
     if not ok:
@@ -835,7 +885,7 @@ def _search(spec: DesignSpec, poles: Sequence[complex], n_random: int, n_sim: in
             + 0.5 * max(c.step_radius - 0.9, 0.0)
         )
     )
-    sims = [_evaluate(spec, c.fixed, poles) for c in ok[:n_sim]]
+    sims = [_evaluate(spec, c.fixed, poles, memo=memo) for c in ok[:n_sim]]
     evaluated += len(sims)
     feasible = [c for c in sims if c.feasible]
     if not feasible:
@@ -846,12 +896,12 @@ def _search(spec: DesignSpec, poles: Sequence[complex], n_random: int, n_sim: in
     for _ in range(1):
         trials = [np.array(best.fixed) + scale * rng.standard_normal(len(FIXED_NAMES)) for _ in range(4)]
         for f in trials:
-            c = _evaluate(spec, f, poles)
+            c = _evaluate(spec, f, poles, memo=memo)
             evaluated += 1
             if c.feasible and c.cost < best.cost:
                 best = c
         scale = scale * 0.5
-    return _choose_ramp(spec, best), evaluated
+    return _choose_ramp(spec, best, memo=memo), evaluated
 
 
 def _badness(c: Candidate) -> float:
@@ -896,6 +946,7 @@ def _over_moves(
     n_random: int,
     n_sim: int,
     notes: list[str],
+    memo: _Memo | None = None,
 ) -> tuple[Candidate, tuple[float, float], int]:
     """The requested poles, then each move in turn, until a feasible design is found."""
     evaluated = 1
@@ -906,7 +957,7 @@ def _over_moves(
         if a_scale != 1.0 and not has_complex:
             continue
         poles = _moved(requested, r_scale, a_scale)
-        cand, n = _search(spec, poles, n_random if best is None else max(n_random // 2, 10), n_sim)
+        cand, n = _search(spec, poles, n_random if best is None else max(n_random // 2, 10), n_sim, memo)
         evaluated += n
         if best is None:
             best = cand
@@ -929,10 +980,11 @@ def robust_design(
     head: list[str] = []
     notes: list[str] = []
     requested = tuple(spec.poles)
-    seeds = _evaluate(spec, SEEDS_FIXED, requested)
+    memo = _Memo()
+    seeds = _evaluate(spec, SEEDS_FIXED, requested, memo=memo)
     if not seeds.feasible:
         head.append(f"the seeds' fixed gains (000 eq. 32) at the requested poles: {seeds.reason}")
-    best, used, evaluated = _over_moves(spec, requested, moves, n_random, n_sim, notes)
+    best, used, evaluated = _over_moves(spec, requested, moves, n_random, n_sim, notes, memo)
     # Two checks have a second, looser form, used only where no design meets the first one (the
     # design meets the stricter form where it can: the calmer loop): a 2× depth step judged against
     # the same design with the exact model, and the drive's touches of its top at a range end
@@ -958,7 +1010,7 @@ def robust_design(
         if best.feasible:
             break
         alt_notes: list[str] = []
-        alt, alt_used, n = _over_moves(tier_spec, requested, moves, n_random, n_sim, alt_notes)
+        alt, alt_used, n = _over_moves(tier_spec, requested, moves, n_random, n_sim, alt_notes, memo)
         evaluated += n
         if alt.feasible:
             notes = [what.format(why=best.reason), *alt_notes]

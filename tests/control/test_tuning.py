@@ -68,6 +68,52 @@ def test_a_depth_step_is_judged_against_the_same_design_with_the_exact_model(spe
     assert _evaluate(replace(tight, check_step_peak=False), fixed, spec.poles).feasible
 
 
+def test_the_looser_forms_re_judge_the_strict_form_s_simulations(spec_and_fixed, monkeypatch):
+    """The forms of the checks differ in judging only: a looser form simulates nothing anew.
+
+    The same candidate judged in every form with the design's shared memo gets exactly the verdict
+    and figures it gets computed from scratch, and only the strict form ran the simulations.
+    """
+    from arsc_rt.control import tuning
+
+    spec, fixed = spec_and_fixed
+    real = tuning.simulate_design
+    calls: list[bool] = []
+
+    def counted(*args, **kwargs):
+        calls.append(bool(kwargs.get("oracle", False)))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tuning, "simulate_design", counted)
+    memo = tuning._Memo()
+    first = tuning._evaluate(spec, fixed, spec.poles, memo=memo)
+    assert first.feasible and len(calls) == 5  # the five scenarios
+    forms = (
+        replace(spec, exact_yardstick=True),
+        replace(spec, count_reach_touches=False),
+        replace(spec, count_reach_touches=False, exact_yardstick=True),
+    )
+    for form in forms:
+        before = len(calls)
+        shared = tuning._evaluate(form, fixed, spec.poles, memo=memo)
+        assert len(calls) == before  # everything came from the memo
+        fresh = tuning._evaluate(form, fixed, spec.poles)
+        assert len(calls) == before + 5
+        assert (shared.feasible, shared.reason, shared.cost) == (fresh.feasible, fresh.reason, fresh.cost)
+        assert shared.sim == fresh.sim and shared.per_scenario == fresh.per_scenario
+    # Under a hard limit the step's peak passes, the looser form needs the exact-model yardstick:
+    # it runs that one simulation, once, and the last form shares it too.
+    tight = replace(spec, y_limit=first.sim["step_peak"] * spec.y_ref / 0.95)
+    memo = tuning._Memo()
+    before = len(calls)
+    assert not tuning._evaluate(tight, fixed, spec.poles, memo=memo).feasible
+    assert calls[before:] == [False] * 5
+    tuning._evaluate(replace(tight, exact_yardstick=True), fixed, spec.poles, memo=memo)
+    assert calls[before + 5 :] == [True]
+    tuning._evaluate(replace(tight, exact_yardstick=True, count_reach_touches=False), fixed, spec.poles, memo=memo)
+    assert len(calls) == before + 6
+
+
 def test_saturation_in_a_depth_step_is_judged_against_the_exact_model_s(monkeypatch):
     """The 2× step's saturated share counts beyond the same design's with the exact model (same noise)."""
     from arsc_rt.control import tuning
