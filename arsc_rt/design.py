@@ -277,16 +277,23 @@ def _pole_specs(poles: tuple[complex, ...]) -> list[dict[str, Any]]:
     return out
 
 
-def auto_design(cfg: JobConfig, poles: list[complex] | None = None) -> dict[str, Any]:
+def auto_design(cfg: JobConfig, poles: list[complex] | None = None, *, wider: bool = True) -> dict[str, Any]:
     """The automatic robust design for the job's pole case; a JSON/YAML-ready report.
 
     ``report["config"]`` holds the settings to write into the job: the gain structure with
     its fixed entries, the poles (padded with the fixed modes at z = 0) and the soft entry.
+    ``wider=False`` skips the wider second search where the first finds nothing.
     """
-    from arsc_rt.control.tuning import FIXED_NAMES, gain_structure_for, online_policy, robust_design
+    from arsc_rt.control.tuning import (
+        FIXED_NAMES,
+        WIDER_SEARCH,
+        gain_structure_for,
+        online_policy,
+        robust_design,
+    )
 
     spec = design_spec(cfg, poles)
-    res = robust_design(spec)
+    res = robust_design(spec, wider=WIDER_SEARCH if wider else None)
     best = res.best
 
     def cand(c: Any) -> dict[str, Any]:
@@ -410,7 +417,7 @@ def _template_config() -> dict[str, Any]:
 
 
 def _commission(
-    raw: dict[str, Any], learned: Any, cfg: JobConfig, cases: list[int] | None
+    raw: dict[str, Any], learned: Any, cfg: JobConfig, cases: list[int] | None, *, wider: bool = True
 ) -> tuple[dict[str, Any], dict[Any, Any]]:
     """The job commissioned from one learning result: the merged model, one design per pole case."""
     from arsc_rt.config import validate
@@ -432,7 +439,7 @@ def _commission(
         if cases and case not in cases:
             continue
         trial = dict(out, control=dict(control, pole_case=case)) if case is not None else out
-        rep = auto_design(validate(trial))
+        rep = auto_design(validate(trial), wider=wider)
         designs[case] = rep
         conf = rep["config"]
         settings = {f"control.structure.{k}": v for k, v in conf["control.structure"].items()}
@@ -458,8 +465,9 @@ def tune(raw: dict[str, Any], *, cases: list[int] | None = None) -> tuple[dict[s
     """Learning cut(s), then the automatic robust design of every pole case: the commissioned job.
 
     The structure (n, m, d) is the learning's choice by hold-out error. Where it has no design
-    that passes for some case, the next structures by hold-out error are tried (at most
-    :data:`STRUCTURE_FALLBACKS`), and the first whose designs meet every check
+    that passes for some case, even with the wider search, the next structures by hold-out error
+    are tried with the first search only (at most :data:`STRUCTURE_FALLBACKS`), and the first whose
+    designs meet every check
     is kept, said so in the learning report. Returns the new job mapping and a report (the learning report
     and one design per case).
     """
@@ -476,7 +484,9 @@ def tune(raw: dict[str, Any], *, cases: list[int] | None = None) -> tuple[dict[s
         for alt in others[:STRUCTURE_FALLBACKS]:
             trial = run_learning(cfg, candidates=(alt,))
             trial.validation = learned.validation  # every structure's hold-out error, as learned
-            alt_out, alt_designs = _commission(raw, trial, cfg, cases)
+            # Without the wider search: a structure that fits worse gets only the first search
+            # (searching it harder finds designs that meet the checks on a poorer model only).
+            alt_out, alt_designs = _commission(raw, trial, cfg, cases, wider=False)
             # Another structure (a worse hold-out error) is taken only with designs that meet every check.
             if all(d["accepted"] for d in alt_designs.values()):
                 trial.choice_reason = (

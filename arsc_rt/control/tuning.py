@@ -35,7 +35,8 @@ reach (noise at the reach) not counted; then also the 2× step judged against th
 the exact model (saturation up to 15 % beyond it, overshoot within 1.25× its own): the force of a
 step arrives before any feed change can act. The design's note says which form it meets.
 
-Among feasible candidates the one with the smallest simulated tracking cost wins.
+Among feasible candidates the one with the smallest simulated tracking cost wins. Where no
+candidate of the search is feasible in any form, a wider search (:data:`WIDER_SEARCH`) runs once.
 Everything is deterministic (seeded).
 """
 
@@ -973,10 +974,25 @@ def _over_moves(
     return best, used, evaluated
 
 
+#: The wider search (random starts, candidates simulated per pole move) used where the first one
+#: finds no design in any form of the checks.
+WIDER_SEARCH = (150, 12)
+
+
 def robust_design(
-    spec: DesignSpec, *, n_random: int = 60, n_sim: int = 5, moves: Sequence[tuple[float, float]] = POLE_MOVES
+    spec: DesignSpec,
+    *,
+    n_random: int = 60,
+    n_sim: int = 5,
+    moves: Sequence[tuple[float, float]] = POLE_MOVES,
+    wider: tuple[int, int] | None = WIDER_SEARCH,
 ) -> DesignResult:
-    """Search the fixed entries (and, if needed, the pole radius and angle) for a robust design."""
+    """Search the fixed entries (and, if needed, the pole radius and angle) for a robust design.
+
+    Where no design meets any form of the checks, the search is run once more, ``wider`` (more
+    random starts, more of them simulated), in the same order of forms; its first draws are the
+    first search's, so what that one computed is reused.
+    """
     head: list[str] = []
     notes: list[str] = []
     requested = tuple(spec.poles)
@@ -1006,7 +1022,8 @@ def robust_design(
             touch_note + ", and the step judged against the same design with the exact model",
         ),
     )
-    for tier_spec, what in tiers if spec.count_reach_touches and not spec.exact_yardstick else ():
+    forms = tiers if spec.count_reach_touches and not spec.exact_yardstick else ()
+    for tier_spec, what in forms:
         if best.feasible:
             break
         alt_notes: list[str] = []
@@ -1015,6 +1032,16 @@ def robust_design(
         if alt.feasible:
             notes = [what.format(why=best.reason), *alt_notes]
             best, used = alt, alt_used
+    if not best.feasible and wider is not None and wider > (n_random, n_sim):
+        for form_spec, what in ((spec, ""), *forms):
+            alt_notes = []
+            alt, alt_used, n = _over_moves(form_spec, requested, moves, wider[0], wider[1], alt_notes, memo)
+            evaluated += n
+            if alt.feasible:
+                found = f"found by the wider search ({wider[0]} random starts, {wider[1]} simulated per pole move)"
+                notes = [*([what.format(why=best.reason)] if what else []), *alt_notes, found]
+                best, used = alt, alt_used
+                break
     notes = [n for n in head + notes if n]
     return DesignResult(
         best=best,

@@ -220,6 +220,27 @@ def test_where_no_design_keeps_the_drive_off_its_top_the_touches_are_not_counted
     assert a["error_rms_pct"] <= 2.0 * o["error_rms_pct"]
 
 
+def test_where_the_first_search_finds_no_design_the_wider_one_is_run_and_said_so(monkeypatch):
+    """3× coefficient, seed 1: the first search (60 random starts, 5 simulated per pole move) finds no
+    design in any form of the checks; the wider one finds one at the requested poles, and it runs within
+    the bars. Without the wider search the design is refused."""
+    from arsc_rt.commission import commission_and_run
+    from arsc_rt.control import tuning
+
+    member = ["sim.cutting.coefficient=0.75", "sim.seed=1"]
+    res = commission_and_run(SOURCE, member, case=1)
+    d, a, o = res["design"], res["arsc"], res["oracle"]
+    assert d["accepted"], d["reason"]
+    assert any("wider search" in n for n in d["notes"]), d["notes"]
+    assert a["final_state"] == "FINALIZED"
+    assert a["saturated_fraction"] <= 0.05
+    assert a["error_rms_pct"] <= 2.0 * o["error_rms_pct"], (a["error_rms_pct"], o["error_rms_pct"])
+    monkeypatch.setattr(tuning, "WIDER_SEARCH", None)
+    first_only = commission_and_run(SOURCE, member, case=1, laws=())
+    assert not first_only["design"]["accepted"]
+    assert not any("wider search" in n for n in first_only["design"]["notes"])
+
+
 MEMBER_200N = [
     "setpoint.value=200",
     "sim.depth_profile=[[0,0.1],[500,1.5],[1000,0.1]]",
