@@ -38,7 +38,7 @@ import yaml
 from arsc_rt.config.schema import JobConfig
 from arsc_rt.control import FitResult, ModelStructure, fit_records, process_gain_mask, select_structure
 from arsc_rt.control.model import Regressor
-from arsc_rt.runtime import build
+from arsc_rt.runtime import build, scheduling
 from arsc_rt.runtime.engine import Job
 
 #: Candidate (n, m, d) structures the learning stage chooses from.
@@ -220,6 +220,9 @@ def run_cut(cfg: JobConfig, depth_mm: float | None, *, steps: int, seed: int) ->
     shrinks = 0
     peak = 0.0
     k = 0
+    # A real backend is paced by the machine (LinuxCNC's heartbeat times out after 25 ms): as for a
+    # run, set-up's heap leaves the collector's walk first. The simulated bench needs no pacing.
+    frozen = ccfg.backend.name != "sim" and ccfg.timing.realtime.gc_freeze and scheduling.freeze_heap()[0]
     job.configure()
     job.activate()
     try:
@@ -268,6 +271,8 @@ def run_cut(cfg: JobConfig, depth_mm: float | None, *, steps: int, seed: int) ->
                 break
     finally:
         job.shutdown("learning_done")
+        if frozen:
+            scheduling.thaw_heap()
     # Drop the start-up periods before the first command acted.
     y_arr, u_arr = np.asarray(y_rec[2:]), np.asarray(u_rec[2:]).reshape(-1, 1)
     if len(y_arr) < 30:

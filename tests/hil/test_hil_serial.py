@@ -470,3 +470,37 @@ def test_serial_hil_two_processes_regulates_within_the_bound(tmp_path: Path) -> 
     # pseudo-terminal's hand-over to the reader (a kernel worker at normal priority) waited
     # behind the other test worker. Rare, and counted: at most 0.5 % of the ticks.
     assert summary["stale_samples"] <= 0.005 * summary["sample_ticks"], summary["stale_samples"]
+
+
+def test_a_learning_cut_over_the_serial_daq_runs_with_the_set_up_heap_frozen(monkeypatch) -> None:
+    """A learning cut on a real backend is paced by the machine, as a run is: the heap is frozen
+    before the backend goes live and given back after the cut (the simulated bench is not paced)."""
+    import gc
+
+    from arsc_rt.config import load_job
+    from arsc_rt.runtime import learn, scheduling
+
+    seen: list[tuple[str, int]] = []
+    freeze, thaw = scheduling.freeze_heap, scheduling.thaw_heap
+
+    def recorded_freeze() -> tuple[bool, str]:
+        out = freeze()
+        seen.append(("freeze", gc.get_freeze_count()))
+        return out
+
+    def recorded_thaw() -> None:
+        thaw()
+        seen.append(("thaw", gc.get_freeze_count()))
+
+    monkeypatch.setattr(scheduling, "freeze_heap", recorded_freeze)
+    monkeypatch.setattr(scheduling, "thaw_heap", recorded_thaw)
+    with DaqSimProcess() as daq:
+        cfg, _ = load_job(HIL_SERIAL, [f"backend.serial.port={daq.port}"])
+        record = learn.run_cut(cfg, None, steps=40, seed=1)
+    assert len(record.y) >= 30 and float(record.y[:, 0].max()) > 0.0
+    assert [what for what, _ in seen] == ["freeze", "thaw"]
+    assert seen[0][1] > 1000 and seen[1][1] == 0
+    # The simulated bench's cut freezes nothing.
+    seen.clear()
+    learn.run_cut(load_job(CUTTING)[0], 0.5, steps=40, seed=1)
+    assert seen == []
