@@ -196,6 +196,11 @@ timing:
   sample_rate_hz: 400.0      # Sampler rate, Hz, > 0 (400 Hz = the seeds' 2.5 ms interrupt). default: 400.0
   estimator_budget_s: 0.140  # Time allowed to the estimator per control period, s, > 0. default: 0.140
   gain_budget_s: 0.050       # Time allowed to the gain computation per update, s, > 0. default: 0.050
+  gain_wait_s: null          # How long the input task waits for the gains of the estimate it has just
+                             # made before it computes the period's input (the papers' order:
+                             # estimate, gains, input), s, >= 0 and below estimator_budget_s; a solve
+                             # not back by then acts from the next period. null = gain_budget_s (at
+                             # most half estimator_budget_s); 0 = never wait. default: null
   sampler: process           # Where the sampler runs: process (its own process, owning the backend,
                              # ring buffer in shared memory; wake-up lateness independent of the GIL,
                              # see bench/bench_sampler.py) | thread (needed for python-can's

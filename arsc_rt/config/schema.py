@@ -271,12 +271,26 @@ class TimingSection(Strict):
     sample_rate_hz: PositiveFloat = 400.0
     estimator_budget_s: PositiveFloat = 0.140
     gain_budget_s: PositiveFloat = 0.050
+    #: How long the input task waits for the gains of the estimate it has just made, before it
+    #: computes the period's input (the papers' order: estimate, gains, input). None = the gain
+    #: budget (at most half the estimator's); 0 = no wait, the gains solved for this period's
+    #: estimate act from the next period.
+    gain_wait_s: NonNegFloat | None = None
     #: The sampler in its own process (the default, chosen by bench/bench_sampler.py: its wake-up
     #: lateness does not depend on the GIL) or as a thread of the daemon (needed for the
     #: in-process python-can virtual bus).
     sampler: Literal["thread", "process"] = "process"
     ring_samples: Annotated[int, Field(ge=64)] = 8192
     realtime: RealtimeSection = Field(default_factory=RealtimeSection)
+
+    @model_validator(mode="after")
+    def _check(self) -> "TimingSection":
+        if self.gain_wait_s is not None and self.gain_wait_s >= self.estimator_budget_s:
+            raise ValueError(
+                f"gain_wait_s {self.gain_wait_s:g} must be below estimator_budget_s {self.estimator_budget_s:g} "
+                "(the wait is spent inside the input task's period)"
+            )
+        return self
 
 
 # --------------------------------------------------------------- safety

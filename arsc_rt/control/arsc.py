@@ -13,6 +13,18 @@ in a worker)::
     request = servo.request_gains()         # immutable snapshot, control thread
     result = AdaptiveServo.solve(request)   # pure, any thread
     verdict = servo.offer_gains(result)     # policy + atomic swap, control thread
+
+A gain set offered there acts from the next tick on, one estimate behind. The
+papers' order (001 §3: estimate θ̂(k), place the gains for θ̂(k), then compute
+u(k)) splits the tick in two around the gain update::
+
+    servo.input_applied(u_written)
+    servo.estimate(y_m)                                  # RLS + regressor shift
+    servo.offer_gains(AdaptiveServo.solve(servo.request_gains()))
+    step = servo.control_step(y_m, y_ref, estimated=True)  # next input only
+
+so that the gains in use at a process change are those of the estimate that
+has just seen it.
 """
 
 from __future__ import annotations
@@ -25,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from .controller import ServoController
-from .errors import DimensionError, GainRejectedError, NonFiniteError
+from .errors import DimensionError, GainRejectedError, InvalidParameterError, NonFiniteError
 from .internal_model import InternalModel
 from .model import ModelStructure, Regressor
 from .policy import AcceptancePolicy, Verdict
@@ -175,6 +187,9 @@ class AdaptiveServo:
         self.set_reference(y_ref)
         self._alpha, self._beta, self._r = structure.n_outputs, structure.n_inputs, structure.n_regulated
         self._u_pending = [0.0] * structure.n_inputs  # Python floats, like the estimator's hot path
+        #: :meth:`estimate` ran in this tick (and its outcome), for ``control_step(estimated=True)``.
+        self._estimated = False
+        self._estimated_update: RLSUpdate | None = None
         self._sequence = 0
         self.n_accepted = 0
         self.n_rejected = 0
@@ -245,7 +260,33 @@ class AdaptiveServo:
             raise NonFiniteError(f"applied input {ul} is not finite")
         self._u_pending = ul
 
-    def control_step(self, y_m: Any, y_ref: Any = None) -> ControlStep:
+    def _estimate(self, yl: list[float], adapt: bool = True) -> RLSUpdate | None:
+        update = None
+        regressor = self.regressor
+        if regressor.ready and adapt:
+            update = self.estimator._update_lists(regressor._phi_list(), yl)
+        # The delay line keeps its timing even for a bad sample; RLS rejects regressors holding it.
+        regressor._push_lists(yl, self._u_pending)
+        return update
+
+    def estimate(self, y_m: Any, *, adapt: bool = True) -> RLSUpdate | None:
+        """The estimator half of a tick: RLS update with ``y_m``, regressor shift.
+
+        Call :meth:`input_applied` first, and :meth:`control_step` with ``estimated=True``
+        after it in the same tick (a gain update may come in between: see the module).
+        With ``adapt`` False the measurement only enters the regressor (a doubtful one, e.g. a
+        window that held rejected samples: the loop uses it, the estimate does not learn from
+        it). Returns the estimator's outcome (None while the regressor is still filling, or
+        when not adapting).
+        """
+        yl = np.asarray(y_m, dtype=float).reshape(-1).tolist()
+        if len(yl) != self._alpha:
+            raise DimensionError(f"y_m has {len(yl)} entries; expected α={self._alpha}")
+        update = self._estimate(yl, adapt)
+        self._estimated, self._estimated_update = True, update
+        return update
+
+    def control_step(self, y_m: Any, y_ref: Any = None, *, estimated: bool = False) -> ControlStep:
         """One tick: estimator update, regressor shift, next input.
 
         Parameters
@@ -254,6 +295,9 @@ class AdaptiveServo:
             Measurement of this tick.
         y_ref : array_like, optional
             Reference of this tick (default: :meth:`set_reference` value).
+        estimated : bool, default False
+            :meth:`estimate` has run on ``y_m`` in this tick already: only the next input
+            is computed here.
 
         Returns
         -------
@@ -272,12 +316,13 @@ class AdaptiveServo:
                 raise DimensionError(f"y_ref has {len(ref)} entries; expected r={r}")
             if not math.isfinite(sum(ref)):
                 raise NonFiniteError(f"y_ref {ref} is not finite")
-        update = None
-        regressor = self.regressor
-        if regressor.ready:
-            update = self.estimator._update_lists(regressor._phi_list(), yl)
-        # The delay line keeps its timing even for a bad sample; RLS rejects regressors holding it.
-        regressor._push_lists(yl, self._u_pending)
+        if estimated:
+            if not self._estimated:
+                raise InvalidParameterError("control_step(estimated=True) needs estimate() of this tick first")
+            update = self._estimated_update
+            self._estimated, self._estimated_update = False, None
+        else:
+            update = self._estimate(yl)
         if not math.isfinite(sum(yl)):
             return ControlStep(np.array(self._u_pending), self.controller.saturated, update, False)
         u = self.controller._step_lists(yl, ref)

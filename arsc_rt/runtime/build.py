@@ -110,6 +110,15 @@ def feed_max_tolerance(cfg: JobConfig, samples_per_control: int) -> float:
     return 2.0 / max(samples_per_control, 1)
 
 
+def gain_wait_s(cfg: JobConfig) -> float:
+    """How long the input task waits for the gains of its own estimate (``timing.gain_wait_s``;
+    default: the gain budget, below the estimator's; 0 = the gains act a period later)."""
+    t = cfg.timing
+    if t.gain_wait_s is not None:
+        return float(t.gain_wait_s)
+    return min(t.gain_budget_s, 0.5 * t.estimator_budget_s)
+
+
 def u_limits_nd(cfg: JobConfig) -> tuple[float, float]:
     a = cfg.actuator
     return a.min_v / a.scale_v, a.max_v / a.scale_v

@@ -230,6 +230,7 @@ class Job:
             on_row=self._on_row,
             safe_v=safe_v,
             entry_ramp_s=cfg.setpoint.entry_ramp_s,
+            gain_wait_s=build.gain_wait_s(cfg),
         )
 
     def _open_record(self, raw: Mapping[str, Any] | None) -> RunRecord:

@@ -12,9 +12,13 @@ Per step, in this order:
    manual phase; air cut → idle feed with the controller frozen (no integrator windup);
    otherwise automatic;
 4. compute the next input with the law, then the supervisor's limits (rate, feed,
-   actuator range, never faster on a window with bad samples);
-5. post it for the NEXT boundary (computational delay 1), record the row, and hand a
-   gain request to the gain task.
+   actuator range, never faster on a window with bad samples). With ``gain_wait_s`` > 0
+   (the default) the law's estimator runs first, its estimate goes to the gain task, and
+   the gains solved for it are offered before the input is computed, if they are back within
+   the wait (the papers' order: estimate, gains, input); otherwise they are offered at the
+   next step;
+5. post it for the NEXT boundary (computational delay 1), record the row, and (if the
+   step did not already) hand a gain request to the gain task.
 """
 
 from __future__ import annotations
@@ -75,8 +79,12 @@ class InputTask:
         on_row: Callable[[StepRow], None],
         safe_v: float,
         entry_ramp_s: float = 0.0,
+        gain_wait_s: float = 0.0,
     ) -> None:
         self.law = law
+        #: How long a step waits for the gains of its own estimate (0: they act a period later).
+        self.gain_wait_s = float(gain_wait_s)
+        self._submitted = -1
         self.entry_ramp_s = float(entry_ramp_s)
         self._ramp: tuple[float, float] | None = None  # (t at entry, regulated output at entry)
         self.guard = guard
@@ -288,6 +296,15 @@ class InputTask:
             self._set_mode(Mode.AIRCUT, t)
             self.law.observe(y, u_applied)
             return self.idle_v, r_phys
+        # The estimator first. A window that held rejected or missing samples is doubtful data:
+        # the loop uses it (never faster, see _cap_law), the estimate does not learn from it.
+        self.law.estimate(y, u_applied, adapt=b.bad_samples == 0)
+        if self._gains_first(b.index):
+            # The papers' order: this period's estimate, the gains placed for it, then the input
+            # (on a re-entry the bumpless start below aligns the compensator with those gains).
+            self._submit(b.index)
+            self.gain_task.wait_for(b.index, self.gain_wait_s)  # type: ignore[union-attr]
+            self._offer(b.index)
         if self.mode in (Mode.AIRCUT, Mode.MANUAL, Mode.PAUSED):
             self.law.resume(y, np.array([u_prev_v / self.u_scale_v]))
             if self.closed_loop_start_s is None:
@@ -320,8 +337,23 @@ class InputTask:
             and self.law.uses_gain_task
             and self.mode in (Mode.AUTO, Mode.FALLBACK)
             and j % self.gain_every == 0
+            and self._submitted != j
         ):
-            self.gain_task.submit(GainJob(j, self.law.request()))
+            self._submit(j)
+
+    def _gains_first(self, j: int) -> bool:
+        """Whether this period's gains are solved for its own estimate before its input."""
+        return (
+            self.gain_wait_s > 0.0
+            and self.gain_task is not None
+            and self.law.uses_gain_task
+            and j % self.gain_every == 0
+        )
+
+    def _submit(self, j: int) -> None:
+        assert self.gain_task is not None
+        self.gain_task.submit(GainJob(j, self.law.request()))
+        self._submitted = j
 
     def _ramped(self, t: float, r_phys: float) -> float:
         if self._ramp is None:

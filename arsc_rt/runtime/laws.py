@@ -60,6 +60,7 @@ class ControlLaw(Protocol):
     def observe(self, y: np.ndarray, u_applied: np.ndarray) -> None: ...
     def track(self, y: np.ndarray, u_applied: np.ndarray) -> None: ...
     def cap(self, u_max: float) -> None: ...
+    def estimate(self, y: np.ndarray, u_applied: np.ndarray, *, adapt: bool = True) -> None: ...
     def step(self, y: np.ndarray, r: np.ndarray, u_applied: np.ndarray) -> np.ndarray: ...
     def request(self) -> Any: ...
     def offer(self, result: Any) -> tuple[bool, str]: ...
@@ -105,6 +106,11 @@ class Law:
         anti-windup as at the drive's limit, so that a feed governor below the set point's
         need gives a loop sitting at the ceiling, not a compensator re-aligned every period.
         """
+
+    def estimate(self, y: np.ndarray, u_applied: np.ndarray, *, adapt: bool = True) -> None:
+        """The estimator half of this period's :meth:`step`, run before it so that the gains of
+        the new estimate can be offered in between; with ``adapt`` False the measurement enters
+        the history only (laws without an estimator: nothing)."""
 
     def step(self, y: np.ndarray, r: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
         raise TypeError(f"{type(self).__name__} must implement step")
@@ -216,6 +222,8 @@ class ArscLaw(Law):
         self.degraded = False
         self._using_fallback = not self.good
         self._u_max_drive = self.servo.controller.u_max.copy()
+        #: :meth:`estimate` ran for this period's :meth:`step`.
+        self._estimated = False
 
     def cap(self, u_max: float) -> None:
         c = self.servo.controller
@@ -237,7 +245,13 @@ class ArscLaw(Law):
         self.servo.regressor.push(y, u_applied)
         self.servo.input_applied(u_applied)
 
+    def estimate(self, y: np.ndarray, u_applied: np.ndarray, *, adapt: bool = True) -> None:
+        self.servo.input_applied(u_applied)
+        self.servo.estimate(y, adapt=adapt)
+        self._estimated = True
+
     def step(self, y: np.ndarray, r: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
+        estimated, self._estimated = self._estimated, False
         self.servo.input_applied(u_applied)
         want_fallback = (not self.good) or (self.degraded and self.degraded_mode == "fixed_law")
         if self._using_fallback and not want_fallback:
@@ -246,7 +260,7 @@ class ArscLaw(Law):
         elif want_fallback and not self._using_fallback:
             self.fallback.resume(y, u_applied)
         self._using_fallback = want_fallback
-        out = self.servo.control_step(y, r)
+        out = self.servo.control_step(y, r, estimated=estimated)
         if want_fallback:
             return self.fallback.step(y, r, u_applied)
         return out.u

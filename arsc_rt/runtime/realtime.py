@@ -5,7 +5,9 @@
   :mod:`arsc_rt.runtime.procsampler`: the child owns the backend, and a relay thread here
   takes the sampler thread's place);
 - input thread: one ``InputTask.step`` per control boundary;
-- gain thread (lowest): ``GainTask.run_thread``, never waited for.
+- gain thread (lowest): ``GainTask.run_thread``. The input thread waits for it only within a
+  period, up to ``timing.gain_wait_s``, for the gains of the estimate it has just made; a solve
+  not back by then acts from the next period.
 
 The main thread handles signals, the systemd notify protocol (READY once the backend is
 active, WATCHDOG while every task is alive and on time, STATUS, STOPPING) and the graceful
@@ -245,6 +247,7 @@ class RealtimeRunner:
         if job.gain_task is not None:
             gain_prio = cfg.timing.realtime.gain_priority
             gain_task = job.gain_task
+            gain_task.threaded = True
             threads.append(
                 threading.Thread(
                     target=self._guarded(

@@ -192,6 +192,10 @@ def summarize(job: "Job", extra: Mapping[str, Any]) -> dict[str, Any]:
     if job.gain_task is not None:
         summary.update(job.gain_task.stats.summary("gain"))
         summary["gain_jobs_dropped"] = job.gain_task.dropped_jobs
+        # Solves the input task waited for (timing.gain_wait_s): back within the period, or not
+        # (those acted from the next period).
+        summary["gain_same_period"] = job.gain_task.same_period
+        summary["gain_late"] = job.gain_task.late
     summary.update(extra)
     _explain_nans(summary, job.finished_reason)
     return summary

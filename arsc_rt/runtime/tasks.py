@@ -167,6 +167,15 @@ class GainTask:
         self.started_s = 0.0
         self.cycles = 0
         self._busy_hooks: list[Callable[[bool], None]] = []
+        #: The step index of the newest finished solve, and whether a thread runs the solves
+        #: (:meth:`run_thread`, set by the real-time driver before it starts the threads; else the
+        #: virtual clock runs them, in :meth:`wait_for` or after the input task).
+        self._done_step = -1
+        self.threaded = False
+        self._virtual_error: Exception | None = None
+        #: Solves waited for in the same period (:meth:`wait_for`) that were back in time / not.
+        self.same_period = 0
+        self.late = 0
 
     def on_busy(self, hook: Callable[[bool], None]) -> None:
         """Call ``hook(True)`` before and ``hook(False)`` after every solve (e.g. to publish it)."""
@@ -178,7 +187,41 @@ class GainTask:
             if self._job is not None:
                 self.dropped_jobs += 1  # the previous snapshot was not started in time
             self._job = job
-            self._cv.notify()
+            self._cv.notify_all()
+
+    def wait_for(self, step_index: int, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the solve submitted at ``step_index``; True if it is back.
+
+        Called by the input task right after it submitted the snapshot of this period's estimate,
+        so that the gains solved for it can be offered before the period's input. A solve not back
+        by then is offered at the next step, as any other. Under the virtual clock the solve runs
+        here, unless its simulated duration is longer than the wait.
+        """
+        if not self.threaded:
+            job = self._job
+            if job is None or job.step_index != step_index:
+                return False
+            if self.virtual_cost_s is not None and float(self.virtual_cost_s(job)) > timeout_s:
+                self.late += 1
+                return False  # it runs after the input task, as without a wait
+            try:
+                self.run_pending_virtual()
+            except Exception as err:  # noqa: BLE001 - the gain task's fault, raised where it runs
+                # The solve is the gain task's work even when run here: its failure is the gain
+                # task's, raised by the next run_pending_virtual (right after the input task).
+                self._virtual_error = err
+                self.late += 1
+                return False
+            self.same_period += 1
+            return True
+        with self._cv:
+            back = self._cv.wait_for(lambda: self._done_step >= step_index or self._stop, timeout=timeout_s)
+        back = back and self._done_step >= step_index
+        if back:
+            self.same_period += 1
+        else:
+            self.late += 1
+        return back
 
     def collect(self, step_index: int) -> GainOutcome | None:
         """Called by the estimator task at the start of its step ``step_index``."""
@@ -208,6 +251,9 @@ class GainTask:
 
     # -- virtual clock -------------------------------------------------------------
     def run_pending_virtual(self) -> None:
+        if self._virtual_error is not None:
+            err, self._virtual_error = self._virtual_error, None
+            raise err
         job, self._job = self._job, None
         if job is None:
             return
@@ -239,6 +285,9 @@ class GainTask:
                 job, self._job = self._job, None
             self._mailbox.post(self._execute(job))
             self.cycles += 1
+            with self._cv:
+                self._done_step = max(self._done_step, job.step_index)
+                self._cv.notify_all()
 
     def stop(self) -> None:
         with self._cv:

@@ -11,6 +11,7 @@ from arsc_rt.control import (
     AdaptiveServo,
     DimensionError,
     GainRejectedError,
+    InvalidParameterError,
     split_theta,
 )
 
@@ -101,3 +102,66 @@ def test_state_round_trip() -> None:
     u_b = servo.control_step([0.4, 0.3]).u
     np.testing.assert_array_equal(u_a, u_b)
     assert math.isfinite(float(u_a[0]))
+
+
+def _twin_loops(order: str, T: int = 120) -> tuple[list[np.ndarray], list[np.ndarray], AdaptiveServo]:
+    """The loop of test_adaptive_loop_tracks_and_learns with the gains updated every tick, either
+    after the input (``"after"``: they act from the next tick) or between the estimate and the
+    input (``"between"``: the papers' order)."""
+    structure, im, gains, _ = cutting_setup()
+    theta_true = cutting_theta() * (1 + np.array([[0.3, -0.1, 0.1, 0.05, 0.0], [-0.1, 0.1, 0.05, -0.15, 0.1]]))
+    servo = AdaptiveServo(
+        structure, im, gains, cutting_theta(), CUTTING_CASES[1][0], u_min=-10, u_max=10, y_ref=1.0, k0=0.1
+    )
+    A, B = split_theta(structure, theta_true)
+    y_hist = [np.zeros(2), np.zeros(2)]
+    ua_hist = [np.zeros(1)]
+    u_next = np.zeros(1)
+    rng = np.random.default_rng(3)
+    inputs, gains_used = [], []
+    for _ in range(T):
+        y = _plant_step(A, B, y_hist, ua_hist)
+        ua = u_next + 0.05 * rng.normal(size=1)
+        servo.input_applied(ua)
+        if order == "between":
+            servo.estimate(y)
+            servo.update_gains()
+            step = servo.control_step(y, estimated=True)
+        else:
+            step = servo.control_step(y)
+        gains_used.append(servo.gains.copy())
+        if order == "after":
+            servo.update_gains()
+        u_next = step.u
+        inputs.append(step.u.copy())
+        y_hist.append(y)
+        ua_hist.append(ua)
+    return inputs, gains_used, servo
+
+
+def test_a_tick_split_around_the_gain_update_computes_the_input_with_the_gains_of_its_own_estimate() -> None:
+    structure, im, gains, _ = cutting_setup()
+    # Without a gain update in between, estimate + control_step(estimated=True) is control_step.
+    a = AdaptiveServo(structure, im, gains, cutting_theta(), CUTTING_CASES[1][0], u_min=-5, u_max=5, y_ref=1.0)
+    b = AdaptiveServo(structure, im, gains, cutting_theta(), CUTTING_CASES[1][0], u_min=-5, u_max=5, y_ref=1.0)
+    for t in range(12):
+        y = [0.1 * t, 0.05 * t - 0.02 * t * t / 12]
+        ua = [0.01 * t]
+        a.input_applied(ua)
+        b.input_applied(ua)
+        sa = a.control_step(y)
+        b.estimate(y)
+        sb = b.control_step(y, estimated=True)
+        np.testing.assert_array_equal(sa.u, sb.u)
+        np.testing.assert_array_equal(a.theta, b.theta)
+        assert (sa.rls is None) == (sb.rls is None)
+    # With the update in between, every input uses the gains placed for the estimate that has
+    # seen this tick's measurement; after the input, those of the tick before.
+    _, used_between, servo = _twin_loops("between")
+    _, used_after, _ = _twin_loops("after")
+    last = AdaptiveServo.solve(servo.request_gains())
+    np.testing.assert_allclose(used_between[-1], last.gains, atol=1e-12)
+    # The two orders differ while the estimate moves (early on) and agree once it has settled.
+    assert max(np.abs(g1 - g2).max() for g1, g2 in zip(used_between[:20], used_after[:20], strict=True)) > 1e-3
+    with pytest.raises(InvalidParameterError, match="estimate"):
+        servo.control_step([0.1, 0.2], estimated=True)  # no estimate() in this tick
