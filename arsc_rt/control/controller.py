@@ -286,11 +286,17 @@ class ServoController:
         return u[:]
 
     def bumpless_start(self, y_m: Any, u_current: Any) -> np.ndarray:
-        """Choose η so that the next :meth:`step` with this ``y_m`` returns ``u_current``.
+        """Choose the compensator state so that the next :meth:`step` with this ``y_m`` returns
+        ``u_current``, and the steps after it move on from there without a jump.
 
-        η is the minimum-norm solution of ``Kη η = u_current − Ky y_m − Kε ε``
-        (via the pseudo-inverse of Kη); ε is kept.  If ``Kη`` has rank < β the
-        match is least-squares.
+        ε is put at its rest for this measurement, ``ε = G0 ε + G1 y_m + G2 η``, i.e.
+        ``ε = M (G1 y_m + G2 η)`` with ``M = (I − G0)⁻¹``, and η is the minimum-norm solution
+        of ``(Kη + Kε M G2) η = u_current − (Ky + Kε M G1) y_m`` (pseudo-inverse; least
+        squares if that matrix has rank < β). A compensator state left from before a pause
+        or an air cut would otherwise give the first input right and the second one far off:
+        ε moves at once towards its rest for the new measurement, and Kε carries that to u.
+        Where ``I − G0`` is singular, or the combined matrix is zero, ε is kept and η solves
+        ``Kη η = u_current − Ky y_m − Kε ε``.
 
         Returns
         -------
@@ -309,8 +315,22 @@ class ServoController:
         law, k_eta = g.law, g.k_eta
         a, s = self._alpha, self._s
         eps = np.array(self._xs[:s])
-        rest = law[:, :a] @ y + law[:, a : a + s] @ eps
-        eta = np.linalg.pinv(k_eta) @ (u0 - rest)
+        k_y, k_eps = law[:, :a], law[:, a : a + s]
+        placed = False
+        if s:
+            tr = g.transition[:s]
+            g1, g0, g2 = tr[:, :a], tr[:, a : a + s], tr[:, a + s : a + s + self._pr]
+            i_g0 = np.eye(s) - g0
+            if np.linalg.cond(i_g0) < 1e8:
+                m = np.linalg.inv(i_g0)
+                k_all = k_eta + k_eps @ m @ g2
+                if np.abs(k_all).max() > 1e-12:
+                    eta = np.linalg.pinv(k_all) @ (u0 - (k_y + k_eps @ m @ g1) @ y)
+                    eps = m @ (g1 @ y + g2 @ eta)
+                    placed = bool(np.all(np.isfinite(eps)) and np.all(np.isfinite(eta)))
+        if not placed:
+            eps = np.array(self._xs[:s])
+            eta = np.linalg.pinv(k_eta) @ (u0 - k_y @ y - k_eps @ eps)
         self._xs = eps.tolist() + eta.tolist()
         self._u = u0.tolist()
         self._saturated = False

@@ -199,7 +199,7 @@ class PeriodGuard:
 
         The ceiling drops at once in proportion when the feed is over its maximum by more than
         the measurement's tolerance, holds inside the tolerance, and creeps back up while the
-        feed is below the maximum. It is computed before the law runs, so that the law can take
+        feed is below the maximum with the command on the ceiling. It is computed before the law runs, so that the law can take
         it as its own input limit (anti-windup as at the drive's limit) and :meth:`limit` then
         rarely has to cut the law's command.
         """
@@ -208,7 +208,11 @@ class PeriodGuard:
             if feed == feed:
                 if feed > self.feed_max_mm_min * (1.0 + self.feed_max_tolerance):
                     self.feed_ceiling_v = min(self.feed_ceiling_v, u_prev_v) * self.feed_max_mm_min / feed
-                elif feed < self.feed_max_mm_min:
+                elif feed < self.feed_max_mm_min and u_prev_v >= self.feed_ceiling_v * (1.0 - 1e-9):
+                    # Only a ceiling that holds the command creeps up (the load slows the feed
+                    # below the no-load map); one the command is below stays where it is, so
+                    # that an air cut at idle feed does not carry it to the drive's top before
+                    # the loop starts.
                     gap_v = (self.feed_max_mm_min - feed) / self.feed_per_volt_mm_min
                     self.feed_ceiling_v = min(self.u_max_v, self.feed_ceiling_v + 0.2 * gap_v)
             return self.feed_ceiling_v

@@ -25,7 +25,7 @@ jobs after it run that tool at ``factor`` × the reference.
 **Graded overload reactions.** The force above the set point by the tool's ``margin_pct`` for
 longer than its ``time_s``, while the command already sits on the feed floor (the law wants
 less feed than the floor allows), fires the tool's reaction, once per overload: the next one
-can fire only after the force came back under the set point.
+can fire only after the force has been back under the set point for ``time_s``.
 
 - ``alarm``: an event; the control goes on at the floor.
 - ``feed_hold``: an event and feed hold from the next period on, held (the law paused, as in
@@ -190,6 +190,7 @@ class ShopSupervisor:
         self.reaction_counts: dict[str, int] = {"alarm": 0, "feed_hold": 0, "feed_hold_stop": 0}
         self.stats: list[ToolStats] = []
         self._over_since: float | None = None
+        self._under_since: float | None = None
         self._armed = True
         self._closed_since: float | None = None
         self._wear_median = math.nan
@@ -282,7 +283,7 @@ class ShopSupervisor:
         idle = e.idle_feed_mm_min if e.idle_feed_mm_min is not None else cfg.safety.idle_feed_mm_min
         est.idle_v = g.idle_command_v(idle)
         est.entry_ramp_s = e.entry_ramp_s if e.entry_ramp_s is not None else cfg.setpoint.entry_ramp_s
-        self._over_since, self._armed = None, True
+        self._over_since, self._under_since, self._armed = None, None, True
         self._wear_median = math.nan
         self._wear_fired = set()
         self.stats.append(ToolStats(self.tool, t_first_s=t_s, t_last_s=t_s))
@@ -456,8 +457,16 @@ class ShopSupervisor:
         floor_v = self.guard.feed_min_mm_min / self.guard.feed_per_volt_mm_min
         at_floor = self.guard.feed_min_mm_min > 0 and u_cmd <= floor_v * (1 + 1e-9) + 1e-12
         over = force > sp * (1.0 + spec.margin_pct / 100.0)
+        # Re-armed once the force has been back under the set point for the reaction's time (a
+        # single noisy period under it, the loop still working through the same overload, is not
+        # the end of that overload).
         if force < sp:
-            self._armed = True
+            if self._under_since is None:
+                self._under_since = t_s
+            if t_s - self._under_since + self.period_s >= spec.time_s - 1e-9:
+                self._armed = True
+        else:
+            self._under_since = None
         if not (over and at_floor and self._armed):
             self._over_since = None
             return u_cmd

@@ -70,6 +70,34 @@ def test_bumpless_start_returns_manual_input() -> None:
     np.testing.assert_allclose(u_first, u_manual, atol=1e-12)
 
 
+def test_bumpless_start_from_a_stale_compensator_state_moves_on_without_a_jump() -> None:
+    """A re-entry after a pause: the compensator state left from the cut before (another force,
+    another feed) must not make the second input jump. With the error at zero and the measurement
+    held, the input stays where the hand-over put it."""
+    structure, im, gains, _, k, _ = _design()
+    ctrl = ServoController(structure, im, gains, u_min=-50, u_max=50, gains=k)
+    for t in range(30):  # the cut before the pause
+        ctrl.step([1.0 + 0.01 * t, 0.8], 1.0)
+    y_now = np.array([0.2, 0.15])  # the force and feed after the pause, far from those
+    u_manual = np.array([0.4])
+    np.testing.assert_allclose(ctrl.bumpless_start(y_now, u_manual), u_manual, atol=1e-12)
+    inputs = [ctrl.step(y_now, float(y_now[0]))[0] for _ in range(6)]
+    np.testing.assert_allclose(inputs, 0.4, atol=1e-9)
+    # Kept as it was, the old ε would step to its rest for the new measurement at once: the first
+    # input matches, the second one does not.
+    stale = ServoController(structure, im, gains, u_min=-50, u_max=50, gains=k)
+    for t in range(30):
+        stale.step([1.0 + 0.01 * t, 0.8], 1.0)
+    eps = stale.state()["eps"]
+    st = stale.state()
+    st["eta"] = np.linalg.pinv(stale._gains.k_eta) @ (
+        u_manual - stale._gains.law[:, :2] @ y_now - stale._gains.law[:, 2 : 2 + eps.size] @ eps
+    )
+    stale.set_state(st)
+    kept = [stale.step(y_now, float(y_now[0]))[0] for _ in range(2)]
+    assert abs(kept[0] - 0.4) < 1e-9 and abs(kept[1] - 0.4) > 1e-3
+
+
 def test_set_gains_is_atomic_and_rejects_non_finite() -> None:
     structure, im, gains, _, k, _ = _design()
     ctrl = ServoController(structure, im, gains, u_min=-5, u_max=5, gains=k)

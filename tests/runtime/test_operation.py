@@ -69,7 +69,7 @@ def test_the_default_backend_says_nothing_and_a_silent_operation_changes_nothing
     assert key == [(r.step, r.mode, r.u, r.output) for r in enabled.rows]
 
 
-@pytest.mark.parametrize("manual_v", [0.8, 1.6])
+@pytest.mark.parametrize("manual_v", [0.4, 0.8, 1.6])
 @pytest.mark.parametrize("window", [(12.0, 16.0), (17.0, 20.0)])
 def test_disabled_operation_pauses_the_law_applies_the_manual_command_and_reenters_bumplessly(manual_v, window):
     t_off, t_on = window

@@ -43,7 +43,14 @@ def test_feed_max_override_never_lets_the_feed_run_past_it():
     assert s["machining_time_s"] > 65
 
 
-def _guard(tolerance: float) -> PeriodGuard:
+def _guard(tolerance: float, **changes: float) -> PeriodGuard:
+    settings = {
+        "feed_max_mm_min": 3600.0,
+        "u_max_v": 1.0,
+        "feed_per_volt_mm_min": 3600.0,
+        "feed_max_tolerance": tolerance,
+        **changes,
+    }
     return PeriodGuard(
         force_output=0,
         feed_output=1,
@@ -51,12 +58,9 @@ def _guard(tolerance: float) -> PeriodGuard:
         engaged_force_n=50.0,
         breakage_drop=0.6,
         feed_min_mm_min=0.0,
-        feed_max_mm_min=3600.0,
         rate_v_per_period=0.0,
         u_min_v=0.0,
-        u_max_v=1.0,
-        feed_per_volt_mm_min=3600.0,
-        feed_max_tolerance=tolerance,
+        **settings,
     )
 
 
@@ -78,6 +82,20 @@ def test_the_feed_governor_ignores_a_reading_over_the_maximum_within_its_toleran
     # Without a tolerance any reading over the maximum cuts the ceiling (the old strict rule).
     strict = _guard(0.0)
     assert strict.governor([150.0, 3600.0 * (1 + over)], 1.0) == pytest.approx(1 / (1 + over))
+
+
+def test_the_feed_governor_ceiling_creeps_up_only_while_it_holds_the_command():
+    """An air cut at idle feed (command well below the ceiling, feed below the maximum) leaves the
+    ceiling at the no-load command of the maximum feed, so the loop's first inputs after the entry
+    cannot run the feed past it; a ceiling that holds the command under load creeps up."""
+    guard = _guard(0.0, feed_max_mm_min=1200.0, u_max_v=10.0, feed_per_volt_mm_min=450.0)
+    start = guard.feed_ceiling_v
+    assert start == pytest.approx(1200.0 / 450.0)
+    for _ in range(50):  # the air cut: 600 mm/min at 1.33 V
+        assert guard.governor([2.0, 600.0], 600.0 / 450.0) == pytest.approx(start)
+    # Cutting slows the feed to 1000 mm/min with the command on the ceiling: it creeps up.
+    up = guard.governor([150.0, 1000.0], start)
+    assert start < up < 10.0 and up == pytest.approx(start + 0.2 * 200.0 / 450.0)
 
 
 def test_the_feed_governor_tolerance_is_the_feed_slopes_resolution_unless_set():
@@ -110,9 +128,18 @@ def test_hold_gains_keeps_the_last_good_gains():
     job = Job(cfg, raw, None)
     initial = list(job.law.gains())
     job.law.servo.policy = type(job.law.servo.policy)(max_gain=1e-3)
-    job.run_virtual()
-    assert all(r.mode in ("AIRCUT", "AUTO") for r in job.rows)
+    s = job.run_virtual()
     assert job.law.gains() == initial  # never replaced by a rejected set
+    # No fallback law (hold_gains): ARSC drives with the initial gains throughout. Frozen at the
+    # starting depth's design they need not hold the loop over the whole depth range; if they do
+    # not, the supervisor stops the job with feed hold, never a faster feed.
+    modes = [r.mode for r in job.rows]
+    assert "FALLBACK" not in modes
+    if s["final_state"] == "FAULT":
+        assert s["last_command_v"] == s["safe_command_v"]
+        assert all(m == "HOLD" for m in modes[modes.index("HOLD") :])
+    else:
+        assert set(modes) <= {"AIRCUT", "AUTO"}
 
 
 def test_transfer_into_automatic_is_bumpless():
