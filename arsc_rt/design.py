@@ -214,6 +214,8 @@ def design_spec(cfg: JobConfig, poles: list[complex] | None = None) -> "DesignSp
         reset_period=cfg.estimator.reset_period,
         sim_structure=None if sim is None else sim[0],
         sim_thetas=None if sim is None else sim[1],
+        gains_same_period=build.gain_wait_s(cfg) > 0.0,
+        y_takeover=cfg.safety.air_cut_force_n / y_scale,
     )
 
 

@@ -19,18 +19,14 @@
 #    2× depth step under 90 % of the hard limit or near what the same design does with the exact
 #    model; soft entry chosen from the simulated entry peak);
 #  - control.pole_cases[N].poles: the requested poles with z = 0 filling the fixed modes; the nearest feasible design
-#    moves the poles of case 1: radii × 1.5, angles × 1 (no robust design at the requested poles: limit cycle under
-#    saturation: the drive swings from one limit to the other within the loop's response time, 7% of the regulated
-#    time in a simulation of the learned model (a 2× depth step)); case 3: radii × 1.2, angles × 0.7 (no robust
-#    design at the requested poles: latched under saturation: the drive is held at a limit with the force on the
-#    wrong side of the set point, longer than the loop responds, 100% of the regulated time in a simulation of the
-#    learned model (the soft end of the range held)); case 4: radii × 1.2, angles × 0.7 (no robust design at the
-#    requested poles: limit cycle under saturation: the drive is saturated 2% of the regulated time in a simulation
-#    of the learned model).
+#    moves the poles of case 3: radii × 1, angles × 0.7 (no robust design at the requested poles: limit cycle under
+#    saturation: the drive is saturated 14% of the regulated time in a simulation of the learned model); case 4:
+#    radii × 1, angles × 0.7 (no robust design at the requested poles: limit cycle under saturation: the drive is
+#    saturated 2% of the regulated time in a simulation of the learned model).
 # Learning: 0.2 mm: R² 0.9992/1.0000, whiteness 0.396 (5 % bound 0.148); 1.0 mm: R² 0.9993/0.9999, whiteness 0.33 (5
 #    % bound 0.148)
 job: {name: end_milling_al2024, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300, path_length_mm: 1000}
-setpoint: {kind: constant, value: 150.0, entry_ramp_s: 4.0}
+setpoint: {kind: constant, value: 150.0, entry_ramp_s: 0.0}
 measurement:
   outputs:
   - {kind: force_peak, channel: force_n, scale: 150.0}
@@ -55,9 +51,9 @@ model:
   - - [0.0221505, -0.148152, -0.00958513, -0.0233889]
 estimator:
   dead_zone: 0.0
-  reset_period: 61
-  k0: 34.432
-  forgetting: [0.8, 0.8]
+  reset_period: 38
+  k0: 22.9547
+  forgetting: [0.7, 0.9]
 control:
   period_s: 0.15
   pole_case: 1
@@ -65,25 +61,25 @@ control:
     1:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.315, times: 6}
+      - {r: 0.21, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, 0.371764]
-        - [0.0, -0.383844]
+        - [g01, 0.849366]
+        - [0.0, 0.04614]
         control.structure.G1: &id002
-        - [g11, 2.719052]
+        - [g11, 1.662525]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [0.037984]
+        - [0.575574]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [0.065333, 1.518181]
+        - [1.342, 0.705772]
         control.structure.Kn: &id006
         - [k]
-        setpoint.entry_ramp_s: 4.0
-        control.acceptance.max_condition: 16600.0
+        setpoint.entry_ramp_s: 0.0
+        control.acceptance.max_condition: 1960.0
     2:
       poles:
       - {r: 0.0, times: 3}
@@ -104,52 +100,52 @@ control:
         - [-0.453218, 0.454231]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 2.0
+        setpoint.entry_ramp_s: 0.0
         control.acceptance.max_condition: 3120.0
     3:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.24, deg: 48.16, times: 3}
+      - {r: 0.2, deg: 48.16, times: 3}
       set:
         control.structure.G0:
-        - [g01, 1.984565]
-        - [0.0, -0.410855]
+        - [g01, 3.133192]
+        - [0.0, -0.270014]
         control.structure.G1:
-        - [g11, -1.94506]
+        - [g11, -2.856496]
         - [0.0, g13]
         control.structure.G2:
-        - [-1.70724]
+        - [-2.019095]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-1.453181, 1.578771]
+        - [-1.400994, 0.645933]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 4.0
-        control.acceptance.max_condition: 1850.0
+        setpoint.entry_ramp_s: 2.0
+        control.acceptance.max_condition: 2340.0
     4:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.36, deg: 36.26, times: 3}
+      - {r: 0.3, deg: 36.26, times: 3}
       set:
         control.structure.G0:
-        - [g01, 0.371764]
-        - [0.0, -0.383844]
+        - [g01, 0.5]
+        - [0.0, 0.1]
         control.structure.G1:
-        - [g11, 2.719052]
+        - [g11, 1.0]
         - [0.0, g13]
         control.structure.G2:
-        - [0.037984]
+        - [1.0]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [0.065333, 1.518181]
+        - [1.0, 1.0]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 4.0
-        control.acceptance.max_condition: 25400.0
+        setpoint.entry_ramp_s: 0.0
+        control.acceptance.max_condition: 2800.0
   structure:
     G0: *id001
     G1: *id002

@@ -14,7 +14,7 @@
 # Sections setpoint, measurement, actuator, limits, model, estimator, control, safety, run, commission: copied from configs/end_milling_al2024.yaml by `make presets`.
 job: {name: end_milling_al2024_hil_serial, material: Al2024, tool_diameter_mm: 9.525, flutes: 4, spindle_rpm: 300,
   path_length_mm: 1000}
-setpoint: {kind: constant, value: 150.0, entry_ramp_s: 4.0}
+setpoint: {kind: constant, value: 150.0, entry_ramp_s: 0.0}
 measurement:
   outputs:
   - {kind: force_peak, channel: force_n, scale: 150.0}
@@ -39,9 +39,9 @@ model:
   - - [0.0221505, -0.148152, -0.00958513, -0.0233889]
 estimator:
   dead_zone: 0.0
-  reset_period: 61
-  k0: 34.432
-  forgetting: [0.8, 0.8]
+  reset_period: 38
+  k0: 22.9547
+  forgetting: [0.7, 0.9]
 control:
   period_s: 0.15
   pole_case: 1
@@ -49,25 +49,25 @@ control:
     1:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.315, times: 6}
+      - {r: 0.21, times: 6}
       set:
         control.structure.G0: &id001
-        - [g01, 0.371764]
-        - [0.0, -0.383844]
+        - [g01, 0.849366]
+        - [0.0, 0.04614]
         control.structure.G1: &id002
-        - [g11, 2.719052]
+        - [g11, 1.662525]
         - [0.0, g13]
         control.structure.G2: &id003
-        - [0.037984]
+        - [0.575574]
         - [g22]
         control.structure.Ky: &id004
         - [g31, g32]
         control.structure.Ke: &id005
-        - [0.065333, 1.518181]
+        - [1.342, 0.705772]
         control.structure.Kn: &id006
         - [k]
-        setpoint.entry_ramp_s: 4.0
-        control.acceptance.max_condition: 16600.0
+        setpoint.entry_ramp_s: 0.0
+        control.acceptance.max_condition: 1960.0
     2:
       poles:
       - {r: 0.0, times: 3}
@@ -88,52 +88,52 @@ control:
         - [-0.453218, 0.454231]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 2.0
+        setpoint.entry_ramp_s: 0.0
         control.acceptance.max_condition: 3120.0
     3:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.24, deg: 48.16, times: 3}
+      - {r: 0.2, deg: 48.16, times: 3}
       set:
         control.structure.G0:
-        - [g01, 1.984565]
-        - [0.0, -0.410855]
+        - [g01, 3.133192]
+        - [0.0, -0.270014]
         control.structure.G1:
-        - [g11, -1.94506]
+        - [g11, -2.856496]
         - [0.0, g13]
         control.structure.G2:
-        - [-1.70724]
+        - [-2.019095]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [-1.453181, 1.578771]
+        - [-1.400994, 0.645933]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 4.0
-        control.acceptance.max_condition: 1850.0
+        setpoint.entry_ramp_s: 2.0
+        control.acceptance.max_condition: 2340.0
     4:
       poles:
       - {r: 0.0, times: 3}
-      - {r: 0.36, deg: 36.26, times: 3}
+      - {r: 0.3, deg: 36.26, times: 3}
       set:
         control.structure.G0:
-        - [g01, 0.371764]
-        - [0.0, -0.383844]
+        - [g01, 0.5]
+        - [0.0, 0.1]
         control.structure.G1:
-        - [g11, 2.719052]
+        - [g11, 1.0]
         - [0.0, g13]
         control.structure.G2:
-        - [0.037984]
+        - [1.0]
         - [g22]
         control.structure.Ky:
         - [g31, g32]
         control.structure.Ke:
-        - [0.065333, 1.518181]
+        - [1.0, 1.0]
         control.structure.Kn:
         - [k]
-        setpoint.entry_ramp_s: 4.0
-        control.acceptance.max_condition: 25400.0
+        setpoint.entry_ramp_s: 0.0
+        control.acceptance.max_condition: 2800.0
   structure:
     G0: *id001
     G1: *id002

@@ -163,6 +163,13 @@ class DesignSpec:
     #: shows what the design model leaves out. None = ``plant_thetas`` (or the design model).
     sim_structure: ModelStructure | None = None
     sim_thetas: tuple[np.ndarray, np.ndarray] | None = None
+    #: The runtime's gain timing: gains placed for the estimate of the same period, before its
+    #: input (the papers' order), or offered a period later (``timing.gain_wait_s: 0``).
+    gains_same_period: bool = True
+    #: The regulated output at which the loop takes over (the air-cut threshold, nondimensional):
+    #: the job is simulated a second time entered from there, as at a re-entry or an entry whose
+    #: force builds up slowly. None: only the entry from a third of the set point.
+    y_takeover: float | None = None
 
     def row_directions(self) -> list[np.ndarray | None]:
         """Per output, the direction that λ moves (the regulated row's is ``direction``)."""
@@ -367,6 +374,7 @@ def _failed_run() -> dict[str, float]:
         "top": 0.0,
         "latched": 1.0,
         "swing": 1.0,
+        "swing_all": 1.0,
         "rms_all": math.inf,
     }
 
@@ -381,6 +389,7 @@ def simulate_design(
     clamp: float | None = None,
     near_reach: bool = True,
     oracle: bool = False,
+    entry_from: float | None = None,
 ) -> dict[str, float]:
     """The learned model in closed loop with the on-line ARSC of this design.
 
@@ -388,8 +397,10 @@ def simulate_design(
     range; :meth:`DesignSpec.sim_at`, of the structure :meth:`DesignSpec.sim_plant`), with the
     drive's limits and force noise at the learned level. The controller is
     the very :class:`~arsc_rt.control.AdaptiveServo` the runtime uses: RLS along the adaptation
-    direction, gains re-placed every period and judged by the acceptance policy. The run
-    starts as the job does, with the reference ramped over ``entry_ramp_s``. With ``clamp`` a
+    direction, gains re-placed every period (for the estimate of that period, or of the one
+    before: ``gains_same_period``) and judged by the acceptance policy. The run
+    starts as the job does, with the reference ramped over ``entry_ramp_s``, from the feed that
+    gives a third of the set point (or ``entry_from``, nondimensional). With ``clamp`` a
     supervisor caps the command there (a feed limit below the set point's need) and the controller
     takes the cap as its upper input limit, as the runtime's feed governor does.
 
@@ -413,7 +424,8 @@ def simulate_design(
     # The loop takes over as the force builds up at entry: from the entry feed, or from the
     # feed that gives a third of the set point if the entry feed would give more.
     y = _steady_output(spec, th, spec.u_entry, pst)
-    u0 = spec.u_entry * min(1.0, spec.y_ref / (3.0 * y[reg])) if y[reg] > 0 else spec.u_entry
+    start = spec.y_ref / 3.0 if entry_from is None else entry_from
+    u0 = spec.u_entry * min(1.0, start / y[reg]) if y[reg] > 0 else spec.u_entry
     y = _steady_output(spec, th, u0, pst)
     dirs: list[Any] = [None if d is None else [d] for d in spec.row_directions()]
     try:
@@ -477,8 +489,17 @@ def simulate_design(
             res = place_poles_theta(servo.closed_loop, spec.plant_at(float(lam_path[t])), servo.desired, warm)
             if spec.policy.judge(res).accepted and servo.controller.set_gains(res.gains):
                 warm = np.array(res.gains)
-        u = float(servo.control_step(y, [r]).u[0])
-        if not oracle:
+            u = float(servo.control_step(y, [r]).u[0])
+        elif spec.gains_same_period:
+            # As the runtime does: the estimate of this period, its gains, then its input (at the
+            # entry, the bumpless start aligned with those gains).
+            servo.estimate(y)
+            servo.update_gains()
+            if t == 0:
+                servo.bumpless_start(y, [u0])
+            u = float(servo.control_step(y, [r], estimated=True).u[0])
+        else:
+            u = float(servo.control_step(y, [r]).u[0])
             servo.update_gains()
         # At the upper limit with the force still below the set point the set point is simply out
         # of the drive's reach; every other saturated period counts.
@@ -523,6 +544,7 @@ def simulate_design(
         "top": float(np.mean(sat[settle:] & ~floor[settle:])),
         "latched": float(np.mean(_held(wrong, hold)[settle:])),
         "swing": float(np.mean(swing[settle:])),
+        "swing_all": float(np.mean(swing)),
         "u_noise": float(np.std(du) / math.sqrt(2) / span) if du.size else 0.0,
         "rejected": float(servo.n_rejected),
     }
@@ -588,6 +610,15 @@ NOISE_GAIN_MAX = 5.0
 NOISE_MOTION_FLOOR = 0.05
 
 
+def _swing(per: dict[str, dict[str, float]], k: str) -> float:
+    """A scenario's share of swings between the limits: after the settling time, or over the whole
+    run for the entry from the air-cut force (scenario 5, an entry transient that is the check)."""
+    return per[k]["swing_all" if k == "5" else "swing"]
+
+
+#: The scenarios whose swings and latches are judged.
+_JUDGED = ("0", "1", "2", "3", "4", "5")
+
 #: The simulated scenarios by number (see :func:`_sim_checks`), for the reasons.
 _SCENARIO_NAMES = (
     "the job",
@@ -595,6 +626,7 @@ _SCENARIO_NAMES = (
     "the stiff end of the range held",
     "the soft end of the range held",
     "the job behind a feed limit",
+    "the job entered from the air-cut force",
 )
 
 
@@ -629,13 +661,14 @@ def _sim_checks(
     spec: DesignSpec,
     cand: Candidate,
     entry_ramp_s: float,
-    scenarios: Sequence[int] = (0, 1, 2, 3, 4),
+    scenarios: Sequence[int] = (0, 1, 2, 3, 4, 5),
     previous: dict[str, dict[str, float]] | None = None,
     memo: _Memo | None = None,
 ) -> None:
     """Scenario 0 is the job (entry at the learned start, the process gain ramping up and back),
     1 a doubling of the process gain, 2 and 3 the ends of the declared range held, 4 the job
-    behind a supervisor feed limit that keeps the set point out of reach."""
+    behind a supervisor feed limit that keeps the set point out of reach, 5 the job entered from
+    the air-cut force (``y_takeover``; judged over the whole run, entry included)."""
     spec = replace(spec, policy=online_policy(spec, cand))
     per: dict[str, dict[str, float]] = dict(previous or {})
     memo = memo or _Memo()
@@ -681,12 +714,19 @@ def _sim_checks(
                 clamp=min(0.6 * need, spec.u_max),
             ),
         )
+    if 5 in scenarios and spec.y_takeover is not None:
+        per["5"] = memo.run(
+            run_key("5"),
+            lambda: simulate_design(
+                spec, cand, paths[0], entry_ramp_s=entry_ramp_s, noise_seed=spec.seed + 85, entry_from=spec.y_takeover
+            ),
+        )
     job, step = per["0"], per["1"]
     ends = [_end_cycle_sat(per[str(i)]) if not spec.count_reach_touches else per[str(i)]["sat"] for i in (2, 3)]
     cand.sim = {
         "rms": job["rms"],
         "max": job["max"],
-        "entry_peak": job["peak"],
+        "entry_peak": max(job["peak"], per["5"]["peak"] if "5" in per else 0.0),
         "u_noise": job["u_noise"],
         "rms_after_entry": job.get("rms_all", math.inf),
         "step_rms": step["rms"],
@@ -694,8 +734,8 @@ def _sim_checks(
         "range_rms": max(per[str(i)]["rms"] for i in (2, 3)),
         "sat": max([job["sat"], *ends]),
         "step_sat": step["sat"],
-        "latched": max(per[k]["latched"] for k in ("0", "1", "2", "3", "4") if k in per),
-        "swing": max(per[k]["swing"] for k in ("0", "1", "2", "3", "4") if k in per),
+        "latched": max(per[k]["latched"] for k in _JUDGED if k in per),
+        "swing": max(_swing(per, k) for k in _JUDGED if k in per),
         "clamped_floor": per["4"]["floor"] if "4" in per else 0.0,
         "rejected": sum(m.get("rejected", 0.0) for m in per.values()),
     }
@@ -733,7 +773,9 @@ def _sim_checks(
         ),
     ):
         if w[key] > SAT_BOUND:
-            worst = max((k for k in ("0", "1", "2", "3", "4") if k in per), key=lambda k: per[k][key])
+            worst = max(
+                (k for k in _JUDGED if k in per), key=lambda k: _swing(per, k) if key == "swing" else per[k][key]
+            )
             cand.feasible = False
             cand.reason = f"{what.format(share=w[key])} ({_SCENARIO_NAMES[int(worst)]})"
             return
@@ -854,7 +896,7 @@ def _choose_ramp(
                 gains=cand.gains,
                 lams=cand.lams,
             )
-            _sim_checks(spec, trial, ramp, scenarios=(0,), previous=cand.per_scenario, memo=memo)
+            _sim_checks(spec, trial, ramp, scenarios=(0, 5), previous=cand.per_scenario, memo=memo)
         if trial.feasible and trial.sim["entry_peak"] <= 1.05:
             return trial
         if trial.feasible and trial.sim["entry_peak"] < best.sim["entry_peak"] - 0.01:
@@ -886,7 +928,13 @@ def _search(
             + 0.5 * max(c.step_radius - 0.9, 0.0)
         )
     )
-    sims = [_evaluate(spec, c.fixed, poles, memo=memo) for c in ok[:n_sim]]
+    chosen = ok[:n_sim]
+    if linear[0].reason == "ok" and not any(c is linear[0] for c in chosen):
+        # The seeds' fixed gains are always simulated too: the linear ranking only orders the
+        # candidates, and the seeds' structure may meet the simulated checks where the five
+        # best-ranked do not.
+        chosen.append(linear[0])
+    sims = [_evaluate(spec, c.fixed, poles, memo=memo) for c in chosen]
     evaluated += len(sims)
     feasible = [c for c in sims if c.feasible]
     if not feasible:

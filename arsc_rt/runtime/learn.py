@@ -287,10 +287,19 @@ def process_gain_direction(structure: ModelStructure, theta_row: np.ndarray, out
 
 #: How far round-off may grow, relative to the estimate, between two covariance resets.
 _ROUNDOFF_GROWTH = 1.0e6
-#: Forgetting factor of a row that adapts along a learned direction: one weight per row is
-#: well determined by a few periods of closed-loop data, so the memory can be short (about
-#: five control periods) and the estimate follows a depth ramp or step closely.
-LINE_FORGETTING = 0.8
+#: Forgetting factor of the regulated (force) row when it adapts along a learned direction: one
+#: weight is well determined by a few periods of closed-loop data, so the memory can be short
+#: (1/(1 − λ), about three control periods) and the estimate follows a depth ramp or step
+#: closely. (At 0.8 it lagged a fast depth ramp: on the family bench's 0.1 → 2 → 0.1 mm member,
+#: whose depth falls fastest at the end as the feed rises, rms 2.07–2.09× the oracle's at seeds 2
+#: and 5, against 0.84–1.06× at 0.7.)
+LINE_FORGETTING = 0.7
+#: Forgetting factor of the other rows adapted along a learned direction (the feed row). The feed
+#: moves with the depth only through the load on the drive, and its measurement, a position slope
+#: over the window, is the one a lost or rejected sample moves most: a short memory there turns
+#: such glitches into gain jitter (over the CAN link with 2 % of the frames bad, rms 3.3–5.4 % with
+#: the feed row at 0.7, 1.6–1.9 % at 0.9).
+OTHER_LINE_FORGETTING = 0.9
 
 
 def estimator_settings(
@@ -301,8 +310,9 @@ def estimator_settings(
 ) -> dict[str, Any]:
     """``estimator:`` settings for adaptation along learned directions.
 
-    Rows with a learned direction forget with :data:`LINE_FORGETTING`; the others keep
-    ``forgetting`` (as configured). With forgetting λ < 1 the covariance along a direction
+    The regulated row, with a learned direction, forgets with :data:`LINE_FORGETTING`, the other
+    rows with one with :data:`OTHER_LINE_FORGETTING`; rows without keep ``forgetting`` (as
+    configured). With forgetting λ < 1 the covariance along a direction
     settles at about ``(1 − λ)/(d̂ᵀφ)²``, with φ the regressor at the operating point; every
     other direction of the covariance is zero in exact arithmetic, but its round-off grows by
     1/λ per period and would, after a few hundred periods, let the estimate leave the learned
@@ -318,7 +328,10 @@ def estimator_settings(
     reg = structure.regulated[0]
     if directions[reg] is None:
         return {}
-    lams = [LINE_FORGETTING if directions[i] is not None else given[i] for i in range(structure.n_outputs)]
+    lams = [
+        given[i] if directions[i] is None else LINE_FORGETTING if i == reg else OTHER_LINE_FORGETTING
+        for i in range(structure.n_outputs)
+    ]
     d = np.asarray(directions[reg][0], dtype=float)
     d = d / np.linalg.norm(d)
     proj = []

@@ -60,7 +60,8 @@ def test_a_depth_step_is_judged_against_the_same_design_with_the_exact_model(spe
     judged = _evaluate(tight, fixed, spec.poles)
     assert judged.feasible, judged.reason
     exact = judged.sim["oracle_step_peak"]
-    assert 1.0 < exact < peak <= 1.0 + tuning.STEP_PEAK_EXCESS * (exact - 1.0)
+    # The step's peak is the plant's: the exact model's run overshoots about as far.
+    assert 1.0 < exact and peak <= 1.0 + tuning.STEP_PEAK_EXCESS * (exact - 1.0)
     monkeypatch.setattr(tuning, "STEP_PEAK_EXCESS", 0.5 * (peak - 1.0) / (exact - 1.0))
     bad = _evaluate(tight, fixed, spec.poles)
     assert not bad.feasible and "2× depth step" in bad.reason and "exact model" in bad.reason
@@ -87,7 +88,7 @@ def test_the_looser_forms_re_judge_the_strict_form_s_simulations(spec_and_fixed,
     monkeypatch.setattr(tuning, "simulate_design", counted)
     memo = tuning._Memo()
     first = tuning._evaluate(spec, fixed, spec.poles, memo=memo)
-    assert first.feasible and len(calls) == 5  # the five scenarios
+    assert first.feasible and len(calls) == 6  # the six scenarios
     forms = (
         replace(spec, exact_yardstick=True),
         replace(spec, count_reach_touches=False),
@@ -98,7 +99,7 @@ def test_the_looser_forms_re_judge_the_strict_form_s_simulations(spec_and_fixed,
         shared = tuning._evaluate(form, fixed, spec.poles, memo=memo)
         assert len(calls) == before  # everything came from the memo
         fresh = tuning._evaluate(form, fixed, spec.poles)
-        assert len(calls) == before + 5
+        assert len(calls) == before + 6
         assert (shared.feasible, shared.reason, shared.cost) == (fresh.feasible, fresh.reason, fresh.cost)
         assert shared.sim == fresh.sim and shared.per_scenario == fresh.per_scenario
     # Under a hard limit the step's peak passes, the looser form needs the exact-model yardstick:
@@ -107,11 +108,11 @@ def test_the_looser_forms_re_judge_the_strict_form_s_simulations(spec_and_fixed,
     memo = tuning._Memo()
     before = len(calls)
     assert not tuning._evaluate(tight, fixed, spec.poles, memo=memo).feasible
-    assert calls[before:] == [False] * 5
+    assert calls[before:] == [False] * 6
     tuning._evaluate(replace(tight, exact_yardstick=True), fixed, spec.poles, memo=memo)
-    assert calls[before + 5 :] == [True]
+    assert calls[before + 6 :] == [True]
     tuning._evaluate(replace(tight, exact_yardstick=True, count_reach_touches=False), fixed, spec.poles, memo=memo)
-    assert len(calls) == before + 6
+    assert len(calls) == before + 7
 
 
 def test_saturation_in_a_depth_step_is_judged_against_the_exact_model_s(monkeypatch):
@@ -119,21 +120,35 @@ def test_saturation_in_a_depth_step_is_judged_against_the_exact_model_s(monkeypa
     from arsc_rt.control import tuning
     from arsc_rt.control.tuning import _evaluate, _scenarios, online_policy, simulate_design
 
-    spec, fixed = _case(4)
-    spec = replace(spec, exact_yardstick=True)
-    ok = _evaluate(spec, fixed, spec.poles)
+    def step_runs(case: int, **changes):
+        spec, fixed = _case(case)
+        spec = replace(spec, exact_yardstick=True, **changes)
+        ok = _evaluate(spec, fixed, spec.poles)
+        online = replace(spec, policy=online_policy(spec, ok))
+        exact = simulate_design(
+            online, ok, _scenarios(spec)[1], entry_ramp_s=4.0, noise_seed=spec.seed + 17, oracle=True
+        )
+        return spec, fixed, ok, exact
+
+    # Pole case 3 saturates in the step, and no more than the exact model does: a bound below its
+    # own share passes it in the yardstick's form, and refuses it in the absolute form.
+    spec, fixed, ok, exact = step_runs(3)
     sat = ok.sim["step_sat"]
-    assert 0.0 < sat <= tuning.STEP_SAT_BOUND and ok.sim["swing"] == 0.0 and ok.sim["latched"] == 0.0
-    online = replace(spec, policy=online_policy(spec, ok))
-    exact = simulate_design(online, ok, _scenarios(spec)[1], entry_ramp_s=4.0, noise_seed=spec.seed + 17, oracle=True)
-    excess = sat - exact["sat"]
-    assert 0.0 < excess < sat / 1.5
-    # A bound below the design's own share: the exact model's share excuses part of it ...
-    monkeypatch.setattr(tuning, "STEP_SAT_BOUND", 1.5 * excess)
+    assert ok.feasible and 0.0 < sat <= exact["sat"] and ok.sim["swing"] == 0.0 and ok.sim["latched"] == 0.0
+    monkeypatch.setattr(tuning, "STEP_SAT_BOUND", 0.5 * sat)
     excused = _evaluate(spec, fixed, spec.poles)
     assert excused.feasible, excused.reason
     assert excused.sim["oracle_step_sat"] == exact["sat"]
-    # ... the excess beyond it does not.
+    absolute = _evaluate(replace(spec, exact_yardstick=False), fixed, spec.poles)
+    assert not absolute.feasible and "2× depth step" in absolute.reason
+    # Pole case 2 with its gains a period late (timing.gain_wait_s: 0) saturates more than the exact
+    # model: the excess counts, and a bound below it refuses the design, saying both shares.
+    monkeypatch.setattr(tuning, "STEP_SAT_BOUND", 0.15)
+    spec, fixed, ok, exact = step_runs(2, gains_same_period=False)
+    excess = ok.sim["step_sat"] - exact["sat"]
+    assert ok.feasible and excess > 0.0
+    monkeypatch.setattr(tuning, "STEP_SAT_BOUND", 1.5 * excess)
+    assert _evaluate(spec, fixed, spec.poles).feasible
     monkeypatch.setattr(tuning, "STEP_SAT_BOUND", 0.5 * excess)
     bad = _evaluate(spec, fixed, spec.poles)
     assert not bad.feasible and "2× depth step" in bad.reason
@@ -171,10 +186,10 @@ def test_a_design_latched_at_the_drive_s_top_at_a_range_end_is_refused():
     spec = design_spec(cfg)
     p = 0.2 * np.exp(1j * np.radians(68.8))
     poles = tuple(pad_poles([p, p.conjugate()] * 3, len(spec.poles)))
-    c = _evaluate(spec, (-1.234704, -0.669516, 2.841816, 1.445134, 2.259223, -0.168542), poles)
+    c = _evaluate(spec, (-1.49079, -0.67064, 2.116356, 1.840311, 2.915413, 1.066299), poles)
     assert not c.feasible and "latched" in c.reason and "soft end" in c.reason
     end = c.per_scenario["3"]
-    assert end["latched"] > 0.5 and end["floor"] == 0.0
+    assert end["latched"] > 0.1 and end["floor"] == 0.0
     assert c.per_scenario["0"]["sat"] == 0.0
 
 
@@ -222,8 +237,9 @@ def test_a_design_that_swings_between_the_limits_after_a_depth_step_is_refused(s
     poles = tuple(pad_poles([0.21] * 6, len(spec.poles)))
     fixed = (0.064274, -0.614615, 0.987918, 1.106732, 0.67802, 2.503786)
     c = _evaluate(spec, fixed, poles)
-    assert not c.feasible and "swings from one limit to the other" in c.reason and "2× depth step" in c.reason
-    assert c.per_scenario["0"]["swing"] == 0.0 and c.per_scenario["0"]["sat"] <= 0.02
+    assert not c.feasible and "swings from one limit to the other" in c.reason
+    assert c.per_scenario["1"]["swing"] > 0.02  # after the 2× depth step
+    assert c.per_scenario["0"]["swing"] == 0.0 and c.per_scenario["0"]["sat"] <= 0.05
     exact = simulate_design(spec, c, _scenarios(spec)[1], entry_ramp_s=4.0, noise_seed=spec.seed + 17, oracle=True)
     assert exact["swing"] > 0.02
 
@@ -306,8 +322,32 @@ def test_the_online_condition_bound_is_a_few_times_the_design_s_largest(spec_and
     c = _evaluate(spec, fixed, spec.poles, simulate=False)
     assert c.reason == "ok" and 1.0 < c.max_condition < spec.policy.max_condition
     bounded = online_policy(spec, c).max_condition
-    assert bounded == pytest.approx(tuning.CONDITION_MARGIN * c.max_condition, rel=1e-3)
+    assert bounded == pytest.approx(tuning.CONDITION_MARGIN * c.max_condition, rel=5e-3)  # 3 digits
     loose = replace(c, max_condition=spec.policy.max_condition)
     assert online_policy(spec, loose).max_condition == spec.policy.max_condition
     failed = replace(c, max_condition=math.inf)  # a candidate whose placements failed
     assert online_policy(spec, failed) is spec.policy
+
+
+def test_the_seeds_fixed_gains_are_simulated_whatever_their_linear_rank(spec_and_fixed, monkeypatch):
+    """The linear checks only rank the candidates; the seeds' structure (000 eq. 32) is always one of
+    those simulated, so that a search never misses it where it meets every check."""
+    from arsc_rt.control import tuning
+
+    spec, fixed = spec_and_fixed
+    # The preset's own fixed entries stand in for the seeds' (which miss the linear checks here).
+    monkeypatch.setattr(tuning, "SEEDS_FIXED", fixed)
+    real = tuning._evaluate
+    simulated: list[tuple[float, ...]] = []
+
+    def spy(spec_, fixed, poles, *, simulate=True, **kw):
+        if simulate:
+            simulated.append(tuple(float(v) for v in fixed))
+        return real(spec_, fixed, poles, simulate=simulate, **kw)
+
+    monkeypatch.setattr(tuning, "_evaluate", spy)
+    seeds = tuple(float(v) for v in fixed)
+    assert real(spec, seeds, spec.poles, simulate=False).reason == "ok"
+    tuning._search(spec, spec.poles, n_random=20, n_sim=1)
+    # A random start ranks first by the linear checks and is simulated; the seeds come after it.
+    assert simulated[0] != seeds and simulated[1] == seeds

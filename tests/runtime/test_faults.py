@@ -130,9 +130,13 @@ def test_lifecycle_transitions_are_logged():
     assert s["state_history"][-1][1] == "FINALIZED"
 
 
+#: A soft entry for the tests of a breakage during it (the preset's pole case 1 has none).
+SOFT = "setpoint.entry_ramp_s=8"
+
+
 def _soft_entry_rows():
-    """The fault-free soft entry of the preset: the closed-loop rows whose reference is still ramping."""
-    cfg, raw = load(CUTTING, "run.duration_s=8")
+    """The fault-free soft entry of the job: the closed-loop rows whose reference is still ramping."""
+    cfg, raw = load(CUTTING, "run.duration_s=12", SOFT)
     job = Job(cfg, raw, None)
     job.run_virtual()
     setpoint = cfg.setpoint.value
@@ -149,7 +153,7 @@ def test_tool_breakage_during_the_soft_entry_once_engaged_gives_feed_hold():
     engaged = [r for r in rows if r.output >= 3.0 * cfg.safety.engaged_force_n]
     assert engaged, "the soft entry never passes the engaged force"
     at_s = engaged[0].t_s + 0.01
-    job, writes = spied_job(faults(f"{{kind: breakage, at_s: {at_s}, value: 0.05}}"), "run.duration_s=12")
+    job, writes = spied_job(faults(f"{{kind: breakage, at_s: {at_s}, value: 0.05}}"), "run.duration_s=12", SOFT)
     s = job.run_virtual()
     assert s["final_state"] == "FAULT" and s["fault"]["reason"] == "tool_breakage"
     assert writes[-1][1] == 0.0
@@ -165,7 +169,7 @@ def test_tool_breakage_before_the_tool_is_engaged_is_an_air_cut_at_idle_feed():
     low = [r for r in rows if 2 * cfg.safety.air_cut_force_n <= r.output < cfg.safety.engaged_force_n]
     assert low, "the soft entry starts above the engaged force"
     at_s = low[0].t_s + 0.01
-    job, _ = spied_job(faults(f"{{kind: breakage, at_s: {at_s}, value: 0.05}}"), "run.duration_s=12")
+    job, _ = spied_job(faults(f"{{kind: breakage, at_s: {at_s}, value: 0.05}}"), "run.duration_s=12", SOFT)
     s = job.run_virtual()
     assert s["tool_breakage_events"] == 0 and s["final_state"] == "FINALIZED"
     after = [r for r in job.rows if r.t_s > at_s + 2 * job.control_period_s]

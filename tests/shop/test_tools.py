@@ -111,7 +111,9 @@ def _check_two_tools(job: Job, t_change: float) -> None:
     assert all(r.reference == 100.0 for r in after)
     assert all(r.u >= 300.0 / FEED_PER_V - 1e-9 for r in after)
     settled = [r for r in after if r.t_s > t_change + 5.0]
-    assert max(r.feed_mm_min for r in settled) < 700.0 * 1.03
+    # (The governor cuts a reading past its tolerance, 2 samples of a 60-sample slope, 3.3 %, in
+    # the next period.)
+    assert max(r.feed_mm_min for r in settled) < 700.0 * (1.0 + job.period_guard.feed_max_tolerance) * 1.02
     # The ceiling binds: the force stays under tool 2's set point, which tool 1 would exceed.
     assert max(r.output for r in settled) < 100.0
     assert min(r.output for r in before if r.t_s > 10.0) > 120.0

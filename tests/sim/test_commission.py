@@ -208,10 +208,13 @@ def test_the_design_keeps_the_drive_off_its_top_at_the_reach_where_it_can(seed):
 
 def test_where_no_design_keeps_the_drive_off_its_top_the_touches_are_not_counted_and_said_so():
     """250 N against a 300 N hard limit: at the soft end of the range the drive's reach is below the set point,
-    and every fast enough design touches the top there on noise. The design is accepted, with a note."""
+    and every fast enough design touches the top there on noise. The design is accepted, with a note.
+
+    (With the gains a period late, ``timing.gain_wait_s: 0``: in the default timing, the gains of each
+    period's own estimate, a design of this member meets the strict form.)"""
     from arsc_rt.commission import commission_and_run
 
-    res = commission_and_run(SOURCE, ["setpoint.value=250", "sim.seed=2"], case=1)
+    res = commission_and_run(SOURCE, ["setpoint.value=250", "sim.seed=2", "timing.gain_wait_s=0"], case=1)
     d, a, o = res["design"], res["arsc"], res["oracle"]
     assert d["accepted"], d["reason"]
     assert any("not counted" in n for n in d["notes"]), d["notes"]
@@ -223,11 +226,14 @@ def test_where_no_design_keeps_the_drive_off_its_top_the_touches_are_not_counted
 def test_where_the_first_search_finds_no_design_the_wider_one_is_run_and_said_so(monkeypatch):
     """3× coefficient, seed 1: the first search (60 random starts, 5 simulated per pole move) finds no
     design in any form of the checks; the wider one finds one at the requested poles, and it runs within
-    the bars. Without the wider search the design is refused."""
+    the bars. Without the wider search the design is refused.
+
+    (With the gains a period late, ``timing.gain_wait_s: 0``: in the default timing the first search
+    finds a design of this member.)"""
     from arsc_rt.commission import commission_and_run
     from arsc_rt.control import tuning
 
-    member = ["sim.cutting.coefficient=0.75", "sim.seed=1"]
+    member = ["sim.cutting.coefficient=0.75", "sim.seed=1", "timing.gain_wait_s=0"]
     res = commission_and_run(SOURCE, member, case=1)
     d, a, o = res["design"], res["arsc"], res["oracle"]
     assert d["accepted"], d["reason"]
@@ -248,25 +254,24 @@ MEMBER_200N = [
 ]
 
 
-def test_a_near_singular_point_of_the_gain_map_does_not_kick_the_input(monkeypatch):
-    """200 N over 0.1 → 1.5 mm, seed 1: the design's gain map has a near-singular point inside the range
-    (depth ≈ 1.2 mm), where the gains of two nearby estimates differ by far more than the estimates do.
-    Unbounded, the solves there flip the gains and bang the drive 10 V / 0 V into the hard limit, for ARSC
-    and the oracle alike; with the design's on-line condition bound the last good gains stay there."""
+def test_the_design_bounds_the_on_line_condition_of_the_gain_map():
+    """200 N over 0.1 → 1.5 mm, seed 1: the design writes the on-line solves' condition bound, a few times
+    the largest it met over the declared range, and the job runs with it for ARSC and the oracle.
+
+    (The member that needed it: with the gains a period late and forgetting 0.8, this member's design had a
+    near-singular point at 1.2 mm, condition 4.2·10⁴, where unbounded solves flipped the gains and banged the
+    drive into the hard limit. The design found now has 1.2·10³ at most over the range. A solve past the
+    bound is rejected by the policy and the last good gains stay: tests/control/test_tuning.py.)"""
     from arsc_rt.commission import commission_and_run
     from arsc_rt.control import tuning
 
     res = commission_and_run(SOURCE, [*MEMBER_200N, "sim.seed=1"], case=1)
     d = res["design"]
     bound = d["config"]["control.acceptance.max_condition"]
-    assert bound == pytest.approx(tuning.CONDITION_MARGIN * d["design"]["max_condition"], rel=2e-3)
+    assert bound == pytest.approx(tuning.CONDITION_MARGIN * d["design"]["max_condition"], rel=5e-3)  # 3 digits
+    assert bound < 1e8  # tighter than the job's own
     for law in ("arsc", "oracle"):
         assert res[law]["final_state"] == "FINALIZED", (law, res[law].get("fault"))
-    monkeypatch.setattr(tuning, "CONDITION_MARGIN", math.inf)
-    unbounded = commission_and_run(SOURCE, [*MEMBER_200N, "sim.seed=1"], case=1)
-    assert unbounded["design"]["config"]["control.acceptance.max_condition"] == 1e8  # the job's own bound
-    assert unbounded["arsc"]["final_state"] == "FAULT"
-    assert (unbounded["arsc"].get("fault") or {}).get("reason") == "hard_force_limit"
 
 
 # ----------------------------------------------------------------- learned model vs the truth
