@@ -2,9 +2,9 @@
 
 Runs ``arsc-rt tune``'s pipeline in process for the seed job's pole case 1 (the default case of
 the preset), then for every pole case, and prints the wall times (best of ``--repeat``). Then,
-once each, two plants of the family whose design takes longer paths: one met only by a looser
-form of the checks (``LOOSER``), one that no design meets (``REFUSED``: every form is searched,
-then the next structures by hold-out error, before ``tune`` exits 3).
+once each, two plants whose design takes longer paths: one of the family met only by a looser
+form of the checks (``LOOSER``), and one beyond the family that no design meets (``REFUSED``:
+every form is searched, then the next structures by hold-out error, before ``tune`` exits 3).
 Run: ``.venv/bin/python bench/bench_commission.py``.
 """
 
@@ -22,10 +22,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 SOURCE = ROOT / "configs" / "sources" / "end_milling_al2024.yaml"
 BUDGET_S = 10.0
-#: Spindle 450 rpm, 4 % noise, seed 7: met with the drive's touches of its top not counted.
-LOOSER = ["job.spindle_rpm=450", "sim.noise_pct=4", "sim.seed=7"]
-#: Servo and cutting time constants 2x, seed 2: refused (noise gain 5.2 % against 5.0 %).
-REFUSED = ["sim.servo.time_constant_s=0.5", "sim.cutting.time_constant_s=0.4", "sim.seed=2"]
+#: Set point 250 N, seed 2: met with the 2× depth step judged against the exact model's.
+LOOSER = ["setpoint.value=250", "sim.seed=2"]
+#: Servo and cutting time constants 3x (beyond the family's 2x), seed 2: refused (no robust margin).
+REFUSED = ["sim.servo.time_constant_s=0.75", "sim.cutting.time_constant_s=0.6", "sim.seed=2"]
 
 
 def measure_paths() -> tuple[float, float]:
@@ -101,8 +101,8 @@ def main() -> int:
     )
     print(f"{'learn -> automatic design, all four pole cases':<52} {min(all_s):7.2f} s")
     looser, refused = measure_paths()
-    print(f"{'learn -> design met by a looser form (450 rpm, 4 %)':<52} {looser:7.2f} s")
-    print(f"{'learn -> design refused (time constants 2x, seed 2)':<52} {refused:7.2f} s")
+    print(f"{'learn -> design met by a looser form (250 N, seed 2)':<52} {looser:7.2f} s")
+    print(f"{'learn -> design refused (time constants 3x, seed 2)':<52} {refused:7.2f} s")
     return 0 if min(one_s) <= BUDGET_S else 1
 
 

@@ -223,28 +223,24 @@ def test_where_no_design_keeps_the_drive_off_its_top_the_touches_are_not_counted
     assert a["error_rms_pct"] <= 2.0 * o["error_rms_pct"]
 
 
-def test_where_the_first_search_finds_no_design_the_wider_one_is_run_and_said_so(monkeypatch):
-    """3× coefficient, seed 1: the first search (60 random starts, 5 simulated per pole move) finds no
-    design in any form of the checks; the wider one finds one at the requested poles, and it runs within
-    the bars. Without the wider search the design is refused.
-
-    (With the gains a period late, ``timing.gain_wait_s: 0``: in the default timing the first search
-    finds a design of this member.)"""
-    from arsc_rt.commission import commission_and_run
+def test_where_the_first_search_finds_no_design_the_wider_one_is_run_and_said_so():
+    """Pole case 3 of the preset's learned model at its poles, with a first search of the seeds' fixed
+    gains alone (no random start, no pole move): their compensator is unstable, so it finds no design in
+    any form of the checks. The wider search then runs (here 60 random starts, 5 simulated), finds a
+    design, and the design's note says so. Without it the design is refused."""
     from arsc_rt.control import tuning
+    from arsc_rt.design import design_spec
 
-    member = ["sim.cutting.coefficient=0.75", "sim.seed=1", "timing.gain_wait_s=0"]
-    res = commission_and_run(SOURCE, member, case=1)
-    d, a, o = res["design"], res["arsc"], res["oracle"]
-    assert d["accepted"], d["reason"]
-    assert any("wider search" in n for n in d["notes"]), d["notes"]
-    assert a["final_state"] == "FINALIZED"
-    assert a["saturated_fraction"] <= 0.05
-    assert a["error_rms_pct"] <= 2.0 * o["error_rms_pct"], (a["error_rms_pct"], o["error_rms_pct"])
-    monkeypatch.setattr(tuning, "WIDER_SEARCH", None)
-    first_only = commission_and_run(SOURCE, member, case=1, laws=())
-    assert not first_only["design"]["accepted"]
-    assert not any("wider search" in n for n in first_only["design"]["notes"])
+    cfg, _ = load_job(CUTTING, ["control.pole_case=3"])
+    spec = design_spec(cfg)
+    here = ((1.0, 1.0),)
+    first_only = tuning.robust_design(spec, n_random=0, n_sim=1, moves=here, wider=None)
+    assert not first_only.feasible
+    assert not any("wider search" in n for n in first_only.notes)
+    res = tuning.robust_design(spec, n_random=0, n_sim=1, moves=here, wider=(60, 5))
+    assert res.feasible, res.best.reason
+    assert any("found by the wider search (60 random starts, 5 simulated per pole move)" in n for n in res.notes)
+    assert res.best.compensator_radius < spec.max_compensator_radius and res.pole_scale == 1.0
 
 
 MEMBER_200N = [
@@ -325,7 +321,7 @@ def test_the_commissioned_estimate_stays_on_the_learned_lines(tmp_path):
 def test_estimator_settings_reset_to_the_settled_covariance(noise):
     """k0 is the settled covariance along the direction; the reset comes before round-off has grown."""
     from arsc_rt.control import ModelStructure, RLSEstimator
-    from arsc_rt.runtime.learn import LINE_FORGETTING, estimator_settings
+    from arsc_rt.runtime.learn import LINE_FORGETTING, OTHER_LINE_FORGETTING, estimator_settings
 
     st = ModelStructure(n_outputs=2, n_inputs=1, n=1, m=1, d=1, comp_delay=1, regulated=(0,))
     th0 = np.array([[0.44, 0.12, 0.013, 0.025], [-0.28, 0.51, 0.25, 0.19]])
@@ -337,7 +333,7 @@ def test_estimator_settings_reset_to_the_settled_covariance(noise):
         phi = np.concatenate([y[t - 1], u[t - 1], u[t - 2] if t >= 2 else u[0]])
         y[t] = th0 @ phi + [noise * rng.standard_normal(), 0.0]
     es = estimator_settings(st, [(y, u)], dirs, [0.9, 1.0])
-    assert es["forgetting"] == [LINE_FORGETTING, LINE_FORGETTING]
+    assert es["forgetting"] == [LINE_FORGETTING, OTHER_LINE_FORGETTING]  # the force row, the feed row
     assert es["reset_period"] == int(np.log(1e6) / -np.log(LINE_FORGETTING))
     est = RLSEstimator(st, th0, forgetting=es["forgetting"], adapt_directions=dirs, k0=1.0)
     for t in range(2, 400):
