@@ -296,8 +296,9 @@ class InputTask:
             self._set_mode(Mode.AIRCUT, t)
             self.law.observe(y, u_applied)
             return self.idle_v, r_phys
-        # The estimator first. A window that held rejected or missing samples is doubtful data:
-        # the loop uses it (never faster, see _cap_law), the estimate does not learn from it.
+        # The estimator first. A window that held bad samples (non-finite or stale, as the sample
+        # guard counts them) is doubtful data: the loop uses it (never faster, see _cap_law), the
+        # estimate does not learn from it.
         self.law.estimate(y, u_applied, adapt=b.bad_samples == 0)
         if self._gains_first(b.index):
             # The papers' order: this period's estimate, the gains placed for it, then the input

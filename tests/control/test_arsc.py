@@ -165,3 +165,25 @@ def test_a_tick_split_around_the_gain_update_computes_the_input_with_the_gains_o
     assert max(np.abs(g1 - g2).max() for g1, g2 in zip(used_between[:20], used_after[:20], strict=True)) > 1e-3
     with pytest.raises(InvalidParameterError, match="estimate"):
         servo.control_step([0.1, 0.2], estimated=True)  # no estimate() in this tick
+
+
+def test_an_estimate_without_adaptation_enters_the_history_only() -> None:
+    """``estimate(adapt=False)``: a doubtful measurement shifts the regressor, the estimate keeps."""
+    structure, im, gains, _ = cutting_setup()
+    kw = {"u_min": -5, "u_max": 5, "y_ref": 1.0}
+    a = AdaptiveServo(structure, im, gains, cutting_theta(), CUTTING_CASES[1][0], **kw)
+    b = AdaptiveServo(structure, im, gains, cutting_theta(), CUTTING_CASES[1][0], **kw)
+    for t in range(8):
+        y = [0.1 * t + 0.3, 0.05 * t]
+        for s in (a, b):
+            s.input_applied([0.02 * t])
+            s.estimate(y, adapt=t < 5 or s is a)
+            s.control_step(y, estimated=True)
+    assert not np.allclose(a.theta, b.theta)  # a kept learning, b did not after t = 4
+    theta = b.theta
+    b.input_applied([0.3])
+    assert b.estimate([2.0, 1.0], adapt=False) is None
+    np.testing.assert_array_equal(b.theta, theta)
+    a.input_applied([0.3])
+    assert a.estimate([2.0, 1.0]) is not None
+    np.testing.assert_array_equal(a.regressor.phi(), b.regressor.phi())  # the same history

@@ -118,3 +118,21 @@ def test_the_threaded_wait_returns_once_the_solve_is_back_and_gives_up_at_the_ti
     finally:
         task.stop()
         worker.join(timeout=5)
+
+
+def test_a_window_that_held_bad_samples_does_not_move_the_estimate():
+    """A few NaN samples (fewer than safety.stale_samples: no fault) spoil one window: the loop goes
+    on (never faster), and the estimator does not learn from that window."""
+    at_s = 15.0
+    job, trace = traced_job(f"backend.sim.faults=[{{kind: nan, at_s: {at_s}, duration_s: 0.005}}]")
+    s = job.run_virtual()
+    assert s["final_state"] == "FINALIZED"
+    period = job.control_period_s
+    # The boundary whose window held the NaN samples: the first one after them.
+    k = next(i for i, r in enumerate(job.rows) if r.t_s > at_s)
+    auto = [i for i, r in enumerate(job.rows) if r.mode == "AUTO"]
+    j = auto.index(k)  # law steps are the AUTO rows, in order
+    np.testing.assert_array_equal(trace[j][1], trace[j - 1][1])
+    # Around it the estimate moves as usual.
+    assert any(np.abs(trace[i][1] - trace[i - 1][1]).max() > 0 for i in range(j - 5, j))
+    assert job.rows[k].t_s - at_s < period + 1e-9
